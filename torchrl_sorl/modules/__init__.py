@@ -1,0 +1,18 @@
+"""Networks and actors: the shortcut model, its sampler policy, best-of-N and the reference critic."""
+
+from __future__ import annotations
+
+from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, validate_num_steps
+from torchrl_sorl.modules.ensemble import ensemble_values
+from torchrl_sorl.modules.networks import MLP, ConcatCritic, ShortcutNet, make_sorl_critic
+
+__all__ = [
+    "BestOfNActor",
+    "ConcatCritic",
+    "MLP",
+    "ShortcutActor",
+    "ShortcutNet",
+    "ensemble_values",
+    "make_sorl_critic",
+    "validate_num_steps",
+]

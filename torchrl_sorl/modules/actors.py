@@ -1,0 +1,365 @@
+"""SORL's policies as TorchRL actors: the shortcut-model sampler and its best-of-N wrapper.
+
+Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut Models", arXiv 2505.22866:
+a shortcut model samples an action in any power-of-two number of Euler steps (sequential scaling), and
+best-of-N keeps the candidate the learned Q scores highest (parallel scaling).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator, Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Bounded, Composite, TensorSpec
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from torchrl_sorl.modules.ensemble import ensemble_values
+
+__all__ = ["ShortcutActor", "BestOfNActor", "validate_num_steps"]
+
+_MODEL_LOW, _MODEL_HIGH = -1.0, 1.0
+_DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
+
+
+def validate_num_steps(num_steps: int) -> int:
+    """Check that ``num_steps`` is a power of two (1, 2, 4, ...) and return it.
+
+    Examples:
+        >>> validate_num_steps(8)
+        8
+    """
+    if isinstance(num_steps, bool) or not isinstance(num_steps, int):
+        raise TypeError(f"num_steps must be an int power of two, got {num_steps!r} ({type(num_steps).__name__}).")
+    if num_steps < 1 or num_steps & (num_steps - 1):
+        raise ValueError(
+            f"num_steps must be a power of two (1, 2, 4, 8, ...), the step counts a shortcut model is trained "
+            f"for; got {num_steps}."
+        )
+    return num_steps
+
+
+def _leaf_action_spec(spec: TensorSpec | None, action_key: NestedKey) -> TensorSpec | None:
+    if isinstance(spec, Composite):
+        if action_key not in spec.keys(True, True):
+            raise KeyError(f"spec is a Composite without the action key {action_key!r}: {list(spec.keys(True))}")
+        return spec[action_key]
+    return spec
+
+
+class ShortcutActor(TensorDictModuleBase):
+    """A TorchRL policy that samples actions from a shortcut model in ``num_steps`` Euler steps.
+
+    ``x_0 ~ N(0, I)``; for ``i`` in ``0..M-1``: ``x <- x + (1/M) network(obs, x, i/M, log2 M)``; the result is
+    clipped to [-1, 1] and mapped affinely onto the spec's bounds (the model always works in [-1, 1]).
+
+    Args:
+        network: any module with the shortcut contract ``network(observation, x, t, log2_steps) -> velocity``
+            (shapes ``[*B, obs_dim]``, ``[*B, action_dim]``, ``[*B, 1]``, ``[*B, 1]`` -> ``[*B, action_dim]``),
+            e.g. :class:`~torchrl_sorl.modules.ShortcutNet`.
+
+    Keyword Args:
+        in_keys: one observation key. out_keys: one action key.
+        spec: the action spec (``Bounded``, or a ``Composite`` holding it); ``None`` means bounds [-1, 1].
+        num_steps: Euler steps per action (a power of two); change it any time or with :meth:`steps`.
+        action_dim: the action size; read from ``spec`` or ``network.action_dim`` when omitted.
+        deterministic: what ``ExplorationType.DETERMINISTIC`` (and ``MODE``/``MEAN``) means. ``"zero_noise"``
+            (default, as TorchRL's ``DiffusionActor``) starts the flow from ``x_0 = 0``: a repeatable action.
+            ``"sample"`` ignores the exploration type and always draws ``x_0 ~ N(0, I)``, as the SORL
+            reference evaluates. ``ExplorationType.RANDOM`` or no exploration type set (TorchRL's default)
+            always samples noise.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sorl.modules import ShortcutNet, ShortcutActor
+        >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(16,)), num_steps=4)
+        >>> actor(TensorDict(observation=torch.zeros(5, 3), batch_size=[5]))["action"].shape
+        torch.Size([5, 2])
+        >>> with actor.steps(8):
+        ...     actor.num_steps
+        8
+    """
+
+    def __init__(
+        self,
+        network: nn.Module,
+        *,
+        in_keys: Sequence[NestedKey] = ("observation",),
+        out_keys: Sequence[NestedKey] = ("action",),
+        spec: TensorSpec | None = None,
+        num_steps: int = 1,
+        action_dim: int | None = None,
+        deterministic: Literal["zero_noise", "sample"] = "zero_noise",
+    ) -> None:
+        super().__init__()
+        in_keys, out_keys = list(in_keys), list(out_keys)
+        if len(in_keys) != 1 or len(out_keys) != 1:
+            raise ValueError(f"ShortcutActor takes one observation key and one action key, got {in_keys} -> {out_keys}.")
+        if deterministic not in ("zero_noise", "sample"):
+            raise ValueError(f"deterministic must be 'zero_noise' or 'sample', got {deterministic!r}.")
+        self.in_keys, self.out_keys = in_keys, out_keys
+        self.network = network
+        self.deterministic = deterministic
+        self.num_steps = num_steps
+
+        leaf = _leaf_action_spec(spec, out_keys[0])
+        if leaf is not None and not isinstance(leaf, Bounded):
+            raise TypeError(f"the action spec must be Bounded (finite low/high), got {type(leaf).__name__}.")
+        if action_dim is None:
+            action_dim = leaf.shape[-1] if leaf is not None else getattr(network, "action_dim", None)
+        if action_dim is None:
+            raise ValueError("action_dim is unknown: pass action_dim=, a spec, or a network with .action_dim.")
+        if leaf is not None and leaf.shape[-1] != action_dim:
+            raise ValueError(f"spec has action size {leaf.shape[-1]} but action_dim={action_dim}.")
+        self.action_dim = int(action_dim)
+        low = leaf.space.low if leaf is not None else torch.full((action_dim,), _MODEL_LOW)
+        high = leaf.space.high if leaf is not None else torch.full((action_dim,), _MODEL_HIGH)
+        self.register_buffer("action_low", low.detach().clone().float(), persistent=False)
+        self.register_buffer("action_high", high.detach().clone().float(), persistent=False)
+        self.spec = Composite({out_keys[0]: leaf}) if leaf is not None else None
+
+    # -- step count -------------------------------------------------------------------------------------
+    @property
+    def num_steps(self) -> int:
+        """Euler steps per sampled action (a power of two)."""
+        return self._num_steps
+
+    @num_steps.setter
+    def num_steps(self, value: int) -> None:
+        self._num_steps = validate_num_steps(value)
+
+    @contextlib.contextmanager
+    def steps(self, num_steps: int) -> Iterator[ShortcutActor]:
+        """Temporarily use ``num_steps`` Euler steps."""
+        previous = self.num_steps
+        self.num_steps = num_steps
+        try:
+            yield self
+        finally:
+            self.num_steps = previous
+
+    # -- action space -----------------------------------------------------------------------------------
+    def to_model_space(self, action: torch.Tensor) -> torch.Tensor:
+        """Map an action from the spec's bounds onto the model's [-1, 1]."""
+        return (action - self.action_low) / (self.action_high - self.action_low) * 2.0 - 1.0
+
+    def from_model_space(self, x: torch.Tensor) -> torch.Tensor:
+        """Map a model-space action in [-1, 1] onto the spec's bounds."""
+        return self.action_low + (x + 1.0) * 0.5 * (self.action_high - self.action_low)
+
+    # -- sampling ---------------------------------------------------------------------------------------
+    def velocity(
+        self, observation: torch.Tensor, x: torch.Tensor, t: torch.Tensor, log2_steps: torch.Tensor
+    ) -> torch.Tensor:
+        """The shortcut network's velocity at ``(observation, x, t, log2(1/d))``."""
+        return self.network(observation, x, t, log2_steps)
+
+    def sample_model_space(
+        self, observation: torch.Tensor, num_steps: int | None = None, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Euler-sample an action in the model's [-1, 1] space, differentiable through every step."""
+        num_steps = self.num_steps if num_steps is None else validate_num_steps(num_steps)
+        batch_shape = observation.shape[:-1]
+        if noise is None:
+            noise = torch.randn(*batch_shape, self.action_dim, device=observation.device, dtype=observation.dtype)
+        elif noise.shape != (*batch_shape, self.action_dim):
+            raise ValueError(
+                f"noise has shape {tuple(noise.shape)}, expected {(*batch_shape, self.action_dim)} "
+                f"(observation batch {tuple(batch_shape)} + action_dim {self.action_dim})."
+            )
+        x = noise
+        step = 1.0 / num_steps
+        log2_steps = torch.full((*batch_shape, 1), float(math.log2(num_steps)), device=x.device, dtype=x.dtype)
+        for i in range(num_steps):
+            t = torch.full_like(log2_steps, i * step)
+            x = x + step * self.network(observation, x, t, log2_steps)
+        return x.clamp(_MODEL_LOW, _MODEL_HIGH)
+
+    def sample(
+        self, observation: torch.Tensor, num_steps: int | None = None, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Sample an action within the spec's bounds; explicit ``noise`` makes it reproducible.
+
+        Examples:
+            >>> from torchrl_sorl.modules import ShortcutNet
+            >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,)))
+            >>> actor.sample(torch.zeros(3), num_steps=2, noise=torch.zeros(2)).shape
+            torch.Size([2])
+        """
+        return self.from_model_space(self.sample_model_space(observation, num_steps, noise))
+
+    def initial_noise(self, observation: torch.Tensor, *leading: int) -> torch.Tensor:
+        """``x_0`` of shape ``[*leading, *B, A]``: zeros under a deterministic exploration type if so configured."""
+        shape = (*leading, *observation.shape[:-1], self.action_dim)
+        if self.deterministic == "zero_noise" and exploration_type() in _DETERMINISTIC_TYPES:
+            return torch.zeros(shape, device=observation.device, dtype=observation.dtype)
+        return torch.randn(shape, device=observation.device, dtype=observation.dtype)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.in_keys[0])
+        action = self.sample(observation, noise=self.initial_noise(observation))
+        tensordict.set(self.out_keys[0], action)
+        return tensordict
+
+
+class BestOfNActor(TensorDictModuleBase):
+    """Best-of-N sampling (parallel test-time scaling): N candidates per state, keep the highest-Q one.
+
+    In one batched pass it samples ``num_samples`` candidates per state with ``actor`` (``num_steps`` Euler steps
+    each), scores them with the Q ensemble (aggregated over members by ``q_agg``), and writes the argmax action
+    and its value (``chosen_action_value``, ``[*B, 1]``) and, with ``return_all_values=True``, every candidate's
+    value (``action_value``, ``[*B, N]``). Candidates are paired with their own state at any batch shape. When the
+    Q network's ``in_keys`` contain ``num_steps_key``, the candidates are tagged with the step count.
+
+    Args:
+        actor: the :class:`ShortcutActor` that proposes candidates.
+        qvalue_network: a Q ``TensorDictModule`` (e.g. from :func:`~torchrl_sorl.modules.make_sorl_critic`) or a
+            list of them (an ensemble).
+
+    Keyword Args:
+        qvalue_params: stacked ensemble parameters ``[E, ...]`` to call ``qvalue_network`` with (as a
+            ``SORLLoss`` holds them); overrides a list. :meth:`from_loss` uses the loss's live parameters.
+        num_samples: N >= 1; ``N = 1`` gives the plain actor's action for the same noise.
+        q_agg: ``"mean"`` or ``"min"`` over ensemble members.
+        num_steps: Euler steps per candidate; ``None`` follows ``actor.num_steps``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sorl.modules import ShortcutNet, ShortcutActor, make_sorl_critic
+        >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(16,)))
+        >>> policy = BestOfNActor(actor, make_sorl_critic(3, 2, hidden_sizes=(16,)), num_samples=8)
+        >>> out = policy(TensorDict(observation=torch.zeros(5, 3), batch_size=[5]))
+        >>> out["action"].shape, out["chosen_action_value"].shape
+        (torch.Size([5, 2]), torch.Size([5, 1]))
+    """
+
+    def __init__(
+        self,
+        actor: ShortcutActor,
+        qvalue_network: TensorDictModuleBase | Sequence[TensorDictModuleBase],
+        *,
+        qvalue_params: TensorDictBase | None = None,
+        num_samples: int = 8,
+        q_agg: Literal["mean", "min"] = "mean",
+        num_steps: int | None = None,
+        action_key: NestedKey | None = None,
+        num_steps_key: NestedKey = "num_steps",
+        state_action_value_key: NestedKey = "state_action_value",
+        chosen_action_value_key: NestedKey = "chosen_action_value",
+        action_value_key: NestedKey = "action_value",
+        return_all_values: bool = False,
+    ) -> None:
+        super().__init__()
+        if not isinstance(actor, ShortcutActor):
+            raise TypeError(f"actor must be a ShortcutActor, got {type(actor).__name__}.")
+        if isinstance(qvalue_network, (list, tuple)):
+            if qvalue_params is None and len(qvalue_network) > 1:
+                qvalue_params = TensorDict.from_modules(*qvalue_network, as_module=True)
+            qvalue_network = qvalue_network[0]
+        self.actor = actor
+        self.qvalue_network = qvalue_network
+        self.qvalue_params = qvalue_params
+        self.action_key = actor.out_keys[0] if action_key is None else action_key
+        self.num_steps_key = num_steps_key
+        self.state_action_value_key = state_action_value_key
+        self.chosen_action_value_key = chosen_action_value_key
+        self.action_value_key = action_value_key
+        self.return_all_values = return_all_values
+        self._check_qvalue_keys()
+        self.num_samples = num_samples
+        self.q_agg = q_agg
+        self.num_steps = num_steps
+        self.in_keys = list(dict.fromkeys([*actor.in_keys, *self._state_keys]))
+        self.out_keys = [self.action_key, chosen_action_value_key] + ([action_value_key] if return_all_values else [])
+        self.spec = actor.spec
+
+    @classmethod
+    def from_loss(cls, loss: nn.Module, **kwargs) -> BestOfNActor:
+        """Best-of-N over a ``SORLLoss``'s actor and live (trained) Q ensemble and its key names.
+
+        Examples:
+            >>> # policy = BestOfNActor.from_loss(loss, num_samples=16, q_agg="min")
+        """
+        kwargs.setdefault("num_steps_key", loss.tensor_keys.num_steps)
+        kwargs.setdefault("state_action_value_key", loss.tensor_keys.state_action_value)
+        kwargs.setdefault("q_agg", loss.q_agg)
+        return cls(loss.actor_network, loss.qvalue_network, qvalue_params=loss.qvalue_network_params, **kwargs)
+
+    def _check_qvalue_keys(self) -> None:
+        q_in = list(getattr(self.qvalue_network, "in_keys", []))
+        q_out = list(getattr(self.qvalue_network, "out_keys", []))
+        if self.action_key not in q_in:
+            raise KeyError(f"the Q network's in_keys {q_in} lack the action key {self.action_key!r}.")
+        if self.state_action_value_key not in q_out:
+            raise KeyError(f"the Q network's out_keys {q_out} lack {self.state_action_value_key!r}.")
+        self._state_keys = [k for k in q_in if k not in (self.action_key, self.num_steps_key)]
+        self._step_conditioned = self.num_steps_key in q_in
+
+    @property
+    def num_samples(self) -> int:
+        """Candidates per state (N >= 1)."""
+        return self._num_samples
+
+    @num_samples.setter
+    def num_samples(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"num_samples must be an int >= 1, got {value!r}.")
+        self._num_samples = value
+
+    @property
+    def q_agg(self) -> str:
+        """Aggregation over ensemble members: ``"mean"`` or ``"min"``."""
+        return self._q_agg
+
+    @q_agg.setter
+    def q_agg(self, value: str) -> None:
+        if value not in ("mean", "min"):
+            raise ValueError(f"q_agg must be 'mean' or 'min', got {value!r}.")
+        self._q_agg = value
+
+    @property
+    def num_steps(self) -> int:
+        """Euler steps per candidate (``actor.num_steps`` unless set)."""
+        return self.actor.num_steps if self._num_steps is None else self._num_steps
+
+    @num_steps.setter
+    def num_steps(self, value: int | None) -> None:
+        self._num_steps = None if value is None else validate_num_steps(value)
+
+    def score(self, tensordict: TensorDictBase, candidates: torch.Tensor, num_steps: int) -> torch.Tensor:
+        """Aggregated Q of ``candidates`` ``[N, *B, A]`` at the states of ``tensordict``: ``[N, *B]``."""
+        batch = candidates.shape[:-1]
+        q_input = TensorDict(
+            {key: tensordict.get(key).expand(*batch, *tensordict.get(key).shape[len(batch) - 1 :])
+             for key in self._state_keys},
+            batch_size=batch,
+        )
+        q_input.set(self.action_key, candidates)
+        if self._step_conditioned:
+            q_input.set(self.num_steps_key, torch.full((*batch, 1), float(num_steps), device=candidates.device))
+        values = ensemble_values(self.qvalue_network, self.qvalue_params, q_input, self.state_action_value_key)
+        values = values.squeeze(-1)
+        return values.mean(0) if self.q_agg == "mean" else values.amin(0)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.actor.in_keys[0])
+        num_steps = self.num_steps
+        noise = self.actor.initial_noise(observation, self.num_samples)
+        obs_n = observation.expand(self.num_samples, *observation.shape)
+        candidates = self.actor.sample(obs_n, num_steps=num_steps, noise=noise)
+        values = self.score(tensordict, candidates, num_steps)
+        best = values.argmax(0)
+        index = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
+        tensordict.set(self.action_key, candidates.gather(0, index).squeeze(0))
+        tensordict.set(self.chosen_action_value_key, values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1))
+        if self.return_all_values:
+            tensordict.set(self.action_value_key, values.movedim(0, -1))
+        return tensordict

@@ -1,0 +1,153 @@
+"""Reference networks of SORL: the shortcut velocity net and the step-conditioned critic.
+
+Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut Models", arXiv 2505.22866.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torchrl.modules import ValueOperator
+
+__all__ = ["MLP", "ShortcutNet", "ConcatCritic", "make_sorl_critic"]
+
+
+def _glorot_uniform_(module: nn.Module) -> None:
+    """Variance scaling 1.0, fan_avg, uniform (the reference's Flax default); zero biases."""
+    if isinstance(module, nn.Linear):
+        nn.init.xavier_uniform_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
+class MLP(nn.Sequential):
+    """Plain MLP ``in -> hidden... -> out`` with GELU and optional LayerNorm after every hidden layer.
+
+    Examples:
+        >>> net = MLP(4, 2, hidden_sizes=(8, 8), layer_norm=True)
+        >>> net(torch.zeros(3, 4)).shape
+        torch.Size([3, 2])
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        *,
+        hidden_sizes: Sequence[int] = (512, 512, 512, 512),
+        layer_norm: bool = False,
+        activation: type[nn.Module] = nn.GELU,
+    ) -> None:
+        layers: list[nn.Module] = []
+        width = in_features
+        for hidden in hidden_sizes:
+            layers.append(nn.Linear(width, hidden))
+            if layer_norm:
+                layers.append(nn.LayerNorm(hidden))
+            layers.append(activation())
+            width = hidden
+        layers.append(nn.Linear(width, out_features))
+        super().__init__(*layers)
+        self.apply(_glorot_uniform_)
+
+
+def _check_last_dim(name: str, tensor: torch.Tensor, expected: int) -> None:
+    if tensor.shape[-1] != expected:
+        raise ValueError(
+            f"{name} has last dimension {tensor.shape[-1]} (shape {tuple(tensor.shape)}), "
+            f"expected {expected}."
+        )
+
+
+class ShortcutNet(nn.Module):
+    """Shortcut velocity network ``s(observation, x, t, log2_steps) -> velocity``.
+
+    The input is the plain concatenation ``[observation, x, t, log2_steps]`` as in the reference: ``t`` is the
+    raw flow time in [0, 1) and ``log2_steps = log2(1/d)`` the step size as ``log2`` of the number of steps.
+
+    Shapes: ``[*B, obs_dim]``, ``[*B, action_dim]``, ``[*B, 1]``, ``[*B, 1]`` -> ``[*B, action_dim]``.
+
+    Examples:
+        >>> net = ShortcutNet(obs_dim=3, action_dim=2, hidden_sizes=(16, 16))
+        >>> obs, x = torch.zeros(5, 3), torch.zeros(5, 2)
+        >>> net(obs, x, torch.zeros(5, 1), torch.full((5, 1), 3.0)).shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        hidden_sizes: Sequence[int] = (512, 512, 512, 512),
+        layer_norm: bool = False,
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.mlp = MLP(obs_dim + action_dim + 2, action_dim, hidden_sizes=hidden_sizes, layer_norm=layer_norm)
+
+    def forward(
+        self, observation: torch.Tensor, x: torch.Tensor, t: torch.Tensor, log2_steps: torch.Tensor
+    ) -> torch.Tensor:
+        _check_last_dim("observation", observation, self.obs_dim)
+        _check_last_dim("x (noisy action)", x, self.action_dim)
+        return self.mlp(torch.cat([observation, x, t, log2_steps], dim=-1))
+
+
+class ConcatCritic(nn.Module):
+    """Q network on the concatenation of its inputs, e.g. ``[observation, action, num_steps]``.
+
+    Examples:
+        >>> q = ConcatCritic(in_features=3 + 2 + 1, hidden_sizes=(16,))
+        >>> q(torch.zeros(4, 3), torch.zeros(4, 2), torch.ones(4, 1)).shape
+        torch.Size([4, 1])
+    """
+
+    def __init__(
+        self, in_features: int, *, hidden_sizes: Sequence[int] = (512, 512, 512, 512), layer_norm: bool = True
+    ) -> None:
+        super().__init__()
+        self.in_features = in_features
+        self.mlp = MLP(in_features, 1, hidden_sizes=hidden_sizes, layer_norm=layer_norm)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = torch.cat(inputs, dim=-1)
+        _check_last_dim("critic input [" + ", ".join(str(i.shape[-1]) for i in inputs) + "]", x, self.in_features)
+        return self.mlp(x)
+
+
+def make_sorl_critic(
+    obs_dim: int,
+    action_dim: int,
+    *,
+    num_qvalue_nets: int = 2,
+    hidden_sizes: Sequence[int] = (512, 512, 512, 512),
+    layer_norm: bool = True,
+    step_conditioned: bool = True,
+    observation_key: str = "observation",
+    action_key: str = "action",
+    num_steps_key: str = "num_steps",
+) -> list[ValueOperator]:
+    """The reference critic ensemble: ``num_qvalue_nets`` independently initialised ``ValueOperator``s.
+
+    Each member reads ``[observation, action, num_steps]`` (``num_steps`` = the number of Euler steps that
+    produced the action, as a float) and writes ``state_action_value``. Pass the list to ``SORLLoss`` (its
+    parameters are stacked into one ensemble) or to ``BestOfNActor``.
+
+    Examples:
+        >>> critics = make_sorl_critic(3, 2, hidden_sizes=(16,))
+        >>> len(critics), critics[0].in_keys
+        (2, ['observation', 'action', 'num_steps'])
+    """
+    if num_qvalue_nets < 1:
+        raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets}.")
+    in_keys = [observation_key, action_key] + ([num_steps_key] if step_conditioned else [])
+    in_features = obs_dim + action_dim + int(step_conditioned)
+    return [
+        ValueOperator(
+            ConcatCritic(in_features, hidden_sizes=hidden_sizes, layer_norm=layer_norm), in_keys=in_keys
+        )
+        for _ in range(num_qvalue_nets)
+    ]

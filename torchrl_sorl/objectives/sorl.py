@@ -1,0 +1,428 @@
+"""The SORL loss as a TorchRL ``LossModule``.
+
+Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut Models", arXiv 2505.22866.
+Every term follows the authors' reference (``agents/sorl.py``); deviations are named options.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import ValueEstimators, _cache_values, dispatch_value_estimator
+from torchrl.objectives.value import ValueEstimatorBase
+
+from torchrl_sorl.modules.actors import ShortcutActor, validate_num_steps
+from torchrl_sorl.modules.ensemble import ensemble_values
+
+__all__ = ["SORLLoss"]
+
+
+def _scalar(x: torch.Tensor) -> torch.Tensor:
+    return x.detach().mean()
+
+
+class SORLLoss(LossModule):
+    r"""SORL: flow-matching BC + self-consistency + Q maximisation through the sampler, and a TD critic.
+
+    Terms for a batch (``T = denoise_timesteps``, ``K = {1, 2, 4, ..., max_k_backprop}``, ``eps = t_epsilon``):
+
+    - ``loss_qvalue``: one ``k ~ U(K)`` for the batch; ``a' = sample(obs', k)`` from the current actor
+      (detached unless ``detach_next_action=False``); ``y = r + gamma (1 - terminated) agg_i Qbar_i(obs', a', k)``;
+      mean over members and batch of ``(Q_i(obs, a, k) - y)^2``. ``agg`` is ``q_agg``.
+    - ``loss_flow`` = ``bc_flow_coef`` x MSE of ``s(obs, x_t, t, log2 T)`` against ``a - (1 - eps) x_0``, with
+      ``t`` on the grid ``{0, 1/T, ...}`` and ``x_t = (1 - (1 - eps) t) x_0 + t a``.
+    - ``loss_consistency`` = ``consistency_coef`` x MSE of ``s(obs, x_t, t, d)`` against the target actor's two
+      half jumps ``(v_1 + v_2) / 2``; the batch is split evenly over ``log2(1/d) = log2 T - 1, ..., 0``
+      (the remainder uses ``d = 1``) and ``t`` lies on the grid of the step ``d``.
+    - ``loss_q`` = ``q_loss_coef`` x ``-mean(q) / stopgrad(mean |q|)`` (normalisation off with
+      ``normalize_q_loss=False``), ``q = mean_i Q_i(obs, sample(obs, k), k)`` back-propagated through all ``k``
+      Euler steps into the actor only, with a fresh ``k ~ U(K)``.
+
+    The Q network receives the step count ``k`` under ``tensor_keys.num_steps`` when its ``in_keys`` contain
+    that key (the reference critic), so a plain ``ValueOperator(in_keys=["observation", "action"])`` works too.
+    Dataset actions are mapped to the actor's [-1, 1] model space and clipped to ``1 - action_clip_eps``.
+
+    Update order of the reference: :meth:`qvalue_loss` -> critic step -> target update -> :meth:`actor_loss`
+    -> actor step -> target update (``SoftUpdate(loss, tau=0.005)`` moves both targets). :meth:`forward` returns
+    every term (summable ``loss_*`` names) plus diagnostics. Each public loss method accepts ``num_steps=`` to fix
+    ``k`` (a Python int, so that ``torch.compile`` specialises on it); by default it is drawn from torch's
+    global CPU generator, so ``torch.manual_seed`` makes a run reproducible.
+
+    Args:
+        actor_network: the :class:`~torchrl_sorl.modules.ShortcutActor` to train.
+        qvalue_network: one Q ``TensorDictModule`` (expanded into ``num_qvalue_nets`` re-initialised copies, as
+            in TorchRL) or a list of them (e.g. :func:`~torchrl_sorl.modules.make_sorl_critic`).
+
+    Keyword Args:
+        num_qvalue_nets: ensemble size (defaults to the list's length, else 2).
+        denoise_timesteps: ``T``, a power of two >= 2 (default 8).
+        max_k_backprop: largest ``k`` in ``K`` (a power of two, default 8).
+        bc_flow_coef, consistency_coef, q_loss_coef: 10, 10, 100 as in the reference.
+        q_agg: ``"mean"`` or ``"min"`` over target members in the TD target (default ``"mean"``).
+        normalize_q_loss: divide the Q term by ``stopgrad(mean |q|)`` (default True).
+        t_epsilon: ``eps`` of the flow path (default 1e-5). action_clip_eps: dataset action clip (1e-5).
+        detach_next_action: build the TD target's ``a'`` without gradient (default True, as FQL). ``False``
+            reproduces the reference, whose critic loss also back-propagates into the actor.
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-sample terms of the batch's shape).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_sorl.modules import ShortcutNet, ShortcutActor, make_sorl_critic
+        >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(16,)))
+        >>> loss = SORLLoss(actor, make_sorl_critic(3, 2, hidden_sizes=(16,)))
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> updater = SoftUpdate(loss, tau=0.005)
+        >>> n = 6
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(n, 3), "action": torch.rand(n, 2) * 2 - 1,
+        ...     ("next", "observation"): torch.randn(n, 3), ("next", "reward"): torch.randn(n, 1),
+        ...     ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool)}, batch_size=[n])
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_consistency', 'loss_flow', 'loss_q', 'loss_qvalue']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of the loss, remappable with ``set_keys``.
+
+        Attributes:
+            action: dataset action. state_action_value: the Q network's output. num_steps: where the step
+            count ``k`` is written for a step-conditioned Q network. priority: where ``forward`` writes the
+            per-sample TD error. reward, done, terminated: read under ``"next"`` by the value estimator.
+        """
+
+        action: NestedKey = "action"
+        state_action_value: NestedKey = "state_action_value"
+        num_steps: NestedKey = "num_steps"
+        priority: NestedKey = "td_error"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+    out_keys = [
+        "loss_qvalue",
+        "loss_flow",
+        "loss_consistency",
+        "loss_q",
+        "q_data_mean",
+        "target_value_mean",
+        "td_error_mean",
+        "td_error_std",
+        "flow_mse",
+        "consistency_mse",
+        "q_policy_mean",
+        "q_normalizer",
+        "policy_data_mse",
+        "critic_num_steps",
+        "actor_num_steps",
+    ]
+
+    actor_network: ShortcutActor
+    qvalue_network: TensorDictModuleBase
+    actor_network_params: TensorDictParams
+    qvalue_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ShortcutActor,
+        qvalue_network: TensorDictModuleBase | list[TensorDictModuleBase],
+        *,
+        num_qvalue_nets: int | None = None,
+        denoise_timesteps: int = 8,
+        max_k_backprop: int = 8,
+        bc_flow_coef: float = 10.0,
+        consistency_coef: float = 10.0,
+        q_loss_coef: float = 100.0,
+        q_agg: Literal["mean", "min"] = "mean",
+        normalize_q_loss: bool = True,
+        t_epsilon: float = 1e-5,
+        action_clip_eps: float = 1e-5,
+        detach_next_action: bool = True,
+        reduction: str | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(actor_network, ShortcutActor):
+            raise TypeError(f"actor_network must be a ShortcutActor, got {type(actor_network).__name__}.")
+        if isinstance(qvalue_network, (list, tuple)):
+            if num_qvalue_nets is not None and num_qvalue_nets != len(qvalue_network):
+                raise ValueError(f"num_qvalue_nets={num_qvalue_nets} but {len(qvalue_network)} Q networks given.")
+            num_qvalue_nets = len(qvalue_network)
+            first_q = qvalue_network[0]
+        else:
+            num_qvalue_nets = 2 if num_qvalue_nets is None else num_qvalue_nets
+            first_q = qvalue_network
+        if num_qvalue_nets < 1:
+            raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets}.")
+        self._check_qvalue_network(first_q)
+        validate_num_steps(denoise_timesteps)
+        if denoise_timesteps < 2:
+            raise ValueError(f"denoise_timesteps must be a power of two >= 2, got {denoise_timesteps}.")
+        validate_num_steps(max_k_backprop)
+        if q_agg not in ("mean", "min"):
+            raise ValueError(f"q_agg must be 'mean' or 'min', got {q_agg!r}.")
+        if reduction is None:
+            reduction = "mean"
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+
+        self._in_keys = None
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        self.convert_to_functional(
+            qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=True
+        )
+        self.num_qvalue_nets = num_qvalue_nets
+        self.denoise_timesteps = denoise_timesteps
+        self.max_k_backprop = max_k_backprop
+        self.k_values = [2**i for i in range(int(math.log2(max_k_backprop)) + 1)]
+        self.bc_flow_coef = bc_flow_coef
+        self.consistency_coef = consistency_coef
+        self.q_loss_coef = q_loss_coef
+        self.q_agg = q_agg
+        self.normalize_q_loss = normalize_q_loss
+        self.t_epsilon = t_epsilon
+        self.action_clip_eps = action_clip_eps
+        self.detach_next_action = detach_next_action
+        self.reduction = reduction
+
+    # -- keys ---------------------------------------------------------------------------------------------
+    def _check_qvalue_network(self, qvalue_network: TensorDictModuleBase) -> None:
+        q_in = list(getattr(qvalue_network, "in_keys", []))
+        q_out = list(getattr(qvalue_network, "out_keys", []))
+        if self.tensor_keys.action not in q_in:
+            raise KeyError(f"the Q network's in_keys {q_in} lack the action key {self.tensor_keys.action!r}.")
+        if self.tensor_keys.state_action_value not in q_out:
+            raise KeyError(f"the Q network's out_keys {q_out} lack {self.tensor_keys.state_action_value!r}.")
+
+    @property
+    def _observation_key(self) -> NestedKey:
+        return self.actor_network.in_keys[0]
+
+    @property
+    def _q_state_keys(self) -> list[NestedKey]:
+        skip = (self.tensor_keys.action, self.tensor_keys.num_steps)
+        return [k for k in self.qvalue_network.in_keys if k not in skip]
+
+    @property
+    def _q_step_conditioned(self) -> bool:
+        return self.tensor_keys.num_steps in self.qvalue_network.in_keys
+
+    def _set_in_keys(self) -> None:
+        state_keys = list(dict.fromkeys([self._observation_key, *self._q_state_keys]))
+        keys = [
+            self.tensor_keys.action,
+            *state_keys,
+            *[("next", k) for k in state_keys],
+            ("next", self.tensor_keys.reward),
+            ("next", self.tensor_keys.done),
+            ("next", self.tensor_keys.terminated),
+        ]
+        self._in_keys = list(dict.fromkeys(keys))
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self._tensor_keys.state_action_value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._set_in_keys()
+        self._check_qvalue_network(self.qvalue_network)
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
+        """Build the TD estimator (``gamma`` as a keyword, e.g. ``make_value_estimator(gamma=0.995)``)."""
+        if value_type is None:
+            value_type = self.default_value_estimator
+        if isinstance(value_type, ValueEstimatorBase) or (
+            isinstance(value_type, type) and issubclass(value_type, ValueEstimatorBase)
+        ):
+            return LossModule.make_value_estimator(self, value_type, **hyperparams)
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={
+                "value": self.tensor_keys.state_action_value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            value_network=None,
+            **hyperparams,
+        )
+
+    # -- helpers ------------------------------------------------------------------------------------------
+    @property
+    @_cache_values
+    def _cached_detach_qvalue_network_params(self) -> TensorDictBase:
+        return self.qvalue_network_params.detach()
+
+    def draw_num_steps(self) -> int:
+        """``k ~ U({1, 2, ..., max_k_backprop})`` from torch's CPU generator (no device sync)."""
+        return self.k_values[int(torch.randint(len(self.k_values), ()))]
+
+    def _resolve_num_steps(self, num_steps: int | None) -> int:
+        return self.draw_num_steps() if num_steps is None else validate_num_steps(num_steps)
+
+    def _q_values(
+        self, source: TensorDictBase, prefix: tuple, action: torch.Tensor, num_steps: int, params: TensorDictBase
+    ) -> torch.Tensor:
+        """Q of every member at ``(source[prefix + state keys], action, num_steps)``: ``[E, *B]``."""
+        batch = action.shape[:-1]
+        q_input = TensorDict({k: source.get((*prefix, *_as_tuple(k))) for k in self._q_state_keys}, batch_size=batch)
+        q_input.set(self.tensor_keys.action, action)
+        if self._q_step_conditioned:
+            q_input.set(self.tensor_keys.num_steps, action.new_full((*batch, 1), float(num_steps)))
+        return ensemble_values(self.qvalue_network, params, q_input, self.tensor_keys.state_action_value).squeeze(-1)
+
+    def _model_space_data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        action = self.actor_network.to_model_space(tensordict.get(self.tensor_keys.action))
+        bound = 1.0 - self.action_clip_eps
+        return action.clamp(-bound, bound)
+
+    def _flow_path(self, action: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x_t`` on the reference's flow path and the velocity target ``a - (1 - eps) x_0``."""
+        x0 = torch.randn_like(action)
+        x_t = (1.0 - (1.0 - self.t_epsilon) * t) * x0 + t * action
+        return x_t, action - (1.0 - self.t_epsilon) * x0
+
+    # -- critic -------------------------------------------------------------------------------------------
+    def qvalue_loss(self, tensordict: TensorDictBase, num_steps: int | None = None) -> tuple[torch.Tensor, dict]:
+        """TD loss of the step-conditioned Q ensemble; returns ``(loss, metadata)``."""
+        k = self._resolve_num_steps(num_steps)
+        tensordict = tensordict.clone(False)
+        next_observation = tensordict.get(("next", *_as_tuple(self._observation_key)))
+        grad_context = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
+        with grad_context, self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            next_action = self.actor_network.sample(next_observation, num_steps=k)
+        next_values = self._q_values(tensordict, ("next",), next_action, k, self.target_qvalue_network_params)
+        next_value = next_values.mean(0) if self.q_agg == "mean" else next_values.amin(0)
+        if self.detach_next_action:
+            next_value = next_value.detach()
+        tensordict.set(("next", self.tensor_keys.state_action_value), next_value.unsqueeze(-1))
+        target = self.value_estimator.value_estimate(tensordict).squeeze(-1)
+        data_action = tensordict.get(self.tensor_keys.action)
+        current = self._q_values(tensordict, (), data_action, k, self.qvalue_network_params)
+        td_error = current - target.unsqueeze(0)
+        loss = self._reduce_loss(td_error.pow(2).mean(0))
+        metadata = {
+            "td_error": td_error.detach().abs().amax(0),
+            "q_data_mean": _scalar(current),
+            "target_value_mean": _scalar(target),
+            "td_error_mean": _scalar(td_error),
+            "td_error_std": td_error.detach().std() if td_error.numel() > 1 else td_error.detach().sum() * 0,
+            "critic_num_steps": torch.tensor(float(k)),
+        }
+        return loss, metadata
+
+    # -- actor --------------------------------------------------------------------------------------------
+    def _flow_matching_error(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Per-sample flow-matching MSE at ``d = 1/T`` on the grid ``t in {0, 1/T, ..., (T-1)/T}``."""
+        steps = self.denoise_timesteps
+        t = torch.randint(steps, (*action.shape[:-1], 1), device=action.device).to(action.dtype) / steps
+        x_t, velocity = self._flow_path(action, t)
+        log2_steps = torch.full_like(t, math.log2(steps))
+        prediction = self.actor_network.velocity(observation, x_t, t, log2_steps)
+        return (prediction - velocity).pow(2).mean(-1)
+
+    def consistency_log2_steps(self, batch_size: int, device: torch.device | None = None) -> torch.Tensor:
+        """The reference's ladder: ``log2(1/d)`` = ``log2 T - 1, ..., 0`` in equal blocks, remainder 0."""
+        sections = int(math.log2(self.denoise_timesteps))
+        ladder = torch.arange(sections - 1, -1, -1, device=device).repeat_interleave(batch_size // sections)
+        return torch.cat([ladder, ladder.new_zeros(batch_size - ladder.numel())])
+
+    def _consistency_error(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Per-sample MSE of one jump of ``d`` against two target-actor jumps of ``d/2``."""
+        log2_steps = self.consistency_log2_steps(action.shape[0], action.device).to(action.dtype).unsqueeze(-1)
+        sections = torch.exp2(log2_steps)
+        t = torch.floor(torch.rand_like(sections) * sections) / sections
+        half = 0.5 / sections
+        x_t, _ = self._flow_path(action, t)
+        with torch.no_grad(), self.target_actor_network_params.to_module(
+            self.actor_network, preserve_module_state=False
+        ):
+            v1 = self.actor_network.velocity(observation, x_t, t, log2_steps + 1)
+            v2 = self.actor_network.velocity(observation, x_t + half * v1, t + half, log2_steps + 1)
+            target = (v1 + v2) / 2
+        prediction = self.actor_network.velocity(observation, x_t, t, log2_steps)
+        return (prediction - target).pow(2).mean(-1)
+
+    def _actor_terms(self, tensordict: TensorDictBase, num_steps: int | None) -> dict[str, torch.Tensor]:
+        k = self._resolve_num_steps(num_steps)
+        batch_shape = tensordict.batch_size
+        flat = tensordict.reshape(-1)
+        observation = flat.get(self._observation_key)
+        action = self._model_space_data_action(flat)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            flow_error = self._flow_matching_error(observation, action)
+            consistency_error = self._consistency_error(observation, action)
+            policy_x = self.actor_network.sample_model_space(observation, num_steps=k)
+            policy_action = self.actor_network.from_model_space(policy_x)
+        q = self._q_values(flat, (), policy_action, k, self._cached_detach_qvalue_network_params).mean(0)
+        normalizer = 1.0 / q.abs().mean().detach() if self.normalize_q_loss else q.new_ones(())
+        unflatten = (lambda x: x.reshape(batch_shape)) if self.reduction == "none" else (lambda x: x)
+        return {
+            "loss_flow": self.bc_flow_coef * unflatten(self._reduce_loss(flow_error)),
+            "loss_consistency": self.consistency_coef * unflatten(self._reduce_loss(consistency_error)),
+            "loss_q": self.q_loss_coef * unflatten(self._reduce_loss(-q * normalizer)),
+            "flow_mse": _scalar(flow_error),
+            "consistency_mse": _scalar(consistency_error),
+            "q_policy_mean": _scalar(q),
+            "q_normalizer": normalizer.detach(),
+            "policy_data_mse": _scalar((policy_x - action).pow(2)),
+            "actor_num_steps": torch.tensor(float(k)),
+        }
+
+    def actor_loss(self, tensordict: TensorDictBase, num_steps: int | None = None) -> tuple[torch.Tensor, dict]:
+        """Weighted flow + consistency + Q loss of the actor; returns ``(loss, metadata)``.
+
+        The metadata holds the three weighted terms (``loss_flow``, ``loss_consistency``, ``loss_q``, detached)
+        and the diagnostics.
+        """
+        terms = self._actor_terms(tensordict, num_steps)
+        loss = terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"]
+        metadata = {key: value.detach() for key, value in terms.items()}
+        return loss, metadata
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """All terms for one batch: ``loss_qvalue``, ``loss_flow``, ``loss_consistency``, ``loss_q`` + diagnostics.
+
+        Writes the per-sample TD error (max over members) to ``tensor_keys.priority`` of the input.
+        """
+        loss_qvalue, critic_info = self.qvalue_loss(tensordict)
+        tensordict.set(self.tensor_keys.priority, critic_info.pop("td_error"))
+        actor_terms = self._actor_terms(tensordict, None)
+        return TensorDict({"loss_qvalue": loss_qvalue, **critic_info, **actor_terms}, batch_size=[])
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
