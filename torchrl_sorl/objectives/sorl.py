@@ -165,13 +165,10 @@ class SORLLoss(LossModule):
             if num_qvalue_nets is not None and num_qvalue_nets != len(qvalue_network):
                 raise ValueError(f"num_qvalue_nets={num_qvalue_nets} but {len(qvalue_network)} Q networks given.")
             num_qvalue_nets = len(qvalue_network)
-            first_q = qvalue_network[0]
         else:
             num_qvalue_nets = 2 if num_qvalue_nets is None else num_qvalue_nets
-            first_q = qvalue_network
         if num_qvalue_nets < 1:
             raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets}.")
-        self._check_qvalue_network(first_q)
         validate_num_steps(denoise_timesteps)
         if denoise_timesteps < 2:
             raise ValueError(f"denoise_timesteps must be a power of two >= 2, got {denoise_timesteps}.")
@@ -229,10 +226,10 @@ class SORLLoss(LossModule):
         keys = [
             self.tensor_keys.action,
             *state_keys,
-            *[("next", k) for k in state_keys],
-            ("next", self.tensor_keys.reward),
-            ("next", self.tensor_keys.done),
-            ("next", self.tensor_keys.terminated),
+            *[_next(k) for k in state_keys],
+            _next(self.tensor_keys.reward),
+            _next(self.tensor_keys.done),
+            _next(self.tensor_keys.terminated),
         ]
         self._in_keys = list(dict.fromkeys(keys))
 
@@ -255,7 +252,6 @@ class SORLLoss(LossModule):
                 terminated=self.tensor_keys.terminated,
             )
         self._set_in_keys()
-        self._check_qvalue_network(self.qvalue_network)
 
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
         """Build the TD estimator (``gamma`` as a keyword, e.g. ``make_value_estimator(gamma=0.995)``)."""
@@ -296,6 +292,7 @@ class SORLLoss(LossModule):
         self, source: TensorDictBase, prefix: tuple, action: torch.Tensor, num_steps: int, params: TensorDictBase
     ) -> torch.Tensor:
         """Q of every member at ``(source[prefix + state keys], action, num_steps)``: ``[E, *B]``."""
+        self._check_qvalue_network(self.qvalue_network)
         batch = action.shape[:-1]
         q_input = TensorDict({k: source.get((*prefix, *_as_tuple(k))) for k in self._q_state_keys}, batch_size=batch)
         q_input.set(self.tensor_keys.action, action)
@@ -319,7 +316,7 @@ class SORLLoss(LossModule):
         """TD loss of the step-conditioned Q ensemble; returns ``(loss, metadata)``."""
         k = self._resolve_num_steps(num_steps)
         tensordict = tensordict.clone(False)
-        next_observation = tensordict.get(("next", *_as_tuple(self._observation_key)))
+        next_observation = tensordict.get(_next(self._observation_key))
         grad_context = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
         with grad_context, self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             next_action = self.actor_network.sample(next_observation, num_steps=k)
@@ -426,3 +423,7 @@ class SORLLoss(LossModule):
 
 def _as_tuple(key: NestedKey) -> tuple:
     return key if isinstance(key, tuple) else (key,)
+
+
+def _next(key: NestedKey) -> tuple:
+    return ("next", *_as_tuple(key))
