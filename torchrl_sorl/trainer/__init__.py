@@ -1,0 +1,7 @@
+"""Training utilities: the reference SORL update step."""
+
+from __future__ import annotations
+
+from torchrl_sorl.trainer.update import SORLUpdater
+
+__all__ = ["SORLUpdater"]
