@@ -1,0 +1,155 @@
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import RandomPolicy
+
+from torchrl_sorl.evaluation import episode_limit, evaluate_policy, make_ogbench_env, ogbench_env_id
+
+CUBE = "cube-single-play-singletask-task2-v0"
+
+
+class CubeOraclePolicy(TensorDictModuleBase):
+    """OGBench's closed-loop cube oracle (its 'noisy' dataset generator, without the noise) as a TorchRL policy.
+
+    The oracle reads privileged simulator state, so it holds the single underlying gym env; in task mode the
+    target is the env's goal marker, which OGBench's data-collection info would otherwise provide.
+    """
+
+    def __init__(self, env: EnvBase) -> None:
+        super().__init__()
+        self.in_keys = ["observation"]
+        self.out_keys = ["action"]
+        gym_env = env.base_env._env
+        self._sim = gym_env.unwrapped
+        self._oracle = CubeMarkovOracle(env=gym_env, min_norm=0.4)
+        self._oracle.reset(None, None)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sim = self._sim
+        info = sim.compute_ob_info()
+        info["privileged/target_block"] = 0
+        info["privileged/target_block_pos"] = sim._data.mocap_pos[sim._cube_target_mocap_ids[0]].copy()
+        info["privileged/target_block_yaw"] = np.zeros(1)
+        action = self._oracle.select_action(None, info)
+        tensordict.set("action", torch.as_tensor(action, dtype=torch.float32))
+        return tensordict
+
+
+class CountingPolicy(TensorDictModuleBase):
+    """Zero actions; counts the states it was called on."""
+
+    def __init__(self, action_dim: int) -> None:
+        super().__init__()
+        self.in_keys = ["observation"]
+        self.out_keys = ["action"]
+        self.action_dim = action_dim
+        self.states = 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        self.states += batch.numel() if batch else 1
+        tensordict.set("action", torch.zeros(*batch, self.action_dim))
+        return tensordict
+
+
+def test_env_ids_and_episode_limits():
+    assert ogbench_env_id(CUBE) == "cube-single-singletask-task2-v0"
+    assert ogbench_env_id("cube-single-singletask-task2-v0") == "cube-single-singletask-task2-v0"
+    assert ogbench_env_id("scene-play-singletask-v0") == "scene-singletask-v0"
+    with pytest.raises(ValueError, match="single-task"):
+        ogbench_env_id("cube-single-play-v1")
+    limits = {
+        "antmaze-large-navigate-singletask-task1-v0": 1000,
+        "antmaze-giant-navigate-singletask-task1-v0": 1000,
+        "humanoidmaze-medium-navigate-singletask-task1-v0": 2000,
+        "humanoidmaze-large-navigate-singletask-task1-v0": 2000,
+        "antsoccer-arena-navigate-singletask-task4-v0": 1000,
+        "cube-single-play-singletask-task2-v0": 200,
+        "cube-double-play-singletask-task2-v0": 500,
+        "scene-play-singletask-task2-v0": 750,
+        "puzzle-3x3-play-singletask-task4-v0": 500,
+        "pointmaze-medium-navigate-singletask-task1-v0": 1000,
+    }
+    for name, limit in limits.items():
+        assert episode_limit(name) == limit, name
+        assert gymnasium.spec(ogbench_env_id(name)).max_episode_steps == limit
+
+
+def test_env_specs_and_success_key():
+    env = make_ogbench_env(CUBE, seed=0)
+    td = env.reset()
+    assert td["observation"].dtype == torch.float32
+    assert td["success"].dtype == torch.bool and not td["success"].any()
+    rollout = env.rollout(3)
+    assert rollout["next", "observation"].dtype == torch.float32
+    assert rollout["next", "success"].shape == (3, 1)
+    env.close()
+
+
+def test_oracle_scores_high_random_near_zero():
+    env = make_ogbench_env(CUBE, seed=0)
+    oracle = evaluate_policy(CubeOraclePolicy(env), env, num_episodes=4, seed=1)
+    assert oracle["num_episodes"] == 4
+    assert oracle["success_rate"] >= 0.75
+    # Successful episodes end early (termination at success) and their return counts the steps left to the goal.
+    assert oracle["episode_length_mean"] < episode_limit(CUBE)
+    assert oracle["return_mean"] > -episode_limit(CUBE)
+    assert oracle["latency_ms_per_state"] > 0
+
+    # The same seeded episode, rolled out independently: success is True exactly at its last (terminating) step.
+    env.set_seed(5)
+    episode = env.rollout(episode_limit(CUBE), CubeOraclePolicy(env))
+    one = evaluate_policy(CubeOraclePolicy(env), env, num_episodes=1, seed=5)
+    success = episode["next", "success"].flatten()
+    assert success[-1] and not success[:-1].any() and episode["next", "terminated"][-1]
+    assert one["success_rate"] == 1.0
+    assert one["episode_length_mean"] == episode.shape[0]
+    assert one["return_mean"] == pytest.approx(episode["next", "reward"].sum().item())
+
+    rand = evaluate_policy(RandomPolicy(env.action_spec), env, num_episodes=2, seed=1)
+    assert rand["success_rate"] == 0.0
+    assert rand["episode_length_mean"] == episode_limit(CUBE)
+    env.close()
+
+
+def test_batched_env_quota_and_limits():
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", num_envs=2, seed=0)
+    assert env.batch_size == (2,)
+    policy = CountingPolicy(env.action_spec.shape[-1])
+    out = evaluate_policy(policy, env, num_episodes=3, seed=0)
+    # Zero actions never reach the goal: every episode stops at the limit; env 0 runs 2 episodes, env 1 one.
+    assert out["num_episodes"] == 3
+    assert out["success_rate"] == 0.0
+    assert out["episode_length_mean"] == 1000
+    assert out["return_mean"] == pytest.approx(-1000.0)
+    assert policy.states == 2 * 2 * 1000
+    env.close()
+
+
+def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng():
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0")
+    policy = RandomPolicy(env.action_spec)
+    torch.manual_seed(123)
+    expected_draw = torch.rand(3)
+    torch.manual_seed(123)
+    first = evaluate_policy(policy, env, num_episodes=1, seed=7)
+    assert torch.equal(torch.rand(3), expected_draw)
+    second = evaluate_policy(policy, env, num_episodes=1, seed=7)
+    assert first["return_mean"] == second["return_mean"]
+    env.close()
+
+
+def test_render_adds_pixels():
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", seed=0, render=True)
+    rollout = env.rollout(2)
+    pixels = rollout["next", "pixels"]
+    assert pixels.dtype == torch.uint8 and pixels.shape[0] == 2 and pixels.shape[-1] == 3
+    assert pixels.float().std() > 0
+    env.close()

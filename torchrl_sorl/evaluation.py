@@ -1,0 +1,265 @@
+"""OGBench environments for TorchRL and success-rate evaluation of any TorchRL policy.
+
+SORL (Espinosa-Dice et al., 2025, arXiv 2505.22866) reports OGBench's own metric: the fraction of episodes whose
+last step has ``info["success"]``, where an episode ends at success or at the environment's step limit.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.gym_like import BaseInfoDictReader
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record import PixelRenderTransform
+
+__all__ = [
+    "OGBenchSuccessReader",
+    "episode_limit",
+    "evaluate_policy",
+    "make_ogbench_env",
+    "ogbench_env_id",
+]
+
+logger = logging.getLogger(__name__)
+
+Policy = Callable[[TensorDictBase], TensorDictBase]
+"""A TorchRL policy: usually a ``TensorDictModuleBase`` reading ``"observation"`` and writing ``"action"``."""
+
+# OGBench's manipulation envs build a new float32 ``Box`` from float64 bounds on every ``action_space`` access
+# (also inside ``reset``); gymnasium warns about the cast each time. The warning is harmless and silenced locally.
+_BOX_CAST_WARNING = r".*precision lowered by casting to float32"
+
+
+def ogbench_env_id(name: str) -> str:
+    """Map an OGBench dataset-style task name to the gymnasium id of its environment.
+
+    ``"cube-single-play-singletask-task2-v0"`` (dataset ``cube-single-play-v0``, task 2) is simulated by the env
+    ``"cube-single-singletask-task2-v0"``: the dataset type (``play``, ``navigate``, ...) is dropped. A name that
+    already is a registered environment id is returned unchanged.
+
+    >>> ogbench_env_id("cube-single-play-singletask-task2-v0")
+    'cube-single-singletask-task2-v0'
+    >>> ogbench_env_id("pointmaze-medium-singletask-task1-v0")
+    'pointmaze-medium-singletask-task1-v0'
+    """
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the environments)
+
+    if name in gymnasium.registry:
+        return name
+    splits = name.split("-")
+    if "singletask" not in splits:
+        raise ValueError(
+            f"{name!r} is neither a registered gymnasium id nor an OGBench single-task name "
+            "like 'cube-single-play-singletask-task2-v0'"
+        )
+    pos = splits.index("singletask")
+    env_id = "-".join(splits[: pos - 1] + splits[pos:])
+    if env_id not in gymnasium.registry:
+        raise ValueError(f"{name!r} maps to {env_id!r}, which OGBench does not register")
+    return env_id
+
+
+def episode_limit(name: str) -> int:
+    """The episode step limit OGBench registers for a task (dataset-style name or env id).
+
+    >>> episode_limit("cube-single-play-singletask-task2-v0")
+    200
+    """
+    import gymnasium
+
+    return int(gymnasium.spec(ogbench_env_id(name)).max_episode_steps)
+
+
+class OGBenchSuccessReader(BaseInfoDictReader):
+    """Writes ``info["success"]`` as a boolean ``"success"`` entry of shape ``[1]`` (False when absent, e.g. at reset).
+
+    >>> reader = OGBenchSuccessReader()
+    >>> from tensordict import TensorDict
+    >>> reader({"success": 1.0}, TensorDict())["success"]
+    tensor([True])
+    """
+
+    def __init__(self) -> None:
+        self._info_spec = Composite(success=Categorical(2, shape=(1,), dtype=torch.bool))
+
+    def __call__(self, info_dict: dict[str, Any], tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("success", torch.tensor([bool(info_dict.get("success", False))]))
+        return tensordict
+
+    @property
+    def info_spec(self) -> Composite:
+        return self._info_spec
+
+
+def _quiet_box_cast(method: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(method)
+    def quiet(*args: Any, **kwargs: Any) -> Any:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_BOX_CAST_WARNING, category=UserWarning)
+            return method(*args, **kwargs)
+
+    return quiet
+
+
+def _make_single_env(env_id: str, device: torch.device | str | None, render: bool) -> EnvBase:
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the environments)
+
+    make = _quiet_box_cast(gymnasium.make)
+    gym_env = make(env_id)
+    gym_env.reset = _quiet_box_cast(gym_env.reset)
+    gym_env.step = _quiet_box_cast(gym_env.step)
+    env = _quiet_box_cast(GymWrapper)(gym_env, device=device)
+    env.set_info_dict_reader(OGBenchSuccessReader())
+    env = TransformedEnv(env, DoubleToFloat())
+    if render:
+        # OGBench envs render through ``env.render()`` and declare no ``render_modes``, so gym's pixel wrapper
+        # does not apply; TorchRL's render transform calls ``render()`` after every reset and step.
+        env.append_transform(PixelRenderTransform())
+    return env
+
+
+def make_ogbench_env(
+    name: str,
+    *,
+    num_envs: int = 1,
+    seed: int | None = None,
+    device: torch.device | str | None = None,
+    render: bool = False,
+    parallel: bool = False,
+) -> EnvBase:
+    """An OGBench single-task environment as a TorchRL env.
+
+    Float32 ``"observation"``, ``"action"`` in [-1, 1], ``"success"`` read from ``info`` and OGBench's own episode
+    limit (``truncated``); OGBench's single-task envs terminate at success. With ``num_envs > 1`` the copies run in
+    a :class:`~torchrl.envs.SerialEnv` (batch size ``[num_envs]``; one policy call serves every copy), or in a
+    :class:`~torchrl.envs.ParallelEnv` with ``parallel=True`` (worker processes; only worth it with spare cores).
+    ``render=True`` adds ``"pixels"`` (needs ``MUJOCO_GL=egl`` on a headless machine).
+
+    >>> env = make_ogbench_env("cube-single-play-singletask-task2-v0", seed=0)
+    >>> env.reset()["observation"].dtype
+    torch.float32
+    """
+    env_id = ogbench_env_id(name)
+    factory = functools.partial(_make_single_env, env_id, device, render)
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if num_envs == 1:
+        env = factory()
+    else:
+        batched_cls = ParallelEnv if parallel else SerialEnv
+        env = batched_cls(num_envs, factory, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _sync() -> None:
+    """Wait for queued CUDA work so that wall time measures the policy, not the launch."""
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+def _quotas(num_episodes: int, num_envs: int) -> torch.Tensor:
+    """Episodes each env copy contributes: its first ``quota[i]`` episodes, fixed before any outcome is seen."""
+    base, extra = divmod(num_episodes, num_envs)
+    return torch.tensor([base + (i < extra) for i in range(num_envs)])
+
+
+def _run_episodes(
+    policy: Policy, env: EnvBase, num_episodes: int
+) -> tuple[list[float], list[float], list[int], float, int]:
+    num_envs = max(env.batch_size.numel(), 1)
+    quota = _quotas(num_episodes, num_envs)
+    completed = torch.zeros(num_envs, dtype=torch.long)
+    running_return = torch.zeros(num_envs, dtype=torch.float64)
+    running_length = torch.zeros(num_envs, dtype=torch.long)
+    successes: list[float] = []
+    returns: list[float] = []
+    lengths: list[int] = []
+    policy_seconds = 0.0
+    states = 0
+    tensordict = env.reset()
+    while bool((completed < quota).any()):
+        _sync()
+        start = time.perf_counter()
+        tensordict = policy(tensordict)
+        _sync()
+        policy_seconds += time.perf_counter() - start
+        states += num_envs
+        tensordict, next_root = env.step_and_maybe_reset(tensordict)
+        step = tensordict.get("next")
+        running_return += step.get("reward").reshape(num_envs).to("cpu", torch.float64)
+        running_length += 1
+        success = step.get("success").reshape(num_envs).cpu()
+        done = step.get("done").reshape(num_envs).cpu()
+        for i in done.nonzero().flatten().tolist():
+            if completed[i] < quota[i]:
+                successes.append(float(success[i]))
+                returns.append(float(running_return[i]))
+                lengths.append(int(running_length[i]))
+                completed[i] += 1
+            running_return[i] = 0.0
+            running_length[i] = 0
+        tensordict = next_root
+    return successes, returns, lengths, policy_seconds, states
+
+
+def evaluate_policy(
+    policy: Policy,
+    env: EnvBase,
+    *,
+    num_episodes: int,
+    exploration_type: ExplorationType = ExplorationType.RANDOM,
+    seed: int | None = None,
+) -> dict[str, float]:
+    """Run ``num_episodes`` full episodes and report OGBench's metrics.
+
+    ``policy`` is any TorchRL policy reading the env's observation keys and writing ``"action"``. With a batched
+    env each copy contributes a fixed share of the episodes (its first ones, so short successful episodes are not
+    over-counted). Success is ``"success"`` at an episode's last step. ``latency_ms_per_state`` is the wall time of
+    the policy calls divided by the number of states they acted on. With ``seed`` the env is reseeded and the
+    policy's torch RNG is forked, so the evaluation is reproducible and leaves the caller's torch RNG untouched.
+
+    >>> from torchrl.envs.utils import RandomPolicy
+    >>> env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0")
+    >>> out = evaluate_policy(RandomPolicy(env.action_spec), env, num_episodes=1, seed=0)
+    >>> out["num_episodes"]
+    1
+    """
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    with torch.no_grad(), set_exploration_type(exploration_type):
+        if seed is None:
+            results = _run_episodes(policy, env, num_episodes)
+        else:
+            cuda_devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+            with torch.random.fork_rng(devices=cuda_devices):
+                torch.manual_seed(seed)
+                env.set_seed(seed)
+                results = _run_episodes(policy, env, num_episodes)
+    successes, returns, lengths, policy_seconds, states = results
+    n = len(returns)
+    return_mean = sum(returns) / n
+    return_var = sum((r - return_mean) ** 2 for r in returns) / n
+    metrics = {
+        "success_rate": sum(successes) / n,
+        "return_mean": return_mean,
+        "return_std": math.sqrt(return_var),
+        "episode_length_mean": sum(lengths) / n,
+        "num_episodes": n,
+        "latency_ms_per_state": 1000.0 * policy_seconds / max(states, 1),
+    }
+    logger.info("evaluation over %d episodes: %s", n, metrics)
+    return metrics
