@@ -35,7 +35,9 @@ class CubeOraclePolicy(TensorDictModuleBase):
         sim = self._sim
         info = sim.compute_ob_info()
         info["privileged/target_block"] = 0
-        info["privileged/target_block_pos"] = sim._data.mocap_pos[sim._cube_target_mocap_ids[0]].copy()
+        info["privileged/target_block_pos"] = sim._data.mocap_pos[
+            sim._cube_target_mocap_ids[0]
+        ].copy()
         info["privileged/target_block_yaw"] = np.zeros(1)
         action = self._oracle.select_action(None, info)
         tensordict.set("action", torch.as_tensor(action, dtype=torch.float32))
