@@ -1,0 +1,108 @@
+from __future__ import annotations
+
+import csv
+
+import matplotlib.image
+import pytest
+from torchrl.envs.utils import RandomPolicy
+
+from tests.trainer.policies import CubeOraclePolicy
+from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
+
+
+def _rows() -> list[dict]:
+    rows = []
+    for n in (1, 4):
+        for m in (1, 2, 4, 8):
+            rows.append(
+                {
+                    "num_steps": m,
+                    "num_samples": n,
+                    "success_rate": round(0.05 * m + 0.1 * (n > 1), 4),
+                    "return_mean": -100.0 + m,
+                    "latency_ms_per_state": 0.25 * m * n,
+                    "num_episodes": 10,
+                }
+            )
+    return rows
+
+
+def test_report_files_hold_the_values(tmp_path):
+    rows = _rows()
+    paths = write_scaling_report(rows, tmp_path / "report", title="cube-single task2")
+    for path in paths.values():
+        assert path.exists() and path.stat().st_size > 0
+    with paths["csv"].open() as file:
+        read = list(csv.DictReader(file))
+    assert [float(r["success_rate"]) for r in read] == [r["success_rate"] for r in rows]
+    assert [int(r["num_steps"]) for r in read] == [r["num_steps"] for r in rows]
+    assert [float(r["latency_ms_per_state"]) for r in read] == [
+        r["latency_ms_per_state"] for r in rows
+    ]
+    markdown = paths["markdown"].read_text()
+    assert markdown.startswith("# cube-single task2")
+    assert "| M | num_samples=1 | num_samples=4 |" in markdown
+    assert "| 8 | 0.4 | 0.5 |" in markdown  # pivot: M=8 at N=1 and N=4
+    assert (
+        "| num_steps | num_samples | success_rate | return_mean | latency_ms_per_state | num_episodes |"
+        in markdown
+    )
+    assert "| 4 | 4 | 0.3 | -96 | 4 | 10 |" in markdown
+    for key in ("steps_plot", "latency_plot"):
+        image = matplotlib.image.imread(paths[key])
+        assert image.shape[0] > 100 and image.shape[1] > 100
+        assert image.std() > 0
+
+
+def test_seeds_are_averaged_and_series_keys_split_lines(tmp_path):
+    rows = [
+        {"max_k_backprop": k, "num_steps": m, "num_samples": 1, "seed": s,
+         "success_rate": 0.1 * s + 0.5 * (k == 2), "latency_ms_per_state": 1.0}
+        for k in (1, 2) for m in (1, 16) for s in (0, 1)
+    ]  # fmt: skip
+    paths = write_scaling_report(rows, tmp_path, series_keys=("max_k_backprop", "num_samples"))
+    markdown = paths["markdown"].read_text()
+    assert "| M | max_k_backprop=1, num_samples=1 | max_k_backprop=2, num_samples=1 |" in markdown
+    assert "| 16 | 0.05 | 0.55 |" in markdown
+
+
+def test_bad_rows_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="no sweep rows"):
+        write_scaling_report([], tmp_path)
+    with pytest.raises(KeyError, match="latency_ms_per_state"):
+        write_scaling_report([{"num_steps": 1, "num_samples": 1, "success_rate": 0.5}], tmp_path)
+    row = {
+        "num_steps": 1,
+        "num_samples": 1,
+        "success_rate": float("nan"),
+        "latency_ms_per_state": 1.0,
+    }
+    with pytest.raises(ValueError, match="non-finite"):
+        write_scaling_report([row], tmp_path)
+
+
+def test_sweep_on_real_env(tmp_path):
+    env = make_ogbench_env("cube-single-play-singletask-task2-v0", seed=0)
+    oracle = CubeOraclePolicy(env)
+    random_policy = RandomPolicy(env.action_spec)
+    calls = []
+
+    def make_policy(steps: int, samples: int):
+        calls.append((steps, samples))
+        return oracle if samples > 1 else random_policy
+
+    rows = run_scaling_sweep(
+        make_policy,
+        env,
+        num_steps=(1, 2),
+        num_samples=(1, 4),
+        num_episodes=1,
+        extra={"max_k_backprop": 2},
+    )
+    assert calls == [(1, 1), (2, 1), (1, 4), (2, 4)]
+    assert [r["success_rate"] for r in rows] == [0.0, 0.0, 1.0, 1.0]
+    assert all(r["max_k_backprop"] == 2 and r["num_episodes"] == 1 for r in rows)
+    paths = write_scaling_report(rows, tmp_path)
+    assert "| 2 | 0 | 1 |" in paths["markdown"].read_text()
+    env.close()
