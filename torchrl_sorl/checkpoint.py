@@ -230,9 +230,7 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
         logger.warning("checkpoint holds CUDA RNG states but CUDA is not available: not restored")
 
 
-def _leaves(
-    data: TensorDictBase | Mapping[str, Any],
-) -> list[tuple[str, torch.Tensor | np.ndarray]]:
+def _leaves(data: TensorDictBase | Mapping[str, Any]) -> list[tuple[str, torch.Tensor]]:
     if isinstance(data, TensorDictBase):
         items = [
             (".".join(key) if isinstance(key, tuple) else key, value)
@@ -240,34 +238,38 @@ def _leaves(
         ]
     else:
         items = list(data.items())
+    leaves = []
     for key, value in items:
-        if not isinstance(value, (torch.Tensor, np.ndarray)):
+        if isinstance(value, np.ndarray) and value.dtype != np.dtype("O"):
+            value = torch.from_numpy(value)
+        if not isinstance(value, torch.Tensor):
             raise TypeError(
                 f"dataset entry {key!r} is a {type(value).__name__}, expected a tensor or array"
             )
-    return sorted(items, key=lambda item: item[0])
+        leaves.append((key, value))
+    return sorted(leaves, key=lambda item: item[0])
 
 
 def dataset_fingerprint(
     data: TensorDictBase | Mapping[str, Any], *, sample_rows: int | None = None
 ) -> str:
-    """A SHA-256 hex digest of a dataset's keys, dtypes, shapes and values.
+    """A SHA-256 hex digest of a dataset's keys, dtypes, shapes and values (tensors or numpy arrays alike).
 
-    All values are hashed by default (about 0.3 s per 100 MB here). With ``sample_rows`` only that many evenly
-    spaced rows of each entry are hashed, for datasets too large to read in full.
+    All values are hashed by default (a few tenths of a second per 100 MB). With ``sample_rows`` only that many
+    evenly spaced rows of each entry are hashed, for datasets too large to read in full.
 
     >>> import torch
     >>> a = {"observations": torch.zeros(4, 2), "actions": torch.ones(4, 1)}
-    >>> dataset_fingerprint(a) == dataset_fingerprint({k: v.clone() for k, v in a.items()})
+    >>> dataset_fingerprint(a) == dataset_fingerprint({k: v.numpy().copy() for k, v in a.items()})
     True
     """
     digest = hashlib.sha256()
     for key, value in _leaves(data):
-        array = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else value
-        digest.update(f"{key}|{array.dtype}|{tuple(array.shape)}|".encode())
-        if sample_rows is not None and array.ndim and array.shape[0] > sample_rows:
-            array = array[np.linspace(0, array.shape[0] - 1, sample_rows).round().astype(np.int64)]
-        digest.update(np.ascontiguousarray(array).view(np.uint8).reshape(-1).data)
+        value = value.detach().cpu()
+        digest.update(f"{key}|{value.dtype}|{tuple(value.shape)}|".encode())
+        if sample_rows is not None and value.ndim and value.shape[0] > sample_rows:
+            value = value[torch.linspace(0, value.shape[0] - 1, sample_rows).round().long()]
+        digest.update(value.contiguous().reshape(-1).view(torch.uint8).numpy().data)
     return digest.hexdigest()
 
 

@@ -191,6 +191,8 @@ def _run_episodes(
     policy_seconds = 0.0
     states = 0
     tensordict = env.reset()
+    if "success" not in tensordict.keys():
+        raise KeyError("the env must write a 'success' entry, as make_ogbench_env's envs do")
     while bool((completed < quota).any()):
         _sync()
         start = time.perf_counter()

@@ -227,6 +227,9 @@ def test_dataset_fingerprint():
     assert dataset_fingerprint(changed) != base
     assert dataset_fingerprint(data[:-1]) != base
     assert dataset_fingerprint(data.apply(lambda t: t.double())) != base
+    assert dataset_fingerprint(data.apply(lambda t: t.bfloat16())) != base
+    with pytest.raises(TypeError, match="expected a tensor"):
+        dataset_fingerprint({"observation": [1.0, 2.0]})
     # 6 evenly spaced rows (0, 10, 20, 29, 39, 49) are hashed: row 17 goes unseen, row 0 does not.
     sampled = dataset_fingerprint(data, sample_rows=6)
     assert dataset_fingerprint(changed, sample_rows=6) == sampled
