@@ -235,3 +235,54 @@ def test_dataset_fingerprint():
     assert dataset_fingerprint(changed, sample_rows=6) == sampled
     changed["observation"][0, 0] += 1.0
     assert dataset_fingerprint(changed, sample_rows=6) != sampled
+
+
+def _td3bc(seed: int):
+    from torchrl.data import Bounded
+    from torchrl.modules import MLP, Actor, ValueOperator
+    from torchrl.objectives import SoftUpdate, TD3BCLoss
+
+    torch.manual_seed(seed)
+    spec = Bounded(-1, 1, (2,))
+    actor = Actor(MLP(in_features=3, out_features=2, num_cells=[8]), spec=spec)
+    qvalue = ValueOperator(
+        MLP(in_features=5, out_features=1, num_cells=[8]), in_keys=["observation", "action"]
+    )
+    loss = TD3BCLoss(actor, qvalue, action_spec=spec)
+    # Built eagerly: a lazily built estimator adds a buffer (gamma) to the state_dict at the first forward.
+    loss.make_value_estimator(gamma=0.99)
+    SoftUpdate(loss, tau=0.005)
+    return loss, torch.optim.Adam(loss.parameters(), lr=1e-3)
+
+
+def test_torchrl_loss_module_state_is_weights_only_safe(tmp_path):
+    loss, opt = _td3bc(0)
+    batch = TensorDict(
+        {
+            "observation": torch.randn(4, 3),
+            "action": torch.rand(4, 2) * 2 - 1,
+            "next": {
+                "observation": torch.randn(4, 3),
+                "reward": torch.randn(4, 1),
+                "done": torch.zeros(4, 1, dtype=torch.bool),
+                "terminated": torch.zeros(4, 1, dtype=torch.bool),
+            },
+        },
+        [4],
+    )
+    out = loss(batch)
+    opt.zero_grad()
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    opt.step()
+    shapes = parameter_shapes({"loss": loss})
+    assert shapes["loss.actor_network_params.module.0.weight"] == [8, 3]
+    path = save_checkpoint(
+        tmp_path / "c.pt",
+        {"loss": loss.state_dict(), "opt": opt.state_dict(), "parameter_shapes": shapes},
+    )
+    fresh, fresh_opt = _td3bc(1)
+    state = load_checkpoint(path, expected={"parameter_shapes": parameter_shapes({"loss": fresh})})
+    fresh.load_state_dict(state["loss"])
+    fresh_opt.load_state_dict(state["opt"])
+    for key, value in loss.state_dict().items():
+        assert torch.equal(fresh.state_dict()[key], value), key
