@@ -105,3 +105,22 @@ def test_render_adds_pixels():
     assert pixels.dtype == torch.uint8 and pixels.shape[0] == 2 and pixels.shape[-1] == 3
     assert pixels.float().std() > 0
     env.close()
+
+
+def test_torchrl_actor_on_batched_env():
+    from torch import nn
+    from torchrl.modules import Actor
+
+    env = make_ogbench_env(CUBE, num_envs=2, seed=0, device="cpu")
+    torch.manual_seed(0)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    actor = Actor(
+        nn.Sequential(nn.Linear(obs_dim, env.action_spec.shape[-1]), nn.Tanh()),
+        spec=env.action_spec,
+        safe=True,
+    )
+    out = evaluate_policy(actor, env, num_episodes=2, seed=0)
+    assert out["num_episodes"] == 2
+    assert out["episode_length_mean"] == episode_limit(CUBE)
+    assert out["success_rate"] == 0.0
+    env.close()
