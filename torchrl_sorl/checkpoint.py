@@ -26,7 +26,9 @@ from torch import nn
 __all__ = [
     "CheckpointError",
     "CheckpointMismatchError",
+    "NonFiniteLossError",
     "capture_rng_state",
+    "check_finite",
     "checkpoint_path",
     "dataset_fingerprint",
     "latest_checkpoint",
@@ -49,6 +51,35 @@ class CheckpointError(RuntimeError):
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint written by a different run (task, dataset or network shapes)."""
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term became NaN or infinite; raised before the state is checkpointed."""
+
+
+def check_finite(values: Mapping[str, torch.Tensor], *, step: int) -> None:
+    """Raise :class:`NonFiniteLossError` naming each non-finite term and the step.
+
+    Call it on the loss terms before the optimiser step and before saving, so the last checkpoint stays the last
+    good state. One fused check (a single device sync) when everything is finite.
+
+    >>> check_finite({"loss_actor": torch.tensor(1.0)}, step=3)
+    >>> check_finite({"loss_actor": torch.tensor(float("nan"))}, step=3)
+    Traceback (most recent call last):
+    ...
+    torchrl_sorl.checkpoint.NonFiniteLossError: non-finite loss at step 3: loss_actor=nan
+    """
+    if not values:
+        return
+    tensors = {key: value.detach() for key, value in values.items()}
+    if bool(torch.stack([t.float().isfinite().all() for t in tensors.values()]).all()):
+        return
+    bad = [
+        f"{key}={t.float().mean().item():g}"
+        for key, t in tensors.items()
+        if not t.float().isfinite().all()
+    ]
+    raise NonFiniteLossError(f"non-finite loss at step {step}: {', '.join(bad)}")
 
 
 def _fsync_dir(directory: Path) -> None:

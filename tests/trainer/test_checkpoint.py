@@ -16,7 +16,9 @@ from torch import nn
 from torchrl_sorl.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
+    NonFiniteLossError,
     capture_rng_state,
+    check_finite,
     checkpoint_path,
     dataset_fingerprint,
     latest_checkpoint,
@@ -112,6 +114,7 @@ def test_mismatch_names_field_and_both_values(tmp_path):
     path = save_checkpoint(tmp_path / "c.pt", state)
     with pytest.raises(
         CheckpointMismatchError,
+        NonFiniteLossError,
         match=r"task is 'cube-single-play-singletask-task2-v0' in the checkpoint but 'scene-play-singletask-task2-v0'",
     ):
         load_checkpoint(path, expected={"task": "scene-play-singletask-task2-v0"})
@@ -122,6 +125,7 @@ def test_mismatch_names_field_and_both_values(tmp_path):
     wider = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 1))
     with pytest.raises(
         CheckpointMismatchError,
+        NonFiniteLossError,
         match=r"parameter_shapes.net.0.weight is \[8, 3\] in the checkpoint but \[16, 3\]",
     ):
         load_checkpoint(path, expected={"parameter_shapes": parameter_shapes({"net": wider})})
@@ -286,3 +290,11 @@ def test_torchrl_loss_module_state_is_weights_only_safe(tmp_path):
     fresh_opt.load_state_dict(state["opt"])
     for key, value in loss.state_dict().items():
         assert torch.equal(fresh.state_dict()[key], value), key
+
+
+def test_check_finite_names_term_and_step():
+    check_finite({"loss_actor": torch.tensor(2.0), "loss_qvalue": torch.ones(3)}, step=7)
+    check_finite({}, step=0)
+    bad = {"loss_actor": torch.tensor(1.0), "loss_qvalue": torch.tensor([1.0, float("inf")])}
+    with pytest.raises(NonFiniteLossError, match=r"at step 12: loss_qvalue=inf$"):
+        check_finite(bad, step=12)
