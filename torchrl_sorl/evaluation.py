@@ -12,6 +12,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -28,6 +29,7 @@ __all__ = [
     "evaluate_policy",
     "make_ogbench_env",
     "ogbench_env_id",
+    "record_video",
 ]
 
 logger = logging.getLogger(__name__)
@@ -265,3 +267,46 @@ def evaluate_policy(
     }
     logger.info("evaluation over %d episodes: %s", n, metrics)
     return metrics
+
+
+def record_video(
+    policy: Policy,
+    env: EnvBase,
+    path: str | Path,
+    *,
+    max_steps: int | None = None,
+    seed: int | None = None,
+    exploration_type: ExplorationType = ExplorationType.RANDOM,
+    fps: int = 30,
+) -> Path:
+    """Roll out one episode (or ``max_steps``) in an env made with ``render=True`` and write an animated GIF.
+
+    GIF through Pillow (a matplotlib dependency), so no video codec is needed. MuJoCo's CPU EGL rendering of the
+    manipulation scenes is slow (about 0.5 s per frame on the 2-core test machine; mazes are much faster).
+
+    >>> env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", render=True)
+    >>> from torchrl.envs.utils import RandomPolicy
+    >>> import tempfile
+    >>> record_video(RandomPolicy(env.action_spec), env, f"{tempfile.mkdtemp()}/ep.gif", max_steps=2).suffix
+    '.gif'
+    """
+    from PIL import Image
+
+    if env.batch_size.numel() > 1:
+        raise ValueError(f"record_video needs a single env, got batch size {tuple(env.batch_size)}")
+    # Without max_steps the episode runs to its end: OGBench's time limit always comes first.
+    steps = max_steps if max_steps is not None else 10**7
+    with torch.no_grad(), set_exploration_type(exploration_type):
+        if seed is not None:
+            env.set_seed(seed)
+        rollout = env.rollout(steps, policy, break_when_any_done=True)
+    rollout = rollout.reshape(-1)
+    frames = torch.cat([rollout["pixels"], rollout["next", "pixels"][-1:]]).cpu().numpy()
+    images = [Image.fromarray(frame) for frame in frames]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0
+    )
+    logger.info("wrote %d frames to %s", len(images), path)
+    return path

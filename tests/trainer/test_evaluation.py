@@ -3,10 +3,17 @@ from __future__ import annotations
 import gymnasium
 import pytest
 import torch
+from PIL import Image
 from torchrl.envs.utils import RandomPolicy
 
 from tests.trainer.policies import CountingPolicy, CubeOraclePolicy
-from torchrl_sorl.evaluation import episode_limit, evaluate_policy, make_ogbench_env, ogbench_env_id
+from torchrl_sorl.evaluation import (
+    episode_limit,
+    evaluate_policy,
+    make_ogbench_env,
+    ogbench_env_id,
+    record_video,
+)
 
 CUBE = "cube-single-play-singletask-task2-v0"
 
@@ -98,12 +105,18 @@ def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng():
     env.close()
 
 
-def test_render_adds_pixels():
+def test_render_adds_pixels_and_records_a_gif(tmp_path):
     env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", seed=0, render=True)
     rollout = env.rollout(2)
     pixels = rollout["next", "pixels"]
     assert pixels.dtype == torch.uint8 and pixels.shape[0] == 2 and pixels.shape[-1] == 3
     assert pixels.float().std() > 0
+    path = record_video(
+        RandomPolicy(env.action_spec), env, tmp_path / "videos" / "ep.gif", max_steps=3, seed=0
+    )
+    with Image.open(path) as gif:
+        assert gif.n_frames == 4  # the reset frame and one per step
+        assert gif.size == (pixels.shape[-2], pixels.shape[-3])
     env.close()
 
 
