@@ -6,12 +6,13 @@ last step has ``info["success"]``, where an episode ends at success or at the en
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -173,6 +174,20 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
+@contextlib.contextmanager
+def _acting(env: EnvBase, seed: int | None, exploration_type: ExplorationType) -> Iterator[None]:
+    """No grad, the given exploration type, and with ``seed``: a reseeded env and a forked, seeded torch RNG."""
+    with torch.no_grad(), set_exploration_type(exploration_type):
+        if seed is None:
+            yield
+            return
+        cuda_devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=cuda_devices):
+            torch.manual_seed(seed)
+            env.set_seed(seed)
+            yield
+
+
 def _quotas(num_episodes: int, num_envs: int) -> torch.Tensor:
     """Episodes each env copy contributes: its first ``quota[i]`` episodes, fixed before any outcome is seen."""
     base, extra = divmod(num_episodes, num_envs)
@@ -244,15 +259,8 @@ def evaluate_policy(
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    with torch.no_grad(), set_exploration_type(exploration_type):
-        if seed is None:
-            results = _run_episodes(policy, env, num_episodes)
-        else:
-            cuda_devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
-            with torch.random.fork_rng(devices=cuda_devices):
-                torch.manual_seed(seed)
-                env.set_seed(seed)
-                results = _run_episodes(policy, env, num_episodes)
+    with _acting(env, seed, exploration_type):
+        results = _run_episodes(policy, env, num_episodes)
     successes, returns, lengths, policy_seconds, states = results
     n = len(returns)
     return_mean = sum(returns) / n
@@ -296,9 +304,7 @@ def record_video(
         raise ValueError(f"record_video needs a single env, got batch size {tuple(env.batch_size)}")
     # Without max_steps the episode runs to its end: OGBench's time limit always comes first.
     steps = max_steps if max_steps is not None else 10**7
-    with torch.no_grad(), set_exploration_type(exploration_type):
-        if seed is not None:
-            env.set_seed(seed)
+    with _acting(env, seed, exploration_type):
         rollout = env.rollout(steps, policy, break_when_any_done=True)
     rollout = rollout.reshape(-1)
     frames = torch.cat([rollout["pixels"], rollout["next", "pixels"][-1:]]).cpu().numpy()

@@ -114,7 +114,6 @@ def test_mismatch_names_field_and_both_values(tmp_path):
     path = save_checkpoint(tmp_path / "c.pt", state)
     with pytest.raises(
         CheckpointMismatchError,
-        NonFiniteLossError,
         match=r"task is 'cube-single-play-singletask-task2-v0' in the checkpoint but 'scene-play-singletask-task2-v0'",
     ):
         load_checkpoint(path, expected={"task": "scene-play-singletask-task2-v0"})
@@ -125,7 +124,6 @@ def test_mismatch_names_field_and_both_values(tmp_path):
     wider = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 1))
     with pytest.raises(
         CheckpointMismatchError,
-        NonFiniteLossError,
         match=r"parameter_shapes.net.0.weight is \[8, 3\] in the checkpoint but \[16, 3\]",
     ):
         load_checkpoint(path, expected={"parameter_shapes": parameter_shapes({"net": wider})})
