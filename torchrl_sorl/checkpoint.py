@@ -129,9 +129,8 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
 def _safe_load(path: Path, map_location: torch.device | str | None = "cpu") -> dict[str, Any]:
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
-    except (
-        Exception
-    ) as err:  # torch raises UnpicklingError, RuntimeError or EOFError depending on the damage
+    # torch raises UnpicklingError, RuntimeError or EOFError, depending on the damage
+    except Exception as err:
         raise CheckpointError(
             f"cannot load {path} safely (weights_only=True): it is truncated, corrupt, or holds objects "
             f"other than tensors and plain containers ({type(err).__name__}: {err})"
@@ -159,11 +158,9 @@ def _mismatches(expected: Any, found: Any, field: str) -> list[str]:
         same = torch.equal(torch.as_tensor(expected), torch.as_tensor(found))
     else:
         same = expected == found
-    return (
-        []
-        if same
-        else [f"{field} is {found!r} in the checkpoint but {expected!r} in the current run"]
-    )
+    if same:
+        return []
+    return [f"{field} is {found!r} in the checkpoint but {expected!r} in the current run"]
 
 
 def load_checkpoint(
