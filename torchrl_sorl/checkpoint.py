@@ -129,6 +129,8 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
 def _safe_load(path: Path, map_location: torch.device | str | None = "cpu") -> dict[str, Any]:
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
     # torch raises UnpicklingError, RuntimeError or EOFError, depending on the damage
     except Exception as err:
         raise CheckpointError(

@@ -160,6 +160,8 @@ def test_truncated_file_is_refused(tmp_path):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="truncated"):
         load_checkpoint(path)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "absent.pt")
 
 
 @pytest.mark.parametrize("die_in", ["torch.save", "os.fsync", "os.replace"])
