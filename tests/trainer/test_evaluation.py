@@ -137,3 +137,26 @@ def test_torchrl_actor_on_batched_env():
     assert out["episode_length_mean"] == episode_limit(CUBE)
     assert out["success_rate"] == 0.0
     env.close()
+
+
+@pytest.mark.parametrize(
+    "name, obs_dim, action_dim",
+    [
+        ("antmaze-large-navigate-singletask-task1-v0", 29, 8),
+        ("antmaze-giant-navigate-singletask-task1-v0", 29, 8),
+        ("humanoidmaze-medium-navigate-singletask-task1-v0", 69, 21),
+        ("humanoidmaze-large-navigate-singletask-task1-v0", 69, 21),
+        ("antsoccer-arena-navigate-singletask-task4-v0", 42, 8),
+        ("cube-double-play-singletask-task2-v0", 37, 5),
+        ("scene-play-singletask-task2-v0", 40, 5),
+        ("pointmaze-medium-navigate-singletask-task1-v0", 2, 2),
+    ],
+)
+def test_every_paper_environment_builds(name, obs_dim, action_dim):
+    env = make_ogbench_env(name, seed=0)
+    rollout = env.rollout(2)
+    assert rollout["next", "observation"].shape == (2, obs_dim)
+    assert rollout["next", "observation"].dtype == torch.float32
+    assert rollout["action"].shape == (2, action_dim)
+    assert rollout["next", "success"].dtype == torch.bool
+    env.close()
