@@ -1,0 +1,162 @@
+from __future__ import annotations
+
+import gymnasium
+import pytest
+import torch
+from PIL import Image
+from torchrl.envs.utils import RandomPolicy
+
+from tests.trainer.policies import CountingPolicy, CubeOraclePolicy
+from torchrl_sorl.evaluation import (
+    episode_limit,
+    evaluate_policy,
+    make_ogbench_env,
+    ogbench_env_id,
+    record_video,
+)
+
+CUBE = "cube-single-play-singletask-task2-v0"
+
+
+def test_env_ids_and_episode_limits():
+    assert ogbench_env_id(CUBE) == "cube-single-singletask-task2-v0"
+    assert ogbench_env_id("cube-single-singletask-task2-v0") == "cube-single-singletask-task2-v0"
+    assert ogbench_env_id("scene-play-singletask-v0") == "scene-singletask-v0"
+    with pytest.raises(ValueError, match="single-task"):
+        ogbench_env_id("cube-single-play-v1")
+    limits = {
+        "antmaze-large-navigate-singletask-task1-v0": 1000,
+        "antmaze-giant-navigate-singletask-task1-v0": 1000,
+        "humanoidmaze-medium-navigate-singletask-task1-v0": 2000,
+        "humanoidmaze-large-navigate-singletask-task1-v0": 2000,
+        "antsoccer-arena-navigate-singletask-task4-v0": 1000,
+        "cube-single-play-singletask-task2-v0": 200,
+        "cube-double-play-singletask-task2-v0": 500,
+        "scene-play-singletask-task2-v0": 750,
+        "puzzle-3x3-play-singletask-task4-v0": 500,
+        "pointmaze-medium-navigate-singletask-task1-v0": 1000,
+    }
+    for name, limit in limits.items():
+        assert episode_limit(name) == limit, name
+        assert gymnasium.spec(ogbench_env_id(name)).max_episode_steps == limit
+
+
+def test_env_specs_and_success_key():
+    env = make_ogbench_env(CUBE, seed=0)
+    td = env.reset()
+    assert td["observation"].dtype == torch.float32
+    assert td["success"].dtype == torch.bool and not td["success"].any()
+    rollout = env.rollout(3)
+    assert rollout["next", "observation"].dtype == torch.float32
+    assert rollout["next", "success"].shape == (3, 1)
+    env.close()
+
+
+def test_oracle_scores_high_random_near_zero():
+    env = make_ogbench_env(CUBE, seed=0)
+    oracle = evaluate_policy(CubeOraclePolicy(env), env, num_episodes=4, seed=1)
+    assert oracle["num_episodes"] == 4
+    assert oracle["success_rate"] >= 0.75
+    # Successful episodes end early (termination at success) and their return counts the steps left to the goal.
+    assert oracle["episode_length_mean"] < episode_limit(CUBE)
+    assert oracle["return_mean"] > -episode_limit(CUBE)
+    assert oracle["latency_ms_per_state"] > 0
+
+    # The same seeded episode, rolled out independently: success is True exactly at its last (terminating) step.
+    env.set_seed(5)
+    episode = env.rollout(episode_limit(CUBE), CubeOraclePolicy(env))
+    one = evaluate_policy(CubeOraclePolicy(env), env, num_episodes=1, seed=5)
+    success = episode["next", "success"].flatten()
+    assert success[-1] and not success[:-1].any() and episode["next", "terminated"][-1]
+    assert one["success_rate"] == 1.0
+    assert one["episode_length_mean"] == episode.shape[0]
+    assert one["return_mean"] == pytest.approx(episode["next", "reward"].sum().item())
+
+    rand = evaluate_policy(RandomPolicy(env.action_spec), env, num_episodes=2, seed=1)
+    assert rand["success_rate"] == 0.0
+    assert rand["episode_length_mean"] == episode_limit(CUBE)
+    env.close()
+
+
+def test_batched_env_quota_and_limits():
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", num_envs=2, seed=0)
+    assert env.batch_size == (2,)
+    policy = CountingPolicy(env.action_spec.shape[-1])
+    out = evaluate_policy(policy, env, num_episodes=3, seed=0)
+    # Zero actions never reach the goal: every episode stops at the limit; env 0 runs 2 episodes, env 1 one.
+    assert out["num_episodes"] == 3
+    assert out["success_rate"] == 0.0
+    assert out["episode_length_mean"] == 1000
+    assert out["return_mean"] == pytest.approx(-1000.0)
+    assert policy.states == 2 * 2 * 1000
+    env.close()
+
+
+def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng():
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0")
+    policy = RandomPolicy(env.action_spec)
+    torch.manual_seed(123)
+    expected_draw = torch.rand(3)
+    torch.manual_seed(123)
+    first = evaluate_policy(policy, env, num_episodes=1, seed=7)
+    assert torch.equal(torch.rand(3), expected_draw)
+    second = evaluate_policy(policy, env, num_episodes=1, seed=7)
+    assert first["return_mean"] == second["return_mean"]
+    env.close()
+
+
+def test_render_adds_pixels_and_records_a_gif(tmp_path):
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", seed=0, render=True)
+    rollout = env.rollout(2)
+    pixels = rollout["next", "pixels"]
+    assert pixels.dtype == torch.uint8 and pixels.shape[0] == 2 and pixels.shape[-1] == 3
+    assert pixels.float().std() > 0
+    path = record_video(
+        RandomPolicy(env.action_spec), env, tmp_path / "videos" / "ep.gif", max_steps=3, seed=0
+    )
+    with Image.open(path) as gif:
+        assert gif.n_frames == 4  # the reset frame and one per step
+        assert gif.size == (pixels.shape[-2], pixels.shape[-3])
+    env.close()
+
+
+def test_torchrl_actor_on_batched_env():
+    from torch import nn
+    from torchrl.modules import Actor
+
+    env = make_ogbench_env(CUBE, num_envs=2, seed=0, device="cpu")
+    torch.manual_seed(0)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    actor = Actor(
+        nn.Sequential(nn.Linear(obs_dim, env.action_spec.shape[-1]), nn.Tanh()),
+        spec=env.action_spec,
+        safe=True,
+    )
+    out = evaluate_policy(actor, env, num_episodes=2, seed=0)
+    assert out["num_episodes"] == 2
+    assert out["episode_length_mean"] == episode_limit(CUBE)
+    assert out["success_rate"] == 0.0
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "name, obs_dim, action_dim",
+    [
+        ("antmaze-large-navigate-singletask-task1-v0", 29, 8),
+        ("antmaze-giant-navigate-singletask-task1-v0", 29, 8),
+        ("humanoidmaze-medium-navigate-singletask-task1-v0", 69, 21),
+        ("humanoidmaze-large-navigate-singletask-task1-v0", 69, 21),
+        ("antsoccer-arena-navigate-singletask-task4-v0", 42, 8),
+        ("cube-double-play-singletask-task2-v0", 37, 5),
+        ("scene-play-singletask-task2-v0", 40, 5),
+        ("pointmaze-medium-navigate-singletask-task1-v0", 2, 2),
+    ],
+)
+def test_every_paper_environment_builds(name, obs_dim, action_dim):
+    env = make_ogbench_env(name, seed=0)
+    rollout = env.rollout(2)
+    assert rollout["next", "observation"].shape == (2, obs_dim)
+    assert rollout["next", "observation"].dtype == torch.float32
+    assert rollout["action"].shape == (2, action_dim)
+    assert rollout["next", "success"].dtype == torch.bool
+    env.close()
