@@ -9,7 +9,7 @@ Procedure and defaults follow the OGBench authors' ``data_gen_scripts`` (``gener
 * pointmaze ``navigate``: unit direction to the env's oracle subgoal plus Gaussian noise (0.5 in
   ``commands.sh``; the script's flag default is 0.2), clipped to [-1, 1], a new vertex-cell goal each
   time the current one is reached, 1000 episodes of 1001 steps (giant: 500 of 2001);
-* plus ``num_episodes // 10`` validation episodes written to ``<out>-val.npz``.
+* plus ``num_episodes // 10`` (at least 1) validation episodes written to ``<out>-val.npz``.
 
 Every episode gets its own seed (``seed`` and the episode number), so the data do not depend on the
 number of worker processes. Files are written to a temporary name and renamed into place.
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from torchrl_sorl.data.ogbench import make_env
+from torchrl_sorl.data.ogbench import make_env, quiet_ogbench
 
 logger = logging.getLogger(__name__)
 
@@ -148,6 +148,10 @@ class _Worker:
             self.oracles = _plan_oracles(self.env, config)
 
     def episode(self, seed: int) -> dict[str, np.ndarray]:
+        with quiet_ogbench():
+            return self._episode(seed)
+
+    def _episode(self, seed: int) -> dict[str, np.ndarray]:
         np.random.seed(seed)  # noqa: NPY002  (ogbench's oracles draw from the global generator)
         rng = np.random.default_rng(seed)
         if self.config.is_maze:
@@ -298,7 +302,7 @@ def generate_ogbench_dataset(
         dataset_name, max_episode_steps=max_episode_steps, noise=noise, noise_smoothing=noise_smoothing
     )
     num_episodes = default_num_episodes(dataset_name) if num_episodes is None else num_episodes
-    num_val = num_episodes // 10 if num_val_episodes is None else num_val_episodes
+    num_val = max(1, num_episodes // 10) if num_val_episodes is None else num_val_episodes
     if num_episodes < 1 or num_val < 1:
         raise ValueError(f"need at least one train and one val episode, got {num_episodes}, {num_val}")
     out_path = Path(out_path)

@@ -9,10 +9,12 @@ OGBench's own ``relabel_dataset`` (computed from the state ``s_t``, as OGBench d
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import pickle
 import warnings
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -131,8 +133,21 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     return data
 
 
+@contextlib.contextmanager
+def quiet_ogbench() -> Iterator[None]:
+    """Silence the harmless float64-bounds ``UserWarning`` that OGBench's manipulation envs raise
+    each time they build their action space (reset, step).
+
+    >>> with quiet_ogbench():
+    ...     pass
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*precision lowered by casting", category=UserWarning)
+        yield
+
+
 def make_env(env_name: str, **kwargs: object):
-    """``gymnasium.make`` for an OGBench env, silencing its harmless float64-bounds warning.
+    """``gymnasium.make`` for an OGBench env (name registered on import of ``ogbench``).
 
     >>> make_env("pointmaze-medium-v0").unwrapped.maze_map.shape
     (10, 10)
@@ -140,8 +155,7 @@ def make_env(env_name: str, **kwargs: object):
     import gymnasium
     import ogbench  # noqa: F401  (registers the environments)
 
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*precision lowered by casting", category=UserWarning)
+    with quiet_ogbench():
         return gymnasium.make(env_name, **kwargs)
 
 
@@ -159,7 +173,8 @@ def relabel(env_name: str, data: dict[str, np.ndarray], env=None) -> tuple[np.nd
     check_keys(data, needed, source=f"relabelling for {env_name}")
     env = make_env(env_name) if env is None else env
     out = {k: data[k] for k in needed}
-    relabel_dataset(env_name, env, out)
+    with quiet_ogbench():
+        relabel_dataset(env_name, env, out)
     return out["rewards"], out["masks"]
 
 

@@ -1,0 +1,49 @@
+"""Summary statistics of an OGBench file, used by ``python -m torchrl_sorl.data info`` and the docs.
+
+>>> s = npz_statistics("cube-single-play-v0.npz", task_env="cube-single-singletask-task2-v0")  # doctest: +SKIP
+>>> sorted(s)  # doctest: +SKIP
+['action_mean', 'action_std', 'episode_length_max', ...]
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_sorl.data.ogbench import INFO_KEYS, read_npz, relabel
+
+
+def npz_statistics(path: str | Path, task_env: str | None = None) -> dict[str, object]:
+    """Shapes, episode lengths, per-dim action mean/std and, for ``task_env``, success frequencies.
+
+    ``success_rate_states``: fraction of states where the single task is solved;
+    ``success_rate_episodes``: fraction of trajectories that solve it at least once.
+
+    >>> npz_statistics("pointmaze-medium-navigate-v0.npz")["num_episodes"]  # doctest: +SKIP
+    1000
+    """
+    data = read_npz(path)
+    ends = np.flatnonzero(data["terminals"])
+    lengths = np.diff(np.concatenate([[-1], ends]))
+    actions = data["actions"].astype(np.float64)
+    stats: dict[str, object] = {
+        "path": str(path),
+        "keys": {k: f"{v.dtype}{list(v.shape)}" for k, v in data.items()},
+        "num_states": len(data["terminals"]),
+        "num_episodes": len(ends),
+        "episode_length_mean": float(lengths.mean()),
+        "episode_length_min": int(lengths.min()),
+        "episode_length_max": int(lengths.max()),
+        "action_mean": actions.mean(0).round(4).tolist(),
+        "action_std": actions.std(0).round(4).tolist(),
+        "action_abs_ge_1_fraction": float((np.abs(actions) >= 1.0).mean()),
+    }
+    if task_env is not None:
+        _, masks = relabel(task_env, {k: v for k, v in data.items() if k in INFO_KEYS})
+        success = masks == 0
+        episode_of = np.repeat(np.arange(len(ends)), lengths)
+        stats["task"] = task_env
+        stats["success_rate_states"] = float(success.mean())
+        stats["success_rate_episodes"] = float(np.bincount(episode_of, weights=success).astype(bool).mean())
+    return stats
