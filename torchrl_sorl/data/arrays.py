@@ -189,11 +189,17 @@ def buffer_from_tensordict(
     elif storage == "memory" and on_disk:
         td = td.clone()
     return TensorDictReplayBuffer(
-        storage=TensorStorage(td, device=td.device),
+        storage=TensorStorage(td, device=_device_of(td)),
         sampler=RandomSampler(),
         writer=ImmutableDatasetWriter(),
         batch_size=batch_size,
     )
+
+
+def _device_of(td: TensorDict) -> torch.device:
+    if td.device is not None:
+        return td.device
+    return next(iter(td.values(True, True))).device
 
 
 def _is_memmap_backed(td: TensorDict) -> bool:

@@ -103,20 +103,21 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"OGBench dataset file not found: {path}")
     source = str(path)
-    try:
-        file = np.load(path, allow_pickle=False)
-    except _READ_ERRORS as err:
-        raise ValueError(f"{source}: cannot read file, not an npz or corrupt ({err!r})") from err
-    if not isinstance(file, np.lib.npyio.NpzFile):
-        raise ValueError(f"{source}: holds a single array, expected an npz archive of named arrays")
-    with file:
-        check_keys(set(file.files), REQUIRED_KEYS, source=source)
-        data = {}
-        for key in [k for k in REQUIRED_KEYS + INFO_KEYS if k in file.files]:
-            try:
-                data[key] = file[key]
-            except _READ_ERRORS as err:
-                raise ValueError(f"{source}: cannot read key {key!r}, file truncated or corrupt ({err!r})") from err
+    with open(path, "rb") as handle:  # our handle: np.load leaks its own on a corrupt zip
+        try:
+            file = np.load(handle, allow_pickle=False)
+        except _READ_ERRORS as err:
+            raise ValueError(f"{source}: cannot read file, not an npz or corrupt ({err!r})") from err
+        if not isinstance(file, np.lib.npyio.NpzFile):
+            raise ValueError(f"{source}: holds a single array, expected an npz archive of named arrays")
+        with file:
+            check_keys(set(file.files), REQUIRED_KEYS, source=source)
+            data = {}
+            for key in [k for k in REQUIRED_KEYS + INFO_KEYS if k in file.files]:
+                try:
+                    data[key] = file[key]
+                except _READ_ERRORS as err:
+                    raise ValueError(f"{source}: cannot read key {key!r}, file truncated or corrupt ({err!r})") from err
     check_lengths(data, source=source)
     check_dims(data["observations"], 2, key="observations", source=source)
     check_dims(data["actions"], 2, key="actions", source=source)
@@ -263,10 +264,13 @@ def register() -> bool:
     >>> register()
     True
     """
-    try:
-        from torchrl.data.datasets import register_dataset
-    except ImportError:
-        return False
+    with warnings.catch_warnings():
+        # torchrl 0.15's own collectors (imported by its datasets) warn about their own base class.
+        warnings.filterwarnings("ignore", message=".*WeightUpdaterBase is deprecated", category=DeprecationWarning)
+        try:
+            from torchrl.data.datasets import register_dataset
+        except ImportError:
+            return False
     register_dataset("ogbench", load_ogbench, replace=True)
     return True
 
