@@ -1,0 +1,93 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import ogbench
+import pytest
+
+from torchrl_sorl.data import generate_ogbench_dataset, load_ogbench
+from torchrl_sorl.data import generation as gen
+from torchrl_sorl.data.__main__ import main
+from torchrl_sorl.data.ogbench import quiet_ogbench
+
+DTYPES = {"observations": np.float32, "actions": np.float32, "terminals": np.bool_,
+          "qpos": np.float32, "qvel": np.float32, "button_states": np.int64}  # fmt: skip
+
+
+def _check_file(path, steps, episodes, keys):
+    raw = np.load(path)
+    assert sorted(raw.files) == sorted(keys)
+    for key in keys:
+        assert raw[key].dtype == DTYPES[key], key
+        assert len(raw[key]) == steps * episodes
+    assert np.flatnonzero(raw["terminals"]).tolist() == [steps * (i + 1) - 1 for i in range(episodes)]
+    assert np.abs(raw["actions"]).max() <= 1.0
+
+
+def test_tiny_cube_and_maze_files(cube_npz, maze_npz):
+    base = ["observations", "actions", "terminals", "qpos", "qvel"]
+    _check_file(cube_npz, 60, 2, base)
+    _check_file(cube_npz.with_name("cube-single-play-v0-val.npz"), 60, 1, base)
+    _check_file(maze_npz, 200, 3, base)
+    assert not list(cube_npz.parent.glob(".*tmp"))
+
+
+@pytest.mark.parametrize(("dataset", "task"), [("puzzle-3x3-play-v0", "task4"), ("scene-play-v0", "task2")])
+def test_button_envs_load_in_ogbench_and_ours(dataset, task, tmp_path):
+    out = tmp_path / f"{dataset}.npz"
+    generate_ogbench_dataset(dataset, out, num_episodes=1, num_val_episodes=1, max_episode_steps=25, progress=False)
+    _check_file(out, 25, 1, ["observations", "actions", "terminals", "qpos", "qvel", "button_states"])
+    name = dataset.replace("-v0", f"-singletask-{task}-v0")
+    with quiet_ogbench():
+        _, train, _ = ogbench.make_env_and_datasets(name, dataset_path=str(out))
+    td = load_ogbench(name, dataset_path=out, use_cache=False).storage[:]
+    np.testing.assert_array_equal(td["next", "reward"].numpy()[:, 0], train["rewards"])
+    np.testing.assert_array_equal(td["observation"].numpy(), train["observations"])
+
+
+def test_same_data_for_any_worker_count(tmp_path):
+    kw = {"num_episodes": 3, "num_val_episodes": 1, "max_episode_steps": 40, "seed": 7, "progress": False}
+    a, _ = generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "a.npz", num_workers=1, **kw)
+    b, _ = generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "b.npz", num_workers=2, **kw)
+    c, _ = generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "c.npz", num_workers=1,
+                                    **{**kw, "seed": 8})  # fmt: skip
+    ra, rb, rc = np.load(a), np.load(b), np.load(c)
+    for key in ra.files:
+        np.testing.assert_array_equal(ra[key], rb[key])
+    assert not np.array_equal(ra["actions"], rc["actions"])
+
+
+def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
+    def fail(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(gen.np, "savez_compressed", fail)
+    with pytest.raises(KeyboardInterrupt):
+        generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "x.npz", num_episodes=1,
+                                 max_episode_steps=5, progress=False)  # fmt: skip
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unsupported_and_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="cannot generate 'antmaze-large-navigate-v0'"):
+        generate_ogbench_dataset("antmaze-large-navigate-v0", tmp_path / "x.npz")
+    with pytest.raises(ValueError, match="must end in .npz"):
+        generate_ogbench_dataset("cube-single-play-v0", tmp_path / "x.h5", num_episodes=1)
+    assert gen.GenerationConfig.from_name("pointmaze-giant-navigate-v0").max_episode_steps == 2001
+    assert gen.GenerationConfig.from_name("cube-double-play-v0").noise == 0.1
+
+
+def test_cli_generate_info_convert(tmp_path, capsys):
+    out = tmp_path / "pointmaze-medium-navigate-v0.npz"
+    args = ["generate", "pointmaze-medium-navigate-v0", str(out), "--num-episodes", "2",
+            "--max-episode-steps", "30", "--workers", "1", "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    assert capsys.readouterr().out.split() == [str(out), str(out).replace(".npz", "-val.npz")]
+    assert main(["info", str(out), "--task", "pointmaze-medium-singletask-task1-v0"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["num_episodes"] == 2 and stats["episode_length_mean"] == 30
+    assert len(stats["action_mean"]) == 2 and 0.0 <= stats["success_rate_episodes"] <= 1.0
+    name = "pointmaze-medium-navigate-singletask-task1-v0"
+    assert main(["convert", name, "--dataset-path", str(out), "--cache-dir", str(tmp_path / "c")]) == 0
+    assert capsys.readouterr().out.split() == ["train:", "58", "transitions", "val:", "29", "transitions"]
