@@ -151,7 +151,7 @@ def make_env(env_name: str, **kwargs: object):
     """``gymnasium.make`` for an OGBench env (name registered on import of ``ogbench``).
 
     >>> make_env("pointmaze-medium-v0").unwrapped.maze_map.shape
-    (10, 10)
+    (8, 8)
     """
     import gymnasium
     import ogbench  # noqa: F401  (registers the environments)
