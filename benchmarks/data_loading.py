@@ -46,22 +46,25 @@ def make_file(out: Path, transitions: int, seed: int = 0) -> Path:
 
 
 def phase(path: Path, cache: Path, storage: str, samples: int) -> dict[str, float]:
-    """Load once (timed), then time ``samples`` batch-256 draws."""
+    """Load once (timed), then time ``samples`` batch-256 draws (best of 5 rounds)."""
     from torchrl_sorl.data import load_ogbench
 
     device = "cuda" if storage == "device" else None
     t0 = time.perf_counter()
     rb = load_ogbench(NAME, dataset_path=path, cache_dir=cache, storage=storage, device=device)
     load_s = time.perf_counter() - t0
-    rb.sample()
-    t0 = time.perf_counter()
-    for _ in range(samples):
-        batch = rb.sample()
-    if storage == "device":
-        import torch
+    rounds = []  # best of 5 rounds: these machines are shared and noisy
+    for _ in range(5):
+        rb.sample()
+        t0 = time.perf_counter()
+        for _ in range(samples // 5):
+            batch = rb.sample()
+        if storage == "device":
+            import torch
 
-        torch.cuda.synchronize()
-    sample_ms = (time.perf_counter() - t0) / samples * 1e3
+            torch.cuda.synchronize()
+        rounds.append((time.perf_counter() - t0) / (samples // 5) * 1e3)
+    sample_ms = min(rounds)
     assert batch.shape[0] == 256
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"transitions": len(rb), "load_s": load_s, "sample_ms": sample_ms, "peak_rss_mb": peak_mb}

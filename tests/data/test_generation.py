@@ -3,13 +3,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import ogbench
 import pytest
 
 from torchrl_sorl.data import generate_ogbench_dataset, load_ogbench
 from torchrl_sorl.data import generation as gen
 from torchrl_sorl.data.__main__ import main
 from torchrl_sorl.data.ogbench import quiet_ogbench
+
+ogbench = pytest.importorskip("ogbench")
 
 DTYPES = {"observations": np.float32, "actions": np.float32, "terminals": np.bool_,
           "qpos": np.float32, "qvel": np.float32, "button_states": np.int64}  # fmt: skip
@@ -88,6 +89,9 @@ def test_cli_generate_info_convert(tmp_path, capsys):
     stats = json.loads(capsys.readouterr().out)
     assert stats["num_episodes"] == 2 and stats["episode_length_mean"] == 30
     assert len(stats["action_mean"]) == 2 and 0.0 <= stats["success_rate_episodes"] <= 1.0
+    assert main(["compare", str(out), str(out)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0] == "| statistic | reference | candidate |" and "| action_std[1] |" in table[-1]
     name = "pointmaze-medium-navigate-singletask-task1-v0"
     assert main(["convert", name, "--dataset-path", str(out), "--cache-dir", str(tmp_path / "c")]) == 0
     assert capsys.readouterr().out.split() == ["train:", "58", "transitions", "val:", "29", "transitions"]

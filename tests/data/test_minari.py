@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import minari
 import numpy as np
 import pytest
 import torch
@@ -8,6 +7,8 @@ from tensordict.nn import TensorDictModule
 
 from torchrl_sorl.data import load_minari, make_minari_dataset
 from torchrl_sorl.data.validation import ACTION_CLIP
+
+minari = pytest.importorskip("minari")
 
 META = {"algorithm_name": "random", "author": "tests", "author_email": "tests@example.org",
         "code_permalink": "https://example.org/tests", "description": "test data"}  # fmt: skip

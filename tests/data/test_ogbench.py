@@ -4,7 +4,6 @@ import shutil
 import time
 
 import numpy as np
-import ogbench
 import pytest
 from tensordict import MemoryMappedTensor
 from torchrl.data.datasets import load_dataset
@@ -12,6 +11,8 @@ from torchrl.data.datasets import load_dataset
 from torchrl_sorl.data import OGBenchName, load_ogbench
 from torchrl_sorl.data.ogbench import make_env, quiet_ogbench
 from torchrl_sorl.data.validation import ACTION_CLIP
+
+ogbench = pytest.importorskip("ogbench")
 
 CUBE = "cube-single-play-singletask-task2-v0"
 MAZE = "pointmaze-medium-navigate-singletask-task1-v0"

@@ -1,4 +1,4 @@
-"""Command line: ``python -m torchrl_sorl.data {generate,info,convert} ...`` (see ``docs/data.md``).
+"""Command line: ``python -m torchrl_sorl.data {generate,info,compare,convert} ...`` (see ``docs/data.md``).
 
 >>> main(["generate", "pointmaze-medium-navigate-v0", "/tmp/pm.npz", "--num-episodes", "2"])  # doctest: +SKIP
 """
@@ -12,7 +12,7 @@ import os
 
 from torchrl_sorl.data.generation import generate_ogbench_dataset
 from torchrl_sorl.data.ogbench import OGBenchName, load_ogbench
-from torchrl_sorl.data.stats import npz_statistics
+from torchrl_sorl.data.stats import comparison_table, npz_statistics
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -35,6 +35,11 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="statistics of an OGBench .npz file")
     info.add_argument("path")
     info.add_argument("--task", help="single-task env for success rates, e.g. cube-single-singletask-task2-v0")
+
+    comp = sub.add_parser("compare", help="markdown table of two OGBench files' statistics")
+    comp.add_argument("reference")
+    comp.add_argument("candidate")
+    comp.add_argument("--task", help="single-task env for success rates")
 
     conv = sub.add_parser("convert", help="convert an OGBench file into the memmap cache")
     conv.add_argument("name", help="e.g. cube-single-play-singletask-task2-v0")
@@ -63,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
         print(*paths, sep="\n")
     elif args.command == "info":
         print(json.dumps(npz_statistics(args.path, args.task), indent=2))
+    elif args.command == "compare":
+        stats = [npz_statistics(p, args.task) for p in (args.reference, args.candidate)]
+        print(comparison_table(*stats, names=("reference", "candidate")))
     else:
         OGBenchName.parse(args.name)
         for split in ("train", "val"):

@@ -47,3 +47,21 @@ def npz_statistics(path: str | Path, task_env: str | None = None) -> dict[str, o
         stats["success_rate_states"] = float(success.mean())
         stats["success_rate_episodes"] = float(np.bincount(episode_of, weights=success).astype(bool).mean())
     return stats
+
+
+def comparison_table(a: dict[str, object], b: dict[str, object], names: tuple[str, str]) -> str:
+    """A markdown table comparing two :func:`npz_statistics` results side by side.
+
+    >>> s = {"num_episodes": 1, "episode_length_mean": 2.0, "action_mean": [0.0], "action_std": [1.0]}
+    >>> print(comparison_table(s, s, ("ref", "ours")).splitlines()[0])
+    | statistic | ref | ours |
+    """
+    rows = [f"| statistic | {names[0]} | {names[1]} |", "|---|---|---|"]
+    for key in ("num_episodes", "episode_length_mean", "success_rate_states", "success_rate_episodes",
+                "action_abs_ge_1_fraction"):  # fmt: skip
+        if key in a and key in b:
+            rows.append(f"| {key} | {a[key]:.4g} | {b[key]:.4g} |")
+    for key in ("action_mean", "action_std"):
+        for dim, (x, y) in enumerate(zip(a[key], b[key], strict=True)):
+            rows.append(f"| {key}[{dim}] | {x:.4f} | {y:.4f} |")
+    return "\n".join(rows)
