@@ -88,3 +88,10 @@ def test_bad_input_errors(change, match):
     change(a)
     with pytest.raises(ValueError, match=match):
         replay_buffer_from_arrays(**a)
+
+
+def test_device_storage_on_a_named_device():
+    rb = replay_buffer_from_arrays(**_arrays(), storage="device", device="cpu", batch_size=3)
+    assert rb.sample()["observation"].device == torch.device("cpu")
+    with pytest.raises(ValueError, match="needs storage='device'"):
+        replay_buffer_from_arrays(**_arrays(), device="cpu")
