@@ -67,7 +67,12 @@ def phase(path: Path, cache: Path, storage: str, samples: int) -> dict[str, floa
     sample_ms = min(rounds)
     assert batch.shape[0] == 256
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"transitions": len(rb), "load_s": load_s, "sample_ms": sample_ms, "peak_rss_mb": peak_mb}
+    return {
+        "transitions": len(rb),
+        "load_s": load_s,
+        "sample_ms": sample_ms,
+        "peak_rss_mb": peak_mb,
+    }
 
 
 def main() -> None:
@@ -83,18 +88,35 @@ def main() -> None:
         return
     t0 = time.perf_counter()
     make_file(args.out, args.transitions)
-    print(f"wrote {path} ({path.stat().st_size / 2**20:.0f} MiB) in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"wrote {path} ({path.stat().st_size / 2**20:.0f} MiB) in {time.perf_counter() - t0:.1f} s"
+    )
     subprocess.run(["rm", "-rf", str(cache)], check=True)
     import torch
 
     runs = [("first load (convert + cache) / memory", "memory"), ("cached / memory", "memory"),
             ("cached / memmap", "memmap")] + ([("cached / device", "device")] if torch.cuda.is_available() else [])  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    print("| run | transitions | load s | batch-256 sample ms | peak RSS MiB |\n|---|---|---|---|---|")
+    print(
+        "| run | transitions | load s | batch-256 sample ms | peak RSS MiB |\n|---|---|---|---|---|"
+    )
     for label, storage in runs:
-        cmd = [sys.executable, __file__, "--out", str(args.out), "--samples", str(args.samples), "--phase", storage]
-        r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout)
-        print(f"| {label} | {r['transitions']} | {r['load_s']:.2f} | {r['sample_ms']:.3f} | {r['peak_rss_mb']:.0f} |")
+        cmd = [
+            sys.executable,
+            __file__,
+            "--out",
+            str(args.out),
+            "--samples",
+            str(args.samples),
+            "--phase",
+            storage,
+        ]
+        r = json.loads(
+            subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+        )
+        print(
+            f"| {label} | {r['transitions']} | {r['load_s']:.2f} | {r['sample_ms']:.3f} | {r['peak_rss_mb']:.0f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -29,9 +29,13 @@ def test_round_trip_values_and_layout():
     td = rb.storage[:]
     assert len(rb) == 6
     np.testing.assert_array_equal(td["observation"].numpy(), a["observations"].astype(np.float32))
-    np.testing.assert_array_equal(td["next", "observation"].numpy(), a["next_observations"].astype(np.float32))
+    np.testing.assert_array_equal(
+        td["next", "observation"].numpy(), a["next_observations"].astype(np.float32)
+    )
     np.testing.assert_array_equal(td["action"].numpy(), a["actions"].astype(np.float32))
-    np.testing.assert_array_equal(td["next", "reward"].numpy()[:, 0], a["rewards"].astype(np.float32))
+    np.testing.assert_array_equal(
+        td["next", "reward"].numpy()[:, 0], a["rewards"].astype(np.float32)
+    )
     assert td["observation"].dtype == torch.float32 and td["next", "reward"].shape == (6, 1)
     assert td["next", "terminated"][:, 0].tolist() == a["terminated"].tolist()
     assert td["next", "done"][:, 0].tolist() == a["done"].tolist()
@@ -51,7 +55,9 @@ def test_memmap_storage(tmp_path):
     rb = replay_buffer_from_arrays(**_arrays(), storage="memmap", memmap_dir=tmp_path / "mm")
     assert isinstance(rb.storage._storage["observation"], MemoryMappedTensor)
     assert (tmp_path / "mm" / "meta.json").exists()
-    np.testing.assert_array_equal(rb.storage[:]["action"].numpy(), _arrays()["actions"].astype(np.float32))
+    np.testing.assert_array_equal(
+        rb.storage[:]["action"].numpy(), _arrays()["actions"].astype(np.float32)
+    )
 
 
 def test_device_storage_without_cuda_errors():
@@ -77,7 +83,10 @@ def test_actions_clipped_and_counted(caplog):
         (lambda a: a["observations"].__setitem__((1, 1), np.nan), "'observations'.*NaN/inf.*row 1"),
         (lambda a: a["rewards"].__setitem__(3, np.inf), "'rewards'.*NaN/inf"),
         (lambda a: a.update({k: v[:0] for k, v in a.items()}), "empty"),
-        (lambda a: a.update(next_observations=a["next_observations"][:, :2]), "'next_observations' has shape"),
+        (
+            lambda a: a.update(next_observations=a["next_observations"][:, :2]),
+            "'next_observations' has shape",
+        ),
         (lambda a: a.update(actions=a["actions"][:, 0]), "'actions' has shape"),
         (lambda a: a.update(done=np.zeros(6, bool)), "'terminated' is set where 'done' is not"),
         (lambda a: a.update(terminated=np.full(6, 2)), "only 0/1"),

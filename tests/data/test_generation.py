@@ -22,7 +22,9 @@ def _check_file(path, steps, episodes, keys):
     for key in keys:
         assert raw[key].dtype == DTYPES[key], key
         assert len(raw[key]) == steps * episodes
-    assert np.flatnonzero(raw["terminals"]).tolist() == [steps * (i + 1) - 1 for i in range(episodes)]
+    assert np.flatnonzero(raw["terminals"]).tolist() == [
+        steps * (i + 1) - 1 for i in range(episodes)
+    ]
     assert np.abs(raw["actions"]).max() <= 1.0
 
 
@@ -34,11 +36,17 @@ def test_tiny_cube_and_maze_files(cube_npz, maze_npz):
     assert not list(cube_npz.parent.glob(".*tmp"))
 
 
-@pytest.mark.parametrize(("dataset", "task"), [("puzzle-3x3-play-v0", "task4"), ("scene-play-v0", "task2")])
+@pytest.mark.parametrize(
+    ("dataset", "task"), [("puzzle-3x3-play-v0", "task4"), ("scene-play-v0", "task2")]
+)
 def test_button_envs_load_in_ogbench_and_ours(dataset, task, tmp_path):
     out = tmp_path / f"{dataset}.npz"
-    generate_ogbench_dataset(dataset, out, num_episodes=1, num_val_episodes=1, max_episode_steps=25, progress=False)
-    _check_file(out, 25, 1, ["observations", "actions", "terminals", "qpos", "qvel", "button_states"])
+    generate_ogbench_dataset(
+        dataset, out, num_episodes=1, num_val_episodes=1, max_episode_steps=25, progress=False
+    )
+    _check_file(
+        out, 25, 1, ["observations", "actions", "terminals", "qpos", "qvel", "button_states"]
+    )
     name = dataset.replace("-v0", f"-singletask-{task}-v0")
     with quiet_ogbench():
         _, train, _ = ogbench.make_env_and_datasets(name, dataset_path=str(out))
@@ -48,9 +56,19 @@ def test_button_envs_load_in_ogbench_and_ours(dataset, task, tmp_path):
 
 
 def test_same_data_for_any_worker_count(tmp_path):
-    kw = {"num_episodes": 3, "num_val_episodes": 1, "max_episode_steps": 40, "seed": 7, "progress": False}
-    a, _ = generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "a.npz", num_workers=1, **kw)
-    b, _ = generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "b.npz", num_workers=2, **kw)
+    kw = {
+        "num_episodes": 3,
+        "num_val_episodes": 1,
+        "max_episode_steps": 40,
+        "seed": 7,
+        "progress": False,
+    }
+    a, _ = generate_ogbench_dataset(
+        "pointmaze-medium-navigate-v0", tmp_path / "a.npz", num_workers=1, **kw
+    )
+    b, _ = generate_ogbench_dataset(
+        "pointmaze-medium-navigate-v0", tmp_path / "b.npz", num_workers=2, **kw
+    )
     c, _ = generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "c.npz", num_workers=1,
                                     **{**kw, "seed": 8})  # fmt: skip
     ra, rb, rc = np.load(a), np.load(b), np.load(c)
@@ -93,5 +111,14 @@ def test_cli_generate_info_convert(tmp_path, capsys):
     table = capsys.readouterr().out.splitlines()
     assert table[0] == "| statistic | reference | candidate |" and "| action_std[1] |" in table[-1]
     name = "pointmaze-medium-navigate-singletask-task1-v0"
-    assert main(["convert", name, "--dataset-path", str(out), "--cache-dir", str(tmp_path / "c")]) == 0
-    assert capsys.readouterr().out.split() == ["train:", "58", "transitions", "val:", "29", "transitions"]
+    assert (
+        main(["convert", name, "--dataset-path", str(out), "--cache-dir", str(tmp_path / "c")]) == 0
+    )
+    assert capsys.readouterr().out.split() == [
+        "train:",
+        "58",
+        "transitions",
+        "val:",
+        "29",
+        "transitions",
+    ]

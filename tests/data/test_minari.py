@@ -39,7 +39,8 @@ def test_round_trip_values_equal_minari(minari_root, tmp_path):
     actions = np.concatenate([e.actions for e in episodes]).astype(np.float32)
     np.testing.assert_array_equal(td["action"].numpy(), np.clip(actions, -ACTION_CLIP, ACTION_CLIP))
     np.testing.assert_array_equal(
-        td["next", "reward"].numpy()[:, 0], np.concatenate([e.rewards for e in episodes]).astype(np.float32)
+        td["next", "reward"].numpy()[:, 0],
+        np.concatenate([e.rewards for e in episodes]).astype(np.float32),
     )
     term = np.concatenate([e.terminations for e in episodes])
     trunc = np.concatenate([e.truncations for e in episodes])

@@ -84,7 +84,9 @@ def test_dataset_dir_layout_and_registry(cube_npz, tmp_path):
     for suffix in ("", "-val"):
         shutil.copy(cube_npz.with_name(f"cube-single-play-v0{suffix}.npz"), data_dir)
     rb = load_ogbench(CUBE, dataset_dir=data_dir, cache_dir=tmp_path / "c", batch_size=8)
-    rb2 = load_dataset(f"ogbench:{CUBE}", dataset_dir=data_dir, cache_dir=tmp_path / "c", batch_size=8)
+    rb2 = load_dataset(
+        f"ogbench:{CUBE}", dataset_dir=data_dir, cache_dir=tmp_path / "c", batch_size=8
+    )
     assert (rb.storage[:] == rb2.storage[:]).all()
     assert rb2.sample()["next", "reward"].shape == (8, 1)
 

@@ -20,7 +20,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    gen = sub.add_parser("generate", help="generate an OGBench dataset (+ -val.npz) with its oracles")
+    gen = sub.add_parser(
+        "generate", help="generate an OGBench dataset (+ -val.npz) with its oracles"
+    )
     gen.add_argument("dataset", help="e.g. cube-single-play-v0, pointmaze-medium-navigate-v0")
     gen.add_argument("out", help="output .npz path (the validation split goes to <out>-val.npz)")
     gen.add_argument("--num-episodes", type=int, help="train episodes (OGBench default: 1000)")
@@ -28,13 +30,17 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("--max-episode-steps", type=int, help="default: 1001 (pointmaze giant: 2001)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
-    gen.add_argument("--noise", type=float, help="action noise (OGBench: 0.1 manipulation, 0.5 pointmaze)")
+    gen.add_argument(
+        "--noise", type=float, help="action noise (OGBench: 0.1 manipulation, 0.5 pointmaze)"
+    )
     gen.add_argument("--noise-smoothing", type=float, help="plan-oracle noise smoothing (0.5)")
     gen.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     info = sub.add_parser("info", help="statistics of an OGBench .npz file")
     info.add_argument("path")
-    info.add_argument("--task", help="single-task env for success rates, e.g. cube-single-singletask-task2-v0")
+    info.add_argument(
+        "--task", help="single-task env for success rates, e.g. cube-single-singletask-task2-v0"
+    )
 
     comp = sub.add_parser("compare", help="markdown table of two OGBench files' statistics")
     comp.add_argument("reference")
@@ -43,7 +49,9 @@ def _parser() -> argparse.ArgumentParser:
 
     conv = sub.add_parser("convert", help="convert an OGBench file into the memmap cache")
     conv.add_argument("name", help="e.g. cube-single-play-singletask-task2-v0")
-    conv.add_argument("--dataset-path", help="the train .npz (default: ~/.ogbench/data/<dataset>.npz)")
+    conv.add_argument(
+        "--dataset-path", help="the train .npz (default: ~/.ogbench/data/<dataset>.npz)"
+    )
     conv.add_argument("--cache-dir")
     return parser
 
@@ -74,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         OGBenchName.parse(args.name)
         for split in ("train", "val"):
-            rb = load_ogbench(args.name, dataset_path=args.dataset_path, split=split, cache_dir=args.cache_dir)
+            rb = load_ogbench(
+                args.name, dataset_path=args.dataset_path, split=split, cache_dir=args.cache_dir
+            )
             print(f"{split}: {len(rb)} transitions")
     return 0
 

@@ -47,7 +47,9 @@ def _flag(value: ArrayLike | None, n: int, key: str, source: str) -> np.ndarray:
         return np.zeros(n, dtype=bool)
     array = _to_numpy(value).reshape(len(value), -1)
     if array.shape[1] != 1:
-        raise ValueError(f"{source}: key {key!r} has shape {tuple(np.shape(value))}, expected [N] or [N, 1]")
+        raise ValueError(
+            f"{source}: key {key!r} has shape {tuple(np.shape(value))}, expected [N] or [N, 1]"
+        )
     if not np.isin(array, (0, 1)).all():
         raise ValueError(f"{source}: key {key!r} must hold only 0/1 (or bool) values")
     return array[:, 0].astype(bool)
@@ -135,7 +137,9 @@ def transitions_to_tensordict(
     if "rewards" in arrays:
         reward = arrays["rewards"].reshape(n, -1)
         if reward.shape[1] != 1:
-            raise ValueError(f"{source}: key 'rewards' has shape {arrays['rewards'].shape}, expected [N] or [N, 1]")
+            raise ValueError(
+                f"{source}: key 'rewards' has shape {arrays['rewards'].shape}, expected [N] or [N, 1]"
+            )
         nxt["reward"] = f32(reward)
     return TensorDict(
         {

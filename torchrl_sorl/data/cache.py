@@ -24,14 +24,16 @@ logger = logging.getLogger(__name__)
 CACHE_VERSION = 1
 
 
-def default_cache_dir() -> Path:
-    """``$TORCHRL_SORL_CACHE`` or ``~/.cache/torchrl_sorl``.
+def cache_dir_for(source: str, cache_dir: str | Path | None = None) -> Path:
+    """``cache_dir`` if given, else ``$TORCHRL_SORL_CACHE/<source>`` or ``~/.cache/torchrl_sorl/<source>``.
 
-    >>> default_cache_dir().name in ("torchrl_sorl", os.environ.get("TORCHRL_SORL_CACHE", ""))
-    True
+    >>> cache_dir_for("ogbench", "/tmp/c").as_posix()
+    '/tmp/c'
     """
-    env = os.environ.get("TORCHRL_SORL_CACHE")
-    return Path(env).expanduser() if env else Path("~/.cache/torchrl_sorl").expanduser()
+    if cache_dir is not None:
+        return Path(cache_dir).expanduser()
+    root = os.environ.get("TORCHRL_SORL_CACHE", "~/.cache/torchrl_sorl")
+    return Path(root).expanduser() / source
 
 
 def cache_key(source: str | Path, **options: object) -> str:
@@ -43,7 +45,9 @@ def cache_key(source: str | Path, **options: object) -> str:
     path = Path(source).expanduser().resolve()
     stat = path.stat()
     payload = json.dumps(
-        [CACHE_VERSION, str(path), stat.st_size, stat.st_mtime_ns, options], sort_keys=True, default=str
+        [CACHE_VERSION, str(path), stat.st_size, stat.st_mtime_ns, options],
+        sort_keys=True,
+        default=str,
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 

@@ -69,7 +69,9 @@ class GenerationConfig:
                 f"({', '.join(MANIPULATION)}) and 'pointmaze-*-navigate-v0'"
             )
         defaults.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(dataset_name=dataset_name, env_name=env_name, dataset_type=dataset_type, **defaults)
+        return cls(
+            dataset_name=dataset_name, env_name=env_name, dataset_type=dataset_type, **defaults
+        )
 
     @property
     def is_maze(self) -> bool:
@@ -166,7 +168,9 @@ class _Worker:
     def _manip_episode(self, rng: np.random.Generator, seed: int | None) -> dict[str, np.ndarray]:
         env = self.env
         ob, info = env.reset(seed=seed)
-        low, high = next((v for k, v in CUBE_STACK_PROB.items() if k in self.config.env_name), (0.5, 0.5))
+        low, high = next(
+            (v for k, v in CUBE_STACK_PROB.items() if k in self.config.env_name), (0.5, 0.5)
+        )
         p_stack = rng.uniform(low, high) if low < high else low
         oracle = self.oracles[info["privileged/target_task"]]
         oracle.reset(ob, info)
@@ -188,7 +192,9 @@ class _Worker:
         env, base = self.env, self.env.unwrapped
         init_ij = self.cells[rng.integers(len(self.cells))]
         goal_ij = self.goal_cells[rng.integers(len(self.goal_cells))]
-        ob, _ = env.reset(seed=seed, options={"task_info": {"init_ij": init_ij, "goal_ij": goal_ij}})
+        ob, _ = env.reset(
+            seed=seed, options={"task_info": {"init_ij": init_ij, "goal_ij": goal_ij}}
+        )
         rows = _Rows(with_buttons=False)
         done = False
         while not done:
@@ -299,12 +305,17 @@ def generate_ogbench_dataset(
     (PosixPath('/tmp/pm.npz'), PosixPath('/tmp/pm-val.npz'))
     """
     config = GenerationConfig.from_name(
-        dataset_name, max_episode_steps=max_episode_steps, noise=noise, noise_smoothing=noise_smoothing
+        dataset_name,
+        max_episode_steps=max_episode_steps,
+        noise=noise,
+        noise_smoothing=noise_smoothing,
     )
     num_episodes = default_num_episodes(dataset_name) if num_episodes is None else num_episodes
     num_val = max(1, num_episodes // 10) if num_val_episodes is None else num_val_episodes
     if num_episodes < 1 or num_val < 1:
-        raise ValueError(f"need at least one train and one val episode, got {num_episodes}, {num_val}")
+        raise ValueError(
+            f"need at least one train and one val episode, got {num_episodes}, {num_val}"
+        )
     out_path = Path(out_path)
     if out_path.suffix != ".npz":
         raise ValueError(f"out_path must end in .npz, got {out_path}")

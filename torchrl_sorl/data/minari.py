@@ -21,7 +21,7 @@ from torchrl.data import TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from torchrl_sorl.data.arrays import StorageKind, buffer_from_tensordict, transitions_to_tensordict
-from torchrl_sorl.data.cache import cache_key, cached, default_cache_dir
+from torchrl_sorl.data.cache import cache_dir_for, cache_key, cached
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +63,9 @@ def minari_to_tensordict(dataset, *, clip: bool | None = None) -> TensorDict:
     source = f"minari dataset {dataset.spec.dataset_id!r}"
     if dataset.total_episodes == 0:
         raise ValueError(f"{source}: dataset is empty (0 episodes)")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next", "act", "rew", "term", "trunc", "ep")}
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("obs", "next", "act", "rew", "term", "trunc", "ep")
+    }
     for episode in dataset.iterate_episodes():
         obs = episode.observations
         if not isinstance(obs, np.ndarray):
@@ -125,10 +127,9 @@ def load_minari(
     if use_cache:
         metadata = Path(dataset.spec.data_path) / "metadata.json"
         key = cache_key(metadata, total_steps=dataset.total_steps, clip=clip)
-        directory = Path(cache_dir).expanduser() if cache_dir else default_cache_dir() / "minari"
         td = cached(
             lambda: minari_to_tensordict(dataset, clip=clip),
-            directory=directory,
+            directory=cache_dir_for("minari", cache_dir),
             name=dataset_id.replace("/", "_"),
             key=key,
         )

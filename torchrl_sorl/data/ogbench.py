@@ -29,7 +29,7 @@ from torchrl_sorl.data.arrays import (
     buffer_from_tensordict,
     transitions_to_tensordict,
 )
-from torchrl_sorl.data.cache import cache_key, cached, default_cache_dir
+from torchrl_sorl.data.cache import cache_dir_for, cache_key, cached
 from torchrl_sorl.data.validation import check_dims, check_finite, check_keys, check_lengths
 
 logger = logging.getLogger(__name__)
@@ -107,9 +107,13 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
         try:
             file = np.load(handle, allow_pickle=False)
         except _READ_ERRORS as err:
-            raise ValueError(f"{source}: cannot read file, not an npz or corrupt ({err!r})") from err
+            raise ValueError(
+                f"{source}: cannot read file, not an npz or corrupt ({err!r})"
+            ) from err
         if not isinstance(file, np.lib.npyio.NpzFile):
-            raise ValueError(f"{source}: holds a single array, expected an npz archive of named arrays")
+            raise ValueError(
+                f"{source}: holds a single array, expected an npz archive of named arrays"
+            )
         with file:
             check_keys(set(file.files), REQUIRED_KEYS, source=source)
             data = {}
@@ -117,7 +121,9 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
                 try:
                     data[key] = file[key]
                 except _READ_ERRORS as err:
-                    raise ValueError(f"{source}: cannot read key {key!r}, file truncated or corrupt ({err!r})") from err
+                    raise ValueError(
+                        f"{source}: cannot read key {key!r}, file truncated or corrupt ({err!r})"
+                    ) from err
     check_lengths(data, source=source)
     check_dims(data["observations"], 2, key="observations", source=source)
     check_dims(data["actions"], 2, key="actions", source=source)
@@ -143,7 +149,9 @@ def quiet_ogbench() -> Iterator[None]:
     ...     pass
     """
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*precision lowered by casting", category=UserWarning)
+        warnings.filterwarnings(
+            "ignore", message=".*precision lowered by casting", category=UserWarning
+        )
         yield
 
 
@@ -170,7 +178,9 @@ def relabel(env_name: str, data: dict[str, np.ndarray], env=None) -> tuple[np.nd
     """
     from ogbench.relabel_utils import relabel_dataset
 
-    needed = ["qpos", "button_states"] if ("scene" in env_name or "puzzle" in env_name) else ["qpos"]
+    needed = (
+        ["qpos", "button_states"] if ("scene" in env_name or "puzzle" in env_name) else ["qpos"]
+    )
     check_keys(data, needed, source=f"relabelling for {env_name}")
     env = make_env(env_name) if env is None else env
     out = {k: data[k] for k in needed}
@@ -250,8 +260,7 @@ def load_ogbench(
 
     if use_cache:
         key = cache_key(path, env=parsed.env)
-        directory = Path(cache_dir).expanduser() if cache_dir else default_cache_dir() / "ogbench"
-        td = cached(build, directory=directory, name=path.stem, key=key)
+        td = cached(build, directory=cache_dir_for("ogbench", cache_dir), name=path.stem, key=key)
     else:
         td = build()
     logger.info("%s (%s): %d transitions from %s", name, split, td.shape[0], path)
@@ -266,11 +275,12 @@ def register() -> bool:
     """
     with warnings.catch_warnings():
         # torchrl 0.15's own collectors (imported by its datasets) warn about their own base class.
-        warnings.filterwarnings("ignore", message=".*WeightUpdaterBase is deprecated", category=DeprecationWarning)
+        warnings.filterwarnings(
+            "ignore", message=".*WeightUpdaterBase is deprecated", category=DeprecationWarning
+        )
         try:
             from torchrl.data.datasets import register_dataset
         except ImportError:
             return False
     register_dataset("ogbench", load_ogbench, replace=True)
     return True
-

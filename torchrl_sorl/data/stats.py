@@ -45,7 +45,9 @@ def npz_statistics(path: str | Path, task_env: str | None = None) -> dict[str, o
         episode_of = np.repeat(np.arange(len(ends)), lengths)
         stats["task"] = task_env
         stats["success_rate_states"] = float(success.mean())
-        stats["success_rate_episodes"] = float(np.bincount(episode_of, weights=success).astype(bool).mean())
+        stats["success_rate_episodes"] = float(
+            np.bincount(episode_of, weights=success).astype(bool).mean()
+        )
     return stats
 
 
