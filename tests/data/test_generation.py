@@ -95,6 +95,8 @@ def test_unsupported_and_bad_arguments(tmp_path):
         generate_ogbench_dataset("cube-single-play-v0", tmp_path / "x.h5", num_episodes=1)
     assert gen.GenerationConfig.from_name("pointmaze-giant-navigate-v0").max_episode_steps == 2001
     assert gen.GenerationConfig.from_name("cube-double-play-v0").noise == 0.1
+    assert gen.GenerationConfig.from_name("pointmaze-large-navigate-v0").noise == 0.5
+    assert gen.default_num_episodes("puzzle-4x6-play-v0") == 5000
 
 
 def test_cli_generate_info_convert(tmp_path, capsys):

@@ -4,8 +4,9 @@ Procedure and defaults follow the OGBench authors' ``data_gen_scripts`` (``gener
 ``generate_locomaze.py`` and ``commands.sh`` of ogbench 1.2.2):
 
 * manipulation ``play`` (cube-*, scene, puzzle-*): plan oracles with action noise 0.1 and noise
-  smoothing 0.5, a new task whenever the oracle finishes one, 1000 episodes of 1001 steps; scene
-  episodes where the cube leaves the visible area are redrawn;
+  smoothing 0.5, a new task whenever the oracle finishes one, 1000 episodes of 1001 steps (3000
+  or 5000 for the larger cube and puzzle sets); scene episodes where the cube leaves the visible
+  area are redrawn;
 * pointmaze ``navigate``: unit direction to the env's oracle subgoal plus Gaussian noise (0.5 in
   ``commands.sh``; the script's flag default is 0.2), clipped to [-1, 1], a new vertex-cell goal each
   time the current one is reached, 1000 episodes of 1001 steps (giant: 500 of 2001);
@@ -78,13 +79,19 @@ class GenerationConfig:
         return self.env_name.startswith("pointmaze")
 
 
+#: Episode counts that differ from 1000 in OGBench's ``commands.sh``.
+NUM_EPISODES = {"cube-triple-play-v0": 3000, "cube-quadruple-play-v0": 5000,
+                "puzzle-4x5-play-v0": 3000, "puzzle-4x6-play-v0": 5000,
+                "pointmaze-giant-navigate-v0": 500}  # fmt: skip
+
+
 def default_num_episodes(dataset_name: str) -> int:
     """OGBench's episode count for a dataset (``commands.sh``).
 
-    >>> default_num_episodes("pointmaze-giant-navigate-v0")
-    500
+    >>> default_num_episodes("pointmaze-giant-navigate-v0"), default_num_episodes("scene-play-v0")
+    (500, 1000)
     """
-    return 500 if "giant" in dataset_name.split("-") else 1000
+    return NUM_EPISODES.get(dataset_name, 1000)
 
 
 def _make_env(config: GenerationConfig):
