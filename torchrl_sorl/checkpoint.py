@@ -187,15 +187,23 @@ def load_checkpoint(
     path = Path(path)
     state = _safe_load(path, map_location)
     if expected:
-        found = {key: state[key] for key in expected if key in state}
-        problems = _mismatches(dict(expected), found, "")
-        if problems:
-            shown = "\n  ".join(problems[:10])
-            more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
-            raise CheckpointMismatchError(
-                f"refusing to resume from {path}: it was written by a different run:\n  {shown}{more}"
-            )
+        verify_checkpoint(state, expected, source=path)
     return state
+
+
+def verify_checkpoint(state: Mapping[str, Any], expected: Mapping[str, Any], *, source: Any = "checkpoint") -> None:
+    """Raise :class:`CheckpointMismatchError` unless every entry of ``expected`` equals ``state``'s.
+
+    >>> verify_checkpoint({"task": "a"}, {"task": "a"})
+    """
+    found = {key: state[key] for key in expected if key in state}
+    problems = _mismatches(dict(expected), found, "")
+    if problems:
+        shown = "\n  ".join(problems[:10])
+        more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
+        raise CheckpointMismatchError(
+            f"refusing to use {source}: it was written by a different run:\n  {shown}{more}"
+        )
 
 
 def capture_rng_state() -> dict[str, Any]:

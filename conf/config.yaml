@@ -1,0 +1,70 @@
+# SORL offline training (examples/sorl/train.py). Reference defaults from SORL.md; the embedded default task
+# (task=default) is sized to learn on a 2-core CPU in about 15 minutes.
+defaults:
+  - task: default
+  - network: small
+  - _self_
+
+seed: 0
+device: cpu
+resume: false
+output_dir: ${hydra:runtime.output_dir}
+
+loss:
+  discount: 0.99
+  q_agg: mean
+  q_loss_coef: 100.0
+  bc_flow_coef: 10.0
+  consistency_coef: 10.0
+  denoise_timesteps: 8
+  max_k_backprop: 8
+  normalize_q_loss: true
+  detach_next_action: true   # false reproduces the reference's critic-gradient leak into the actor
+  num_qvalue_nets: 2
+
+optim:
+  lr: 1.0e-4
+  grad_clip_norm: 1.0
+  tau: 0.005
+  batch_size: 256
+  gradient_steps: 1000000
+
+replay_buffer:
+  storage: memory   # memory | memmap | device
+
+eval:
+  interval: 100000   # 0 disables periodic evaluation
+  final: true
+  num_episodes: 50
+  num_envs: 10
+  num_steps: 8       # Euler steps M of the evaluated policy
+  num_samples: 1     # best-of-N
+  sweep:
+    enabled: true
+    num_steps: [1, 2, 4, 8, 16]
+    num_samples: [1, 4, 16, 32]
+    num_episodes: 50
+
+checkpoint:
+  interval: 50000
+  keep_last: 3
+  fingerprint_rows: null   # null hashes every transition
+
+compile:
+  enabled: false
+
+logger:
+  backend: csv        # csv | tensorboard | wandb | mlflow | "" (none)
+  project_name: torchrl_sorl
+  exp_name: null
+  log_interval: 1000
+  progress: true
+
+hydra:
+  run:
+    dir: outputs/${task.name}/seed${seed}
+  sweep:
+    dir: multirun/${task.name}
+    subdir: seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,20 @@
+# @package _global_
+# cube-single-play-singletask-task1-v0 with the SORL reference hyperparameters (SORL.md, per-environment settings).
+defaults:
+  - override /network: reference
+
+task:
+  name: cube-single-play-singletask-task1-v0
+  dataset_dir: ${oc.env:OGBENCH_DATA_DIR,~/.ogbench/data}
+  download: false
+  generate:   # task.generate.enabled=true makes the dataset locally with OGBench's oracles instead
+    enabled: false
+    num_episodes: null   # OGBench's default (1000 episodes of 1001 steps)
+    max_episode_steps: null
+    seed: 0
+    num_workers: 2
+
+loss:
+  discount: 0.99
+  q_agg: mean
+  q_loss_coef: 10.0

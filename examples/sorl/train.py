@@ -1,0 +1,33 @@
+"""Train SORL offline on an OGBench task, evaluate it, and write the test-time scaling report.
+
+    python examples/sorl/train.py                                   # embedded default (CPU, ~15 min)
+    python examples/sorl/train.py task=cube-single-play-singletask-task2 seed=3
+    python examples/sorl/train.py -m seed=0,1,2                     # multirun, local launcher
+    python examples/sorl/train.py resume=true                       # continue from the last checkpoint
+
+Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut Models", arXiv 2505.22866.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_sorl.trainer.loop import train
+
+log = logging.getLogger(__name__)
+
+
+@hydra.main(config_path="../../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    summary = train(OmegaConf.to_container(cfg, resolve=True))
+    log.info("final evaluation (M=%s, N=%s): %s", cfg.eval.num_steps, cfg.eval.num_samples, summary["eval"])
+    if "report" in summary:
+        print(summary["report"]["markdown"].read_text())
+        log.info("scaling report: %s", {k: str(v) for k, v in summary["report"].items()})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""The Hydra trainer end to end on a tiny locally generated OGBench pointmaze dataset (real env, real data)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from torchrl_sorl.checkpoint import (
+    CheckpointMismatchError,
+    NonFiniteLossError,
+    latest_checkpoint,
+    load_checkpoint,
+)
+from torchrl_sorl.trainer.loop import train
+
+ROOT = Path(__file__).resolve().parents[2]
+CONF = ROOT / "conf"
+TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml"))
+
+
+def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12) -> list[str]:
+    return [
+        f"output_dir={out_dir}",
+        f"task.dataset_dir={data_dir}",
+        "task.generate.num_episodes=2",
+        "task.generate.max_episode_steps=60",
+        "task.generate.num_workers=1",
+        "network.actor_hidden=[16]",
+        "network.critic_hidden=[16]",
+        f"optim.gradient_steps={steps}",
+        "optim.batch_size=32",
+        "eval.interval=0",
+        "eval.num_episodes=1",
+        "eval.num_envs=1",
+        "eval.sweep.num_steps=[1,2]",
+        "eval.sweep.num_samples=[1,2]",
+        "eval.sweep.num_episodes=1",
+        "checkpoint.interval=4",
+        "checkpoint.keep_last=2",
+        "logger.log_interval=4",
+        "logger.progress=false",
+    ]
+
+
+def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("data")
+
+
+def test_every_task_config_composes_and_its_environment_is_created():
+    from torchrl_sorl.data import OGBenchName
+    from torchrl_sorl.evaluation import make_ogbench_env
+
+    assert len(TASKS) == 8 * 5 + 4 * 5 + 1
+    families = {}
+    for task in TASKS:
+        cfg = compose_cfg([f"task={task}", "output_dir=/tmp/unused"])
+        OGBenchName.parse(cfg["task"]["name"])
+        families.setdefault(cfg["task"]["name"].split("-singletask")[0], cfg)
+        if task != "default":
+            assert cfg["network"]["actor_hidden"] == [512] * 4  # paper tasks use the reference networks
+    assert compose_cfg(["task=antmaze-giant-navigate-singletask-task3", "output_dir=/x"])["loss"]["discount"] == 0.995
+    assert compose_cfg(["task=cube-double-play-singletask-task1", "output_dir=/x"])["loss"]["q_loss_coef"] == 50.0
+    assert compose_cfg(["task=antmaze-large-navigate-singletask-task1", "output_dir=/x"])["loss"]["q_agg"] == "min"
+    for task in TASKS:
+        name = compose_cfg([f"task={task}", "output_dir=/x"])["task"]["name"]
+        env = make_ogbench_env(name)
+        assert env.reset()["observation"].dtype == torch.float32
+        env.close()
+
+
+def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_path):
+    summary = train(compose_cfg(tiny_overrides(data_dir, tmp_path)))
+    assert summary["step"] == 12
+    checkpoints = sorted((tmp_path / "checkpoints").glob("step_*.pt"))
+    assert [p.name for p in checkpoints] == ["step_0000000008.pt", "step_0000000012.pt"]  # keep_last=2
+    state = load_checkpoint(checkpoints[-1])
+    assert state["step"] == 12 and state["task"] == "pointmaze-medium-navigate-singletask-task1-v0"
+    assert 0.0 <= summary["eval"]["eval/success_rate"] <= 1.0
+    assert len(summary["sweep"]) == 4
+    for key in ("csv", "markdown", "steps_plot", "latency_plot"):
+        assert summary["report"][key].is_file()
+    scalars = list((tmp_path / "logs").rglob("*.csv"))
+    names = {p.stem for p in scalars}
+    assert {"critic_loss", "actor_loss_q", "time_updates_per_s"} <= names or any("critic" in n for n in names)
+
+
+def _params(path: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path)["loss"]
+
+
+def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    overrides = ["eval.interval=4", "eval.sweep.enabled=false", "eval.final=false"]
+    train(compose_cfg(tiny_overrides(data_dir, straight, steps=16) + overrides))
+    train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8) + overrides))
+    train(compose_cfg(tiny_overrides(data_dir, resumed, steps=16) + overrides + ["resume=true"]))
+    a, b = _params(latest_checkpoint(straight)), _params(latest_checkpoint(resumed))
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_resume_refuses_a_checkpoint_of_other_networks(data_dir, tmp_path):
+    train(compose_cfg(tiny_overrides(data_dir, tmp_path, steps=4) + ["eval.sweep.enabled=false", "eval.final=false"]))
+    bigger = tiny_overrides(data_dir, tmp_path, steps=8) + ["network.actor_hidden=[32]", "resume=true"]
+    with pytest.raises(CheckpointMismatchError, match="parameter_shapes"):
+        train(compose_cfg(bigger))
+
+
+def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_dir, tmp_path):
+    overrides = tiny_overrides(data_dir, tmp_path, steps=400) + ["optim.lr=1e30", "optim.grad_clip_norm=null"]
+    with pytest.raises(NonFiniteLossError, match=r"non-finite loss at step \d+: (critic|actor)/loss"):
+        train(compose_cfg(overrides))
+    last = latest_checkpoint(tmp_path / "checkpoints")
+    if last is not None:  # whatever was saved before the failure is intact and finite
+        state = load_checkpoint(last)
+        assert all(torch.isfinite(v).all() for v in state["loss"].values() if v.is_floating_point())
+
+
+def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
+    out = tmp_path / "run"
+    overrides = tiny_overrides(data_dir, out, steps=4)
+    train_run = subprocess.run(
+        [sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides, f"hydra.run.dir={out}"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert train_run.returncode == 0, train_run.stderr[-3000:]
+    assert "success" in train_run.stdout
+    checkpoint = latest_checkpoint(out / "checkpoints")
+    evaluate_run = subprocess.run(
+        [
+            sys.executable, str(ROOT / "examples/sorl/evaluate.py"), f"checkpoint={checkpoint}",
+            f"output_dir={tmp_path / 'eval'}", f"hydra.run.dir={tmp_path / 'eval'}", "num_envs=1",
+            "sweep.num_steps=[1,4]", "sweep.num_samples=[1,3]", "sweep.num_episodes=1",
+        ],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert evaluate_run.returncode == 0, evaluate_run.stderr[-3000:]
+    assert (tmp_path / "eval" / "scaling.csv").is_file()

@@ -1,0 +1,110 @@
+"""Build SORL's networks and loss from a config, and find or make the task's dataset."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from torchrl.data import TensorDictReplayBuffer, TensorSpec
+
+from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
+from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
+from torchrl_sorl.objectives import SORLLoss
+
+__all__ = ["build_loss", "dataset_path", "load_task_dataset"]
+
+log = logging.getLogger(__name__)
+
+# OGBench datasets whose generators ship inside the ``ogbench`` package (ant/humanoid need downloaded experts)
+GENERATABLE_PREFIXES = ("cube-", "scene-", "puzzle-", "pointmaze-")
+
+
+def build_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any], loss: Mapping[str, Any]) -> SORLLoss:
+    """``SORLLoss`` with the shortcut actor and critic ensemble described by the ``network``/``loss`` configs.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> spec = Bounded(-1, 1, shape=(2,))
+        >>> net = {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False, "critic_layer_norm": True}
+        >>> cfg = {"num_qvalue_nets": 2, "discount": 0.99, "q_agg": "mean", "q_loss_coef": 100.0,
+        ...        "bc_flow_coef": 10.0, "consistency_coef": 10.0, "denoise_timesteps": 8, "max_k_backprop": 8,
+        ...        "normalize_q_loss": True, "detach_next_action": True}
+        >>> build_loss(3, spec, net, cfg).k_values
+        [1, 2, 4, 8]
+    """
+    action_dim = action_spec.shape[-1]
+    actor = ShortcutActor(
+        ShortcutNet(obs_dim, action_dim, hidden_sizes=tuple(network["actor_hidden"]),
+                    layer_norm=network["actor_layer_norm"]),
+        spec=action_spec,
+        num_steps=int(loss["max_k_backprop"]),
+    )
+    critics = make_sorl_critic(
+        obs_dim, action_dim, num_qvalue_nets=int(loss["num_qvalue_nets"]),
+        hidden_sizes=tuple(network["critic_hidden"]), layer_norm=network["critic_layer_norm"],
+    )
+    sorl = SORLLoss(
+        actor,
+        critics,
+        denoise_timesteps=int(loss["denoise_timesteps"]),
+        max_k_backprop=int(loss["max_k_backprop"]),
+        bc_flow_coef=float(loss["bc_flow_coef"]),
+        consistency_coef=float(loss["consistency_coef"]),
+        q_loss_coef=float(loss["q_loss_coef"]),
+        q_agg=loss["q_agg"],
+        normalize_q_loss=bool(loss["normalize_q_loss"]),
+        detach_next_action=bool(loss["detach_next_action"]),
+    )
+    sorl.make_value_estimator(gamma=float(loss["discount"]))
+    return sorl
+
+
+def dataset_path(task: Mapping[str, Any]) -> Path:
+    """The task's ``.npz``: ``<dataset_dir>/<dataset>.npz``, or for a locally generated one
+    ``<dataset_dir>/<dataset>-<episodes>ep-<steps>steps-seed<seed>/<dataset>.npz`` (a change of generation
+    settings never reuses a stale file).
+
+    Examples:
+        >>> dataset_path({"name": "cube-single-play-singletask-task2-v0", "dataset_dir": "/d"}).as_posix()
+        '/d/cube-single-play-v0.npz'
+    """
+    dataset = OGBenchName.parse(task["name"]).dataset
+    root = Path(task["dataset_dir"]).expanduser()
+    generate = task.get("generate") or {}
+    if not generate.get("enabled", False):
+        return root / f"{dataset}.npz"
+    episodes = generate.get("num_episodes") or "default"
+    steps = generate.get("max_episode_steps") or "default"
+    return root / f"{dataset}-{episodes}ep-{steps}steps-seed{int(generate.get('seed', 0))}" / f"{dataset}.npz"
+
+
+def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str, device=None) -> TensorDictReplayBuffer:
+    """The task's transitions as a replay buffer; generates the dataset locally once if allowed and missing.
+
+    ``task.generate`` (``num_episodes``, ``max_episode_steps``, ``seed``, ``num_workers``) makes the dataset with
+    OGBench's own oracles when the file is absent; ``task.download=true`` fetches the official file instead.
+    """
+    path = dataset_path(task)
+    dataset = OGBenchName.parse(task["name"]).dataset
+    generate = task.get("generate") or {}
+    if not path.is_file() and generate.get("enabled", False):
+        if not dataset.startswith(GENERATABLE_PREFIXES):
+            raise ValueError(
+                f"{dataset} cannot be generated here (its data comes from trained experts); "
+                f"download it (task.download=true) or put {path.name} in {path.parent}."
+            )
+        log.info("generating %s into %s (once; cached afterwards)", dataset, path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        generate_ogbench_dataset(
+            dataset, path,
+            num_episodes=generate.get("num_episodes"),
+            max_episode_steps=generate.get("max_episode_steps"),
+            seed=int(generate.get("seed", 0)),
+            num_workers=int(generate.get("num_workers", 1)),
+        )
+    return load_ogbench(
+        task["name"], dataset_path=path, storage=storage, device=device, batch_size=batch_size,
+        download=bool(task.get("download", False)),
+    )

@@ -1,0 +1,206 @@
+"""The offline SORL training loop behind ``examples/sorl/train.py``.
+
+dataset -> replay buffer -> SORLLoss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation.
+Espinosa-Dice et al., arXiv 2505.22866.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.record.loggers import Logger, generate_exp_name, get_logger
+from tqdm import tqdm
+
+from torchrl_sorl.checkpoint import (
+    capture_rng_state,
+    check_finite,
+    checkpoint_path,
+    dataset_fingerprint,
+    latest_checkpoint,
+    load_checkpoint,
+    parameter_shapes,
+    restore_rng_state,
+    rotate_checkpoints,
+    save_checkpoint,
+)
+from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env
+from torchrl_sorl.modules import BestOfNActor
+from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
+from torchrl_sorl.trainer.builders import build_loss, load_task_dataset
+from torchrl_sorl.trainer.update import SORLUpdater
+
+__all__ = ["train", "make_policy", "run_identity"]
+
+log = logging.getLogger(__name__)
+
+
+def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
+    """The trained actor with ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
+
+    Examples:
+        >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
+    """
+    actor = loss.actor_network
+    actor.num_steps = num_steps
+    if num_samples == 1:
+        return actor
+    return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
+
+
+def run_identity(cfg: Mapping[str, Any], loss: SORLLoss, data_fingerprint: str) -> dict[str, Any]:
+    """What a checkpoint must match to be resumed or evaluated: task, dataset and parameter shapes."""
+    return {
+        "task": cfg["task"]["name"],
+        "dataset_fingerprint": data_fingerprint,
+        "parameter_shapes": parameter_shapes({"loss": loss}),
+    }
+
+
+def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
+    backend = cfg["logger"]["backend"]
+    if not backend:
+        return None
+    exp_name = cfg["logger"].get("exp_name") or generate_exp_name("SORL", cfg["task"]["name"])
+    kwargs = {"project": cfg["logger"]["project_name"]} if backend == "wandb" else {}
+    return get_logger(backend, logger_name=str(out_dir / "logs"), experiment_name=exp_name, **kwargs)
+
+
+def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None:
+    if logger is not None:
+        for name, value in metrics.items():
+            logger.log_scalar(name, float(value), step=step)
+
+
+def _evaluate(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
+    previous = loss.actor_network.num_steps
+    policy = make_policy(loss, int(cfg_eval["num_steps"]), int(cfg_eval["num_samples"]))
+    start = time.perf_counter()
+    result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
+    loss.actor_network.num_steps = previous
+    metrics = {f"eval/{k}": float(v) for k, v in result.items()}
+    metrics["time/eval_s"] = time.perf_counter() - start
+    return metrics
+
+
+def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, identity: Mapping,
+          keep_last: int) -> Path:
+    path = save_checkpoint(
+        checkpoint_path(path_dir, step),
+        {
+            "step": step,
+            "loss": loss.state_dict(),
+            "optimizers": updater.state_dict(),
+            "rng": capture_rng_state(),
+            "config": dict(cfg),
+            **identity,
+        },
+    )
+    rotate_checkpoints(path_dir, keep_last)
+    return path
+
+
+def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """Train SORL offline on ``cfg.task``'s dataset, evaluate in its OGBench env, write the scaling report.
+
+    ``cfg`` is the resolved Hydra config as plain containers (see ``conf/config.yaml``). Returns a summary
+    with the final evaluation, the sweep rows and the output paths.
+    """
+    out_dir = Path(cfg["output_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seed = int(cfg["seed"])
+    torch.manual_seed(seed)
+    device = torch.device(cfg["device"])
+    optim = cfg["optim"]
+
+    buffer = load_task_dataset(
+        cfg["task"], batch_size=int(optim["batch_size"]), storage=cfg["replay_buffer"]["storage"],
+        device=device if cfg["replay_buffer"]["storage"] == "device" else None,
+    )
+    data = buffer[:]
+    fingerprint = dataset_fingerprint(data, sample_rows=cfg["checkpoint"].get("fingerprint_rows"))
+    env = make_ogbench_env(cfg["task"]["name"], num_envs=int(cfg["eval"]["num_envs"]), seed=seed)
+    obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
+    loss = build_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
+    updater = SORLUpdater(
+        loss, lr=float(optim["lr"]), grad_clip_norm=optim["grad_clip_norm"], tau=float(optim["tau"]),
+        compile=bool(cfg["compile"]["enabled"]),
+    )
+    identity = run_identity(cfg, loss, fingerprint)
+    ckpt_dir = out_dir / "checkpoints"
+    start_step = 0
+    if cfg["resume"]:
+        latest = latest_checkpoint(ckpt_dir)
+        if latest is None:
+            log.info("resume=true but no checkpoint in %s: starting from scratch", ckpt_dir)
+        else:
+            state = load_checkpoint(latest, expected=identity)
+            loss.load_state_dict(state["loss"])
+            updater.load_state_dict(state["optimizers"])
+            restore_rng_state(state["rng"])
+            start_step = int(state["step"])
+            log.info("resumed from %s at step %d", latest, start_step)
+
+    logger = _make_logger(cfg, out_dir)
+    total = int(optim["gradient_steps"])
+    log_every = int(cfg["logger"]["log_interval"])
+    ckpt_every = int(cfg["checkpoint"]["interval"])
+    eval_every = int(cfg["eval"]["interval"])
+    keep_last = int(cfg["checkpoint"]["keep_last"])
+    eval_metrics: dict[str, float] = {}
+    progress = tqdm(range(start_step, total), initial=start_step, total=total, desc="SORL",
+                    disable=not cfg["logger"].get("progress", True))
+    window_start, window_steps = time.perf_counter(), 0
+    for step in progress:
+        batch = buffer.sample().to(device)
+        metrics = updater.step(batch)
+        done = step + 1
+        window_steps += 1
+        check_finite({k: v for k, v in metrics.items() if k.endswith("loss") or "/loss_" in k}, step=done)
+        if done % log_every == 0 or done == total:
+            rate = window_steps / (time.perf_counter() - window_start)
+            scalars = {k: float(v) for k, v in metrics.items()}
+            scalars["time/updates_per_s"] = rate
+            _log(logger, scalars, done)
+            progress.set_postfix(q=f"{scalars['critic/q_data_mean']:.2f}", ups=f"{rate:.1f}")
+            window_start, window_steps = time.perf_counter(), 0
+        if eval_every > 0 and done % eval_every == 0 and done != total:
+            eval_metrics = _evaluate(loss, env, cfg["eval"], seed)
+            _log(logger, eval_metrics, done)
+            log.info("step %d: %s", done, eval_metrics)
+        if ckpt_every > 0 and done % ckpt_every == 0:
+            _save(ckpt_dir, done, loss, updater, cfg, identity, keep_last)
+    if start_step < total:
+        _save(ckpt_dir, total, loss, updater, cfg, identity, keep_last)
+    summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir)}
+    if cfg["eval"]["final"]:
+        eval_metrics = _evaluate(loss, env, cfg["eval"], seed)
+        _log(logger, eval_metrics, total)
+        log.info("final evaluation: %s", eval_metrics)
+    summary["eval"] = eval_metrics
+    sweep = cfg["eval"]["sweep"]
+    if sweep["enabled"]:
+        summary["sweep"], summary["report"] = scaling_sweep(loss, env, sweep, seed, out_dir / "scaling", cfg)
+    env.close()
+    return summary
+
+
+def scaling_sweep(loss: SORLLoss, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
+                  cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
+    """Steps x best-of-N sweep of the trained policy; CSV, markdown table and plots in ``out_dir``."""
+    previous = loss.actor_network.num_steps
+    rows = run_scaling_sweep(
+        lambda m, n: make_policy(loss, m, n), env,
+        num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
+        num_episodes=int(sweep["num_episodes"]), seed=seed,
+        extra={"max_k_backprop": int(cfg["loss"]["max_k_backprop"]), "q_loss_coef": float(cfg["loss"]["q_loss_coef"])},
+    )
+    loss.actor_network.num_steps = previous
+    report = write_scaling_report(rows, out_dir, title=f"SORL on {cfg['task']['name']}")
+    return rows, report
