@@ -1,9 +1,9 @@
 # SORL offline training (examples/sorl/train.py). Reference defaults from SORL.md; the embedded default task
 # (task=default) is sized to learn on a 2-core CPU in about 15 minutes.
 defaults:
+  - _self_          # first, so that a task config's values override these defaults
   - task: default
   - network: small
-  - _self_
 
 seed: 0
 device: cpu

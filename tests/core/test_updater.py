@@ -26,7 +26,7 @@ def test_one_update_moves_every_network_and_target():
     for name, p in loss.named_parameters():
         if name.endswith("weight"):
             assert not torch.equal(before[name], p), name
-    for old, new in zip(targets, (loss.target_actor_network_params, loss.target_qvalue_network_params)):
+    for old, new in zip(targets, (loss.target_actor_network_params, loss.target_qvalue_network_params), strict=True):
         assert any(not torch.equal(old[k], new[k]) for k in old.keys(True, True))
     assert {"critic/loss", "critic/q_data_mean", "actor/loss", "actor/loss_q", "actor/flow_mse"} <= set(metrics.keys())
     assert all(torch.isfinite(v) for v in metrics.values())
