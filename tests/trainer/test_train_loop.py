@@ -149,3 +149,25 @@ def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
     )
     assert evaluate_run.returncode == 0, evaluate_run.stderr[-3000:]
     assert (tmp_path / "eval" / "scaling.csv").is_file()
+
+
+def test_extrapolation_report_combines_runs(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("combine_reports", ROOT / "examples/sorl/combine_reports.py")
+    combine = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(combine)
+    from torchrl_sorl.scaling import write_scaling_report
+
+    paths = []
+    for k_backprop in (1, 8):
+        rows = [
+            {"max_k_backprop": k_backprop, "num_steps": m, "num_samples": n, "success_rate": 0.1 * m * n / k_backprop,
+             "latency_ms_per_state": 0.1 * m * n}
+            for m in (1, 2, 4) for n in (1, 4)
+        ]
+        paths.append(write_scaling_report(rows, tmp_path / f"k{k_backprop}")["csv"])
+    report = combine.main([*map(str, paths), "--out", str(tmp_path / "combined")])
+    text = report["markdown"].read_text()
+    assert report["steps_plot"].is_file() and "max_k_backprop" in text
+    assert len(combine.read_rows(paths)) == 12
