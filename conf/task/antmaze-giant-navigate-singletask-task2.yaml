@@ -5,7 +5,7 @@ defaults:
 
 task:
   name: antmaze-giant-navigate-singletask-task2-v0
-  dataset_dir: ${oc.env:OGBENCH_DATA_DIR,~/.ogbench/data}
+  dataset_dir: ${oc.env:OGBENCH_DATA_DIR,'~/.ogbench/data'}
   download: false
   generate:   # their data comes from trained SAC experts: download only (task.download=true)
     enabled: false

@@ -5,7 +5,7 @@ defaults:
 
 task:
   name: cube-double-play-singletask-task1-v0
-  dataset_dir: ${oc.env:OGBENCH_DATA_DIR,~/.ogbench/data}
+  dataset_dir: ${oc.env:OGBENCH_DATA_DIR,'~/.ogbench/data'}
   download: false
   generate:   # task.generate.enabled=true makes the dataset locally with OGBench's oracles instead
     enabled: false

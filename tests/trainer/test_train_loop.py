@@ -106,7 +106,8 @@ def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=16) + overrides + ["resume=true"]))
-    a, b = _params(latest_checkpoint(straight)), _params(latest_checkpoint(resumed))
+    a, b = _params(latest_checkpoint(straight / "checkpoints")), _params(latest_checkpoint(resumed / "checkpoints"))
+    assert latest_checkpoint(straight / "checkpoints").name == "step_0000000016.pt"
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
