@@ -138,6 +138,8 @@ def _good(n=10):
         (lambda a: a.update({k: v[:0] for k, v in a.items()}), "empty"),
         (lambda a: a["terminals"].__setitem__(-1, False), "last trajectory is incomplete"),
         (lambda a: a.update(actions=a["actions"][:, 0]), "'actions' has shape"),
+        (lambda a: a["terminals"].fill(True), "no transitions"),
+        (lambda a: a.update(terminals=a["terminals"] * 2), "only 0/1"),
     ],
 )
 def test_bad_files(change, match, tmp_path):

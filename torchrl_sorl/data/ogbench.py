@@ -197,10 +197,10 @@ def npz_to_tensordict(path: str | Path, env_name: str | None = None) -> TensorDi
     data = read_npz(path)
     terminals = data["terminals"].astype(bool)
     ob_mask = ~terminals
-    next_mask = np.concatenate([[False], ob_mask[:-1]])
-    traj_end = np.concatenate([terminals[1:], [True]])[ob_mask]
     if not ob_mask.any():
         raise ValueError(f"{path}: no transitions (every trajectory has a single state)")
+    next_mask = np.concatenate([[False], ob_mask[:-1]])
+    traj_end = np.concatenate([terminals[1:], [True]])[ob_mask]
     rewards, terminated = None, np.zeros(int(ob_mask.sum()), dtype=bool)
     if env_name is not None:
         states = {k: v[ob_mask] for k, v in data.items() if k in INFO_KEYS}
