@@ -2,8 +2,8 @@
 # (task=default) is sized to learn on a 2-core CPU in about 15 minutes.
 defaults:
   - _self_          # first, so that a task config's values override these defaults
+  - network: small  # before task, so that a task may override it (paper tasks select network=reference)
   - task: default
-  - network: small
 
 seed: 0
 device: cpu

@@ -121,13 +121,17 @@ def test_resume_refuses_a_checkpoint_of_other_networks(data_dir, tmp_path):
 
 
 def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_dir, tmp_path):
-    overrides = tiny_overrides(data_dir, tmp_path, steps=400) + ["optim.lr=1e30", "optim.grad_clip_norm=null"]
-    with pytest.raises(NonFiniteLossError, match=r"non-finite loss at step \d+: (critic|actor)/loss"):
-        train(compose_cfg(overrides))
+    quiet = ["eval.sweep.enabled=false", "eval.final=false"]
+    train(compose_cfg(tiny_overrides(data_dir, tmp_path, steps=8) + quiet))  # good checkpoints at 4 and 8
+    exploding = tiny_overrides(data_dir, tmp_path, steps=400) + quiet + [
+        "resume=true", "loss.bc_flow_coef=1e39",  # overflows float32: the flow term is inf from step 9 on
+    ]
+    with pytest.raises(NonFiniteLossError, match=r"non-finite loss at step 9: .*actor/loss"):
+        train(compose_cfg(exploding))
     last = latest_checkpoint(tmp_path / "checkpoints")
-    if last is not None:  # whatever was saved before the failure is intact and finite
-        state = load_checkpoint(last)
-        assert all(torch.isfinite(v).all() for v in state["loss"].values() if v.is_floating_point())
+    state = load_checkpoint(last)
+    assert state["step"] == 8
+    assert all(torch.isfinite(v).all() for v in state["loss"].values() if v.is_floating_point())
 
 
 def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
