@@ -1,8 +1,10 @@
 # @package _global_
-# The embedded default: OGBench pointmaze-medium, task 1, on a small dataset generated locally once
-# (OGBench's own oracle-subgoal procedure, cached in data_cache/generated), CPU-sized networks and budget.
+# The embedded default, sized for a 2-core CPU: OGBench pointmaze-medium task 3 (the shortest of its five
+# start/goal pairs) on 300 "navigate" episodes generated locally once with OGBench's oracle-subgoal procedure
+# (cached under data_cache/generated), 3 x 128 networks, 15k updates. Deviations from the reference, for the
+# small budget: lr 1e-3 (reference 1e-4) and target tau 0.02 (reference 0.005), which propagate values faster.
 task:
-  name: pointmaze-medium-navigate-singletask-task1-v0
+  name: pointmaze-medium-navigate-singletask-task3-v0
   dataset_dir: ${oc.env:TORCHRL_SORL_DATA_DIR,data_cache/generated}
   download: false
   generate:
@@ -13,15 +15,16 @@ task:
     seed: 0
 
 optim:
-  lr: 3.0e-4
-  gradient_steps: 20000
+  lr: 1.0e-3
+  tau: 0.02
+  gradient_steps: 15000
 
 eval:
   interval: 5000
   num_episodes: 20
   sweep:
     num_steps: [1, 2, 4, 8, 16]
-    num_samples: [1, 4, 16]
+    num_samples: [1, 8]
     num_episodes: 20
 
 checkpoint:
