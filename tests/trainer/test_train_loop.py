@@ -86,7 +86,7 @@ def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_
     checkpoints = sorted((tmp_path / "checkpoints").glob("step_*.pt"))
     assert [p.name for p in checkpoints] == ["step_0000000008.pt", "step_0000000012.pt"]  # keep_last=2
     state = load_checkpoint(checkpoints[-1])
-    assert state["step"] == 12 and state["task"] == "pointmaze-medium-navigate-singletask-task1-v0"
+    assert state["step"] == 12 and state["task"] == "pointmaze-medium-navigate-singletask-task3-v0"
     assert 0.0 <= summary["eval"]["eval/success_rate"] <= 1.0
     assert len(summary["sweep"]) == 4
     for key in ("csv", "markdown", "steps_plot", "latency_plot"):
