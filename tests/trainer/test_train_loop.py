@@ -81,7 +81,8 @@ def test_every_task_config_composes_and_its_environment_is_created():
 
 
 def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_path):
-    summary = train(compose_cfg(tiny_overrides(data_dir, tmp_path)))
+    summary = train(compose_cfg(tiny_overrides(data_dir, tmp_path) + ["eval.video=true", "eval.video_max_steps=5"]))
+    assert summary["video"].is_file() and summary["video"].suffix == ".gif"
     assert summary["step"] == 12
     checkpoints = sorted((tmp_path / "checkpoints").glob("step_*.pt"))
     assert [p.name for p in checkpoints] == ["step_0000000008.pt", "step_0000000012.pt"]  # keep_last=2

@@ -6,9 +6,10 @@ Espinosa-Dice et al., arXiv 2505.22866.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -29,20 +30,22 @@ from torchrl_sorl.checkpoint import (
     rotate_checkpoints,
     save_checkpoint,
 )
-from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env
+from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_video
 from torchrl_sorl.modules import BestOfNActor
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import build_loss, load_task_dataset
 from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["train", "make_policy", "run_identity"]
+__all__ = ["acting_policy", "make_policy", "run_identity", "scaling_sweep", "train"]
 
 log = logging.getLogger(__name__)
 
 
 def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
-    """The trained actor with ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
+    """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
+
+    This sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards.
 
     Examples:
         >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
@@ -52,6 +55,13 @@ def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictM
     if num_samples == 1:
         return actor
     return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
+
+
+@contextlib.contextmanager
+def acting_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> Iterator[TensorDictModuleBase]:
+    """:func:`make_policy` for the duration of a ``with`` block; the actor's training step count is restored."""
+    with loss.actor_network.steps(loss.actor_network.num_steps):
+        yield make_policy(loss, num_steps, num_samples)
 
 
 def run_identity(cfg: Mapping[str, Any], loss: SORLLoss, data_fingerprint: str) -> dict[str, Any]:
@@ -79,11 +89,9 @@ def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None
 
 
 def _evaluate(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
-    previous = loss.actor_network.num_steps
-    policy = make_policy(loss, int(cfg_eval["num_steps"]), int(cfg_eval["num_samples"]))
     start = time.perf_counter()
-    result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
-    loss.actor_network.num_steps = previous
+    with acting_policy(loss, int(cfg_eval["num_steps"]), int(cfg_eval["num_samples"])) as policy:
+        result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
     metrics = {f"eval/{k}": float(v) for k, v in result.items()}
     metrics["time/eval_s"] = time.perf_counter() - start
     return metrics
@@ -184,6 +192,8 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
         _log(logger, eval_metrics, total)
         log.info("final evaluation: %s", eval_metrics)
     summary["eval"] = eval_metrics
+    if cfg["eval"].get("video", False):
+        summary["video"] = _video(loss, cfg, out_dir / "videos" / f"step_{total}.gif", seed)
     sweep = cfg["eval"]["sweep"]
     if sweep["enabled"]:
         summary["sweep"], summary["report"] = scaling_sweep(loss, env, sweep, seed, out_dir / "scaling", cfg)
@@ -191,16 +201,25 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     return summary
 
 
+def _video(loss: SORLLoss, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
+    """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
+    render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
+    with acting_policy(loss, int(cfg["eval"]["num_steps"]), int(cfg["eval"]["num_samples"])) as policy:
+        written = record_video(policy, render_env, path, seed=seed, max_steps=int(cfg["eval"]["video_max_steps"]))
+    render_env.close()
+    return written
+
+
 def scaling_sweep(loss: SORLLoss, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
                   cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
     """Steps x best-of-N sweep of the trained policy; CSV, markdown table and plots in ``out_dir``."""
-    previous = loss.actor_network.num_steps
-    rows = run_scaling_sweep(
-        lambda m, n: make_policy(loss, m, n), env,
-        num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
-        num_episodes=int(sweep["num_episodes"]), seed=seed,
-        extra={"max_k_backprop": int(cfg["loss"]["max_k_backprop"]), "q_loss_coef": float(cfg["loss"]["q_loss_coef"])},
-    )
-    loss.actor_network.num_steps = previous
+    with loss.actor_network.steps(loss.actor_network.num_steps):  # restored after the sweep
+        rows = run_scaling_sweep(
+            lambda m, n: make_policy(loss, m, n), env,
+            num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
+            num_episodes=int(sweep["num_episodes"]), seed=seed,
+            extra={"max_k_backprop": int(cfg["loss"]["max_k_backprop"]),
+                   "q_loss_coef": float(cfg["loss"]["q_loss_coef"])},
+        )
     report = write_scaling_report(rows, out_dir, title=f"SORL on {cfg['task']['name']}")
     return rows, report
