@@ -37,7 +37,7 @@ eval:
   final: true
   num_episodes: 50
   num_envs: 10
-  num_steps: 8       # Euler steps M of the evaluated policy
+  num_steps: [1, 2, 4, 8]   # Euler steps M, each evaluated (logged as eval/M<m>/...); the video uses the last
   num_samples: 1     # best-of-N
   video: false       # true: one final episode as a GIF in <output_dir>/videos (MUJOCO_GL=egl when headless)
   video_max_steps: 300

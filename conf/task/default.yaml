@@ -21,7 +21,7 @@ optim:
 
 eval:
   interval: 5000
-  num_episodes: 20
+  num_episodes: 10
   sweep:
     num_steps: [1, 2, 4, 8, 16]
     num_samples: [1, 8]

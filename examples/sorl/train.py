@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 @hydra.main(config_path="../../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     summary = train(OmegaConf.to_container(cfg, resolve=True))
-    log.info("final evaluation (M=%s, N=%s): %s", cfg.eval.num_steps, cfg.eval.num_samples, summary["eval"])
+    log.info("final evaluation (N=%s): %s", cfg.eval.num_samples, summary["eval"])
     if "report" in summary:
         print(summary["report"]["markdown"].read_text())
         log.info("scaling report: %s", {k: str(v) for k, v in summary["report"].items()})

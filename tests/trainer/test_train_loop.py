@@ -38,6 +38,7 @@ def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12) -> list[str]:
         "eval.interval=0",
         "eval.num_episodes=1",
         "eval.num_envs=1",
+        "eval.num_steps=[1,2,4,8]",
         "eval.sweep.num_steps=[1,2]",
         "eval.sweep.num_samples=[1,2]",
         "eval.sweep.num_episodes=1",
@@ -88,7 +89,8 @@ def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_
     assert [p.name for p in checkpoints] == ["step_0000000008.pt", "step_0000000012.pt"]  # keep_last=2
     state = load_checkpoint(checkpoints[-1])
     assert state["step"] == 12 and state["task"] == "pointmaze-medium-navigate-singletask-task3-v0"
-    assert 0.0 <= summary["eval"]["eval/success_rate"] <= 1.0
+    for m in (1, 2, 4, 8):
+        assert 0.0 <= summary["eval"][f"eval/M{m}/success_rate"] <= 1.0
     assert len(summary["sweep"]) == 4
     for key in ("csv", "markdown", "steps_plot", "latency_plot"):
         assert summary["report"][key].is_file()

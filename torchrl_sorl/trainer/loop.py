@@ -89,12 +89,19 @@ def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None
 
 
 def _evaluate(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
+    """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8)."""
     start = time.perf_counter()
-    with acting_policy(loss, int(cfg_eval["num_steps"]), int(cfg_eval["num_samples"])) as policy:
-        result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
-    metrics = {f"eval/{k}": float(v) for k, v in result.items()}
+    metrics: dict[str, float] = {}
+    for num_steps in _as_list(cfg_eval["num_steps"]):
+        with acting_policy(loss, int(num_steps), int(cfg_eval["num_samples"])) as policy:
+            result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
+        metrics.update({f"eval/M{num_steps}/{k}": float(v) for k, v in result.items()})
     metrics["time/eval_s"] = time.perf_counter() - start
     return metrics
+
+
+def _as_list(value: Any) -> list:
+    return list(value) if isinstance(value, (list, tuple)) else [value]
 
 
 def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, identity: Mapping,
@@ -204,7 +211,8 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
 def _video(loss: SORLLoss, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
     """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
     render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
-    with acting_policy(loss, int(cfg["eval"]["num_steps"]), int(cfg["eval"]["num_samples"])) as policy:
+    num_steps = int(_as_list(cfg["eval"]["num_steps"])[-1])
+    with acting_policy(loss, num_steps, int(cfg["eval"]["num_samples"])) as policy:
         written = record_video(policy, render_env, path, seed=seed, max_steps=int(cfg["eval"]["video_max_steps"]))
     render_env.close()
     return written
