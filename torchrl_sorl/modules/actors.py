@@ -20,7 +20,7 @@ from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_sorl.modules.ensemble import ensemble_values
+from torchrl_sorl.modules.ensemble import check_qvalue_keys, step_conditioned_values
 
 __all__ = ["ShortcutActor", "BestOfNActor", "validate_num_steps"]
 
@@ -294,14 +294,9 @@ class BestOfNActor(TensorDictModuleBase):
         return cls(loss.actor_network, loss.qvalue_network, qvalue_params=loss.qvalue_network_params, **kwargs)
 
     def _check_qvalue_keys(self) -> None:
-        q_in = list(getattr(self.qvalue_network, "in_keys", []))
-        q_out = list(getattr(self.qvalue_network, "out_keys", []))
-        if self.action_key not in q_in:
-            raise KeyError(f"the Q network's in_keys {q_in} lack the action key {self.action_key!r}.")
-        if self.state_action_value_key not in q_out:
-            raise KeyError(f"the Q network's out_keys {q_out} lack {self.state_action_value_key!r}.")
-        self._state_keys = [k for k in q_in if k not in (self.action_key, self.num_steps_key)]
-        self._step_conditioned = self.num_steps_key in q_in
+        check_qvalue_keys(self.qvalue_network, self.action_key, self.state_action_value_key)
+        skip = (self.action_key, self.num_steps_key)
+        self._state_keys = [k for k in self.qvalue_network.in_keys if k not in skip]
 
     @property
     def num_samples(self) -> int:
@@ -337,16 +332,14 @@ class BestOfNActor(TensorDictModuleBase):
     def score(self, tensordict: TensorDictBase, candidates: torch.Tensor, num_steps: int) -> torch.Tensor:
         """Aggregated Q of ``candidates`` ``[N, *B, A]`` at the states of ``tensordict``: ``[N, *B]``."""
         batch = candidates.shape[:-1]
-        q_input = TensorDict(
-            {key: tensordict.get(key).expand(*batch, *tensordict.get(key).shape[len(batch) - 1 :])
-             for key in self._state_keys},
-            batch_size=batch,
+        states = {}
+        for key in self._state_keys:
+            value = tensordict.get(key)
+            states[key] = value.expand(*batch, *value.shape[len(batch) - 1 :])
+        values = step_conditioned_values(
+            self.qvalue_network, self.qvalue_params, states, candidates, num_steps,
+            action_key=self.action_key, num_steps_key=self.num_steps_key, value_key=self.state_action_value_key,
         )
-        q_input.set(self.action_key, candidates)
-        if self._step_conditioned:
-            q_input.set(self.num_steps_key, torch.full((*batch, 1), float(num_steps), device=candidates.device))
-        values = ensemble_values(self.qvalue_network, self.qvalue_params, q_input, self.state_action_value_key)
-        values = values.squeeze(-1)
         return values.mean(0) if self.q_agg == "mean" else values.amin(0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

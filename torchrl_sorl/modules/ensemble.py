@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from collections.abc import Mapping
 
-__all__ = ["ensemble_values"]
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+__all__ = ["check_qvalue_keys", "ensemble_values", "step_conditioned_values"]
 
 
 def ensemble_values(
@@ -39,3 +42,46 @@ def ensemble_values(
             return qvalue_network(td.copy()).get(value_key)
 
     return torch.vmap(member, in_dims=(0, None), randomness="different")(params, tensordict)
+
+
+def check_qvalue_keys(qvalue_network: TensorDictModuleBase, action_key: NestedKey, value_key: NestedKey) -> None:
+    """Raise a ``KeyError`` naming the missing key unless the Q network reads actions and writes values."""
+    q_in = list(getattr(qvalue_network, "in_keys", []))
+    q_out = list(getattr(qvalue_network, "out_keys", []))
+    if action_key not in q_in:
+        raise KeyError(f"the Q network's in_keys {q_in} lack the action key {action_key!r}.")
+    if value_key not in q_out:
+        raise KeyError(f"the Q network's out_keys {q_out} lack {value_key!r}.")
+
+
+def step_conditioned_values(
+    qvalue_network: TensorDictModuleBase,
+    params: TensorDictBase | None,
+    states: Mapping[NestedKey, torch.Tensor],
+    action: torch.Tensor,
+    num_steps: int,
+    *,
+    action_key: NestedKey,
+    num_steps_key: NestedKey,
+    value_key: NestedKey,
+) -> torch.Tensor:
+    """Q of every member at ``(states, action)``, ``[E, *B]``; the step count goes in if the network reads it.
+
+    ``num_steps`` (the Euler steps that produced ``action``) is written as a float under ``num_steps_key`` only
+    when that key is among the network's ``in_keys``, so plain ``(observation, action)`` critics work too.
+
+    Examples:
+        >>> from torchrl_sorl.modules import make_sorl_critic
+        >>> critics = make_sorl_critic(3, 2, hidden_sizes=(8,))
+        >>> params = TensorDict.from_modules(*critics, as_module=True)
+        >>> step_conditioned_values(critics[0], params, {"observation": torch.zeros(4, 3)}, torch.zeros(4, 2), 8,
+        ...     action_key="action", num_steps_key="num_steps", value_key="state_action_value").shape
+        torch.Size([2, 4])
+    """
+    check_qvalue_keys(qvalue_network, action_key, value_key)
+    batch = action.shape[:-1]
+    q_input = TensorDict(dict(states), batch_size=batch)
+    q_input.set(action_key, action)
+    if num_steps_key in qvalue_network.in_keys:
+        q_input.set(num_steps_key, action.new_full((*batch, 1), float(num_steps)))
+    return ensemble_values(qvalue_network, params, q_input, value_key).squeeze(-1)

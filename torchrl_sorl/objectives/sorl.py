@@ -20,7 +20,7 @@ from torchrl.objectives.utils import ValueEstimators, _cache_values, dispatch_va
 from torchrl.objectives.value import ValueEstimatorBase
 
 from torchrl_sorl.modules.actors import ShortcutActor, validate_num_steps
-from torchrl_sorl.modules.ensemble import ensemble_values
+from torchrl_sorl.modules.ensemble import step_conditioned_values
 
 __all__ = ["SORLLoss"]
 
@@ -200,14 +200,6 @@ class SORLLoss(LossModule):
         self.reduction = reduction
 
     # -- keys ---------------------------------------------------------------------------------------------
-    def _check_qvalue_network(self, qvalue_network: TensorDictModuleBase) -> None:
-        q_in = list(getattr(qvalue_network, "in_keys", []))
-        q_out = list(getattr(qvalue_network, "out_keys", []))
-        if self.tensor_keys.action not in q_in:
-            raise KeyError(f"the Q network's in_keys {q_in} lack the action key {self.tensor_keys.action!r}.")
-        if self.tensor_keys.state_action_value not in q_out:
-            raise KeyError(f"the Q network's out_keys {q_out} lack {self.tensor_keys.state_action_value!r}.")
-
     @property
     def _observation_key(self) -> NestedKey:
         return self.actor_network.in_keys[0]
@@ -216,10 +208,6 @@ class SORLLoss(LossModule):
     def _q_state_keys(self) -> list[NestedKey]:
         skip = (self.tensor_keys.action, self.tensor_keys.num_steps)
         return [k for k in self.qvalue_network.in_keys if k not in skip]
-
-    @property
-    def _q_step_conditioned(self) -> bool:
-        return self.tensor_keys.num_steps in self.qvalue_network.in_keys
 
     def _set_in_keys(self) -> None:
         state_keys = list(dict.fromkeys([self._observation_key, *self._q_state_keys]))
@@ -292,13 +280,11 @@ class SORLLoss(LossModule):
         self, source: TensorDictBase, prefix: tuple, action: torch.Tensor, num_steps: int, params: TensorDictBase
     ) -> torch.Tensor:
         """Q of every member at ``(source[prefix + state keys], action, num_steps)``: ``[E, *B]``."""
-        self._check_qvalue_network(self.qvalue_network)
-        batch = action.shape[:-1]
-        q_input = TensorDict({k: source.get((*prefix, *_as_tuple(k))) for k in self._q_state_keys}, batch_size=batch)
-        q_input.set(self.tensor_keys.action, action)
-        if self._q_step_conditioned:
-            q_input.set(self.tensor_keys.num_steps, action.new_full((*batch, 1), float(num_steps)))
-        return ensemble_values(self.qvalue_network, params, q_input, self.tensor_keys.state_action_value).squeeze(-1)
+        states = {k: source.get((*prefix, *_as_tuple(k))) for k in self._q_state_keys}
+        return step_conditioned_values(
+            self.qvalue_network, params, states, action, num_steps, action_key=self.tensor_keys.action,
+            num_steps_key=self.tensor_keys.num_steps, value_key=self.tensor_keys.state_action_value,
+        )
 
     def _model_space_data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
         action = self.actor_network.to_model_space(tensordict.get(self.tensor_keys.action))
