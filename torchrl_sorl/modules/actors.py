@@ -20,7 +20,12 @@ from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_sorl.modules.ensemble import check_qvalue_keys, step_conditioned_values
+from torchrl_sorl.modules.ensemble import (
+    aggregate_members,
+    check_qvalue_keys,
+    step_conditioned_values,
+    validate_q_agg,
+)
 
 __all__ = ["ShortcutActor", "BestOfNActor", "validate_num_steps"]
 
@@ -316,9 +321,7 @@ class BestOfNActor(TensorDictModuleBase):
 
     @q_agg.setter
     def q_agg(self, value: str) -> None:
-        if value not in ("mean", "min"):
-            raise ValueError(f"q_agg must be 'mean' or 'min', got {value!r}.")
-        self._q_agg = value
+        self._q_agg = validate_q_agg(value)
 
     @property
     def num_steps(self) -> int:
@@ -340,7 +343,7 @@ class BestOfNActor(TensorDictModuleBase):
             self.qvalue_network, self.qvalue_params, states, candidates, num_steps,
             action_key=self.action_key, num_steps_key=self.num_steps_key, value_key=self.state_action_value_key,
         )
-        return values.mean(0) if self.q_agg == "mean" else values.amin(0)
+        return aggregate_members(values, self.q_agg)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get(self.actor.in_keys[0])

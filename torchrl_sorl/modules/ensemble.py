@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["check_qvalue_keys", "ensemble_values", "step_conditioned_values"]
+__all__ = ["aggregate_members", "check_qvalue_keys", "ensemble_values", "step_conditioned_values", "validate_q_agg"]
 
 
 def ensemble_values(
@@ -85,3 +85,25 @@ def step_conditioned_values(
     if num_steps_key in qvalue_network.in_keys:
         q_input.set(num_steps_key, action.new_full((*batch, 1), float(num_steps)))
     return ensemble_values(qvalue_network, params, q_input, value_key).squeeze(-1)
+
+
+def validate_q_agg(q_agg: str) -> str:
+    """Check that ``q_agg`` is ``"mean"`` or ``"min"`` and return it.
+
+    Examples:
+        >>> validate_q_agg("min")
+        'min'
+    """
+    if q_agg not in ("mean", "min"):
+        raise ValueError(f"q_agg must be 'mean' or 'min', got {q_agg!r}.")
+    return q_agg
+
+
+def aggregate_members(values: torch.Tensor, q_agg: str) -> torch.Tensor:
+    """Mean or min over the leading ensemble dimension of ``[E, ...]`` values.
+
+    Examples:
+        >>> aggregate_members(torch.tensor([[1.0], [3.0]]), "min")
+        tensor([1.])
+    """
+    return values.mean(0) if q_agg == "mean" else values.amin(0)

@@ -20,7 +20,7 @@ from torchrl.objectives.utils import ValueEstimators, _cache_values, dispatch_va
 from torchrl.objectives.value import ValueEstimatorBase
 
 from torchrl_sorl.modules.actors import ShortcutActor, validate_num_steps
-from torchrl_sorl.modules.ensemble import step_conditioned_values
+from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 
 __all__ = ["SORLLoss"]
 
@@ -173,8 +173,7 @@ class SORLLoss(LossModule):
         if denoise_timesteps < 2:
             raise ValueError(f"denoise_timesteps must be a power of two >= 2, got {denoise_timesteps}.")
         validate_num_steps(max_k_backprop)
-        if q_agg not in ("mean", "min"):
-            raise ValueError(f"q_agg must be 'mean' or 'min', got {q_agg!r}.")
+        validate_q_agg(q_agg)
         if reduction is None:
             reduction = "mean"
         if reduction not in ("mean", "sum", "none"):
@@ -307,7 +306,7 @@ class SORLLoss(LossModule):
         with grad_context, self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             next_action = self.actor_network.sample(next_observation, num_steps=k)
         next_values = self._q_values(tensordict, ("next",), next_action, k, self.target_qvalue_network_params)
-        next_value = next_values.mean(0) if self.q_agg == "mean" else next_values.amin(0)
+        next_value = aggregate_members(next_values, self.q_agg)
         if self.detach_next_action:
             next_value = next_value.detach()
         tensordict.set(("next", self.tensor_keys.state_action_value), next_value.unsqueeze(-1))
