@@ -23,6 +23,8 @@ loss:
   num_qvalue_nets: 2
 
 optim:
+  optimizer: reference   # reference: one Adam over actor + critic, stepped twice per batch (the authors' code);
+                         # separate: one Adam per network, each clipped on its own (docs/sorl.md)
   lr: 1.0e-4
   grad_clip_norm: 1.0
   tau: 0.005

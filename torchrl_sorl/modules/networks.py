@@ -5,13 +5,26 @@ Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
 from torchrl.modules import ValueOperator
 
-__all__ = ["MLP", "ShortcutNet", "ConcatCritic", "make_sorl_critic"]
+__all__ = ["MLP", "ShortcutNet", "ConcatCritic", "make_sorl_critic", "reference_gelu"]
+
+#: Flax's ``nn.LayerNorm`` default epsilon (torch's default is 1e-5).
+FLAX_LAYER_NORM_EPS = 1e-6
+
+
+def reference_gelu() -> nn.Module:
+    """Flax's ``nn.gelu``: the tanh approximation of GELU (torch's ``nn.GELU()`` is the exact erf form).
+
+    Examples:
+        >>> reference_gelu()
+        GELU(approximate='tanh')
+    """
+    return nn.GELU(approximate="tanh")
 
 
 def _glorot_uniform_(module: nn.Module) -> None:
@@ -22,7 +35,11 @@ def _glorot_uniform_(module: nn.Module) -> None:
 
 
 class MLP(nn.Sequential):
-    """Plain MLP ``in -> hidden... -> out`` with GELU and optional LayerNorm after every hidden layer.
+    """MLP ``in -> hidden... -> out`` in the reference's (Flax ``utils/networks.py``) layout.
+
+    Each hidden layer is ``Linear -> activation -> LayerNorm`` (the LayerNorm after the activation, epsilon
+    1e-6, only with ``layer_norm=True``); the output layer is a plain ``Linear``. The activation defaults to the
+    tanh-approximated GELU that Flax's ``nn.gelu`` computes; pass ``activation=nn.GELU`` for the exact one.
 
     Examples:
         >>> net = MLP(4, 2, hidden_sizes=(8, 8), layer_norm=True)
@@ -37,15 +54,16 @@ class MLP(nn.Sequential):
         *,
         hidden_sizes: Sequence[int] = (512, 512, 512, 512),
         layer_norm: bool = False,
-        activation: type[nn.Module] = nn.GELU,
+        layer_norm_eps: float = FLAX_LAYER_NORM_EPS,
+        activation: Callable[[], nn.Module] = reference_gelu,
     ) -> None:
         layers: list[nn.Module] = []
         width = in_features
         for hidden in hidden_sizes:
             layers.append(nn.Linear(width, hidden))
-            if layer_norm:
-                layers.append(nn.LayerNorm(hidden))
             layers.append(activation())
+            if layer_norm:
+                layers.append(nn.LayerNorm(hidden, eps=layer_norm_eps))
             width = hidden
         layers.append(nn.Linear(width, out_features))
         super().__init__(*layers)

@@ -357,8 +357,13 @@ class SORLLoss(LossModule):
         prediction = self.actor_network.velocity(observation, x_t, t, log2_steps)
         return (prediction - target).pow(2).mean(-1)
 
-    def _actor_terms(self, tensordict: TensorDictBase, num_steps: int | None) -> dict[str, torch.Tensor]:
+    def _actor_terms(
+        self, tensordict: TensorDictBase, num_steps: int | None, qvalue_params: TensorDictBase | None = None
+    ) -> dict[str, torch.Tensor]:
         k = self._resolve_num_steps(num_steps)
+        qvalue_params = (
+            self._cached_detach_qvalue_network_params if qvalue_params is None else qvalue_params.detach()
+        )
         batch_shape = tensordict.batch_size
         flat = tensordict.reshape(-1)
         observation = flat.get(self._observation_key)
@@ -368,7 +373,7 @@ class SORLLoss(LossModule):
             consistency_error = self._consistency_error(observation, action)
             policy_x = self.actor_network.sample_model_space(observation, num_steps=k)
             policy_action = self.actor_network.from_model_space(policy_x)
-        q = self._q_values(flat, (), policy_action, k, self._cached_detach_qvalue_network_params).mean(0)
+        q = self._q_values(flat, (), policy_action, k, qvalue_params).mean(0)
         normalizer = 1.0 / q.abs().mean().detach() if self.normalize_q_loss else q.new_ones(())
         unflatten = (lambda x: x.reshape(batch_shape)) if self.reduction == "none" else (lambda x: x)
         return {
@@ -383,13 +388,18 @@ class SORLLoss(LossModule):
             "actor_num_steps": torch.tensor(float(k)),
         }
 
-    def actor_loss(self, tensordict: TensorDictBase, num_steps: int | None = None) -> tuple[torch.Tensor, dict]:
+    def actor_loss(
+        self, tensordict: TensorDictBase, num_steps: int | None = None, qvalue_params: TensorDictBase | None = None
+    ) -> tuple[torch.Tensor, dict]:
         """Weighted flow + consistency + Q loss of the actor; returns ``(loss, metadata)``.
 
+        ``qvalue_params`` (stacked ``[E, ...]`` like ``qvalue_network_params``) makes the Q term read another
+        critic, e.g. the one from before this batch's critic step, as the reference does (see
+        :class:`~torchrl_sorl.trainer.SORLUpdater`); by default it reads the live critic, detached.
         The metadata holds the three weighted terms (``loss_flow``, ``loss_consistency``, ``loss_q``, detached)
         and the diagnostics.
         """
-        terms = self._actor_terms(tensordict, num_steps)
+        terms = self._actor_terms(tensordict, num_steps, qvalue_params)
         loss = terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"]
         metadata = {key: value.detach() for key, value in terms.items()}
         return loss, metadata

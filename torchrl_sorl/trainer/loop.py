@@ -145,7 +145,7 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     loss = build_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
     updater = SORLUpdater(
         loss, lr=float(optim["lr"]), grad_clip_norm=optim["grad_clip_norm"], tau=float(optim["tau"]),
-        compile=bool(cfg["compile"]["enabled"]),
+        optimizer=optim["optimizer"], compile=bool(cfg["compile"]["enabled"]),
     )
     identity = run_identity(cfg, loss, fingerprint)
     ckpt_dir = out_dir / "checkpoints"

@@ -1,10 +1,12 @@
-"""One SORL gradient update in the reference order, with optional ``torch.compile``.
+"""One SORL gradient update in the reference order, with either of two optimisers and optional compile.
 
-Espinosa-Dice et al., arXiv 2505.22866 (reference ``agents/sorl.py``): critic step, critic target update, actor
-step, actor target update; Adam, global-norm clipping.
+Espinosa-Dice et al., arXiv 2505.22866 (reference ``agents/sorl.py`` and ``utils/flax_utils.py``): critic step,
+critic target update, actor step, actor target update; Adam with global-norm clipping.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -12,17 +14,50 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_sorl.objectives import SORLLoss
 
-__all__ = ["SORLUpdater"]
+__all__ = ["OPTIMIZER_MODES", "SORLUpdater", "clip_global_norm_"]
+
+OPTIMIZER_MODES = ("reference", "separate")
+
+
+def clip_global_norm_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """Scale ``grads`` in place to global norm ``max_norm`` if above it, as ``optax.clip_by_global_norm``.
+
+    Unlike ``torch.nn.utils.clip_grad_norm_`` there is no ``+ 1e-6`` in the scale and a norm below the
+    threshold leaves the gradients bit-identical. Returns the norm before clipping.
+
+    Examples:
+        >>> g = [torch.tensor([3.0]), torch.tensor([4.0])]
+        >>> clip_global_norm_(g, 1.0), g
+        (tensor(5.), [tensor([0.6000]), tensor([0.8000])])
+    """
+    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    scale = torch.where(norm < max_norm, torch.ones_like(norm), max_norm / norm)
+    torch._foreach_mul_(grads, scale)
+    return norm
+
+
+def _trainable(params: TensorDictBase) -> list[torch.Tensor]:
+    """The leaves that take gradients (a ``ShortcutActor``'s action bounds are buffers, not parameters)."""
+    return [p for p in params.values(True, True) if p.requires_grad]
 
 
 class SORLUpdater:
-    """Owns the optimisers and target updater of a :class:`~torchrl_sorl.SORLLoss` and performs updates.
+    """Owns the optimiser(s) and target updates of a :class:`~torchrl_sorl.SORLLoss` and performs updates.
 
-    ``step(batch)`` runs: ``qvalue_loss`` -> clip -> critic Adam step -> ``actor_loss`` -> clip -> actor Adam
-    step -> Polyak update of both targets. Updating both targets together after the actor step equals the
-    reference's order, because the critic target is not used by the actor loss and the actor target (the
-    consistency teacher) is not used by the critic loss. With ``loss.detach_next_action=False`` the critic
-    loss's gradient on the actor is applied too (the reference's behaviour).
+    ``step(batch)`` runs the reference order: critic loss -> clip -> Adam step -> actor loss -> clip -> Adam
+    step -> Polyak update of both targets. ``optimizer`` picks how:
+
+    - ``"reference"`` (the authors' code): ONE Adam over actor and critic together, applied twice per batch
+      (once per loss). In each application the other network's gradient is zero, not absent, so Adam's moments
+      still move it and every step counter advances by 2 per batch; clipping is over the union of all
+      parameters (optax's rule, :func:`clip_global_norm_`). The actor's Q term reads the critic from *before*
+      this batch's critic step, and both targets average towards the pre-step online parameters (the
+      reference's one-step lag). With ``loss.detach_next_action=False`` the TD loss's gradient on the actor
+      enters the critic step's update, jointly clipped, exactly as in the reference.
+    - ``"separate"``: one Adam per network, each clipped on its own (``torch.nn.utils.clip_grad_norm_``); the
+      actor's Q term reads the freshly stepped critic and the targets average towards the post-step
+      parameters. With ``detach_next_action=False`` the TD loss's actor gradient is applied as an extra actor
+      step, clipped on its own.
 
     ``compile=True`` compiles the two loss-and-backward computations; the step counts ``k`` are drawn outside
     and passed as Python ints, so each ``k`` gets its own graph and nothing syncs with the device.
@@ -30,7 +65,8 @@ class SORLUpdater:
     Examples:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,)))
-        >>> updater = SORLUpdater(SORLLoss(actor, make_sorl_critic(3, 2, hidden_sizes=(8,))), lr=1e-4)
+        >>> loss = SORLLoss(actor, make_sorl_critic(3, 2, hidden_sizes=(8,)), detach_next_action=False)
+        >>> updater = SORLUpdater(loss, lr=1e-4, optimizer="reference")
         >>> metrics = updater.step(batch)  # doctest: +SKIP
     """
 
@@ -42,13 +78,23 @@ class SORLUpdater:
         betas: tuple[float, float] = (0.9, 0.999),
         grad_clip_norm: float | None = 1.0,
         tau: float = 0.005,
+        optimizer: Literal["reference", "separate"] = "reference",
         compile: bool = False,
     ) -> None:
+        if optimizer not in OPTIMIZER_MODES:
+            raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
         self.loss = loss
-        self.actor_params = list(loss.actor_network_params.values(True, True))
-        self.critic_params = list(loss.qvalue_network_params.values(True, True))
-        self.actor_optimizer = torch.optim.Adam(self.actor_params, lr=lr, betas=betas)
-        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=lr, betas=betas)
+        self.mode = optimizer
+        self.tau = tau
+        self.actor_params = _trainable(loss.actor_network_params)
+        self.critic_params = _trainable(loss.qvalue_network_params)
+        if optimizer == "reference":
+            self.optimizers = {"optimizer": torch.optim.Adam(self.actor_params + self.critic_params, lr=lr, betas=betas)}
+        else:
+            self.optimizers = {
+                "actor_optimizer": torch.optim.Adam(self.actor_params, lr=lr, betas=betas),
+                "critic_optimizer": torch.optim.Adam(self.critic_params, lr=lr, betas=betas),
+            }
         self.target_updater = SoftUpdate(loss, tau=tau)
         self.grad_clip_norm = grad_clip_norm
         self._critic_backward = self._critic_loss_backward
@@ -64,43 +110,91 @@ class SORLUpdater:
         info.pop("td_error")
         return value.detach(), info
 
-    def _actor_loss_backward(self, batch: TensorDictBase, num_steps: int) -> tuple[torch.Tensor, dict]:
-        value, info = self.loss.actor_loss(batch, num_steps=num_steps)
+    def _actor_loss_backward(
+        self, batch: TensorDictBase, num_steps: int, qvalue_params: TensorDictBase | None = None
+    ) -> tuple[torch.Tensor, dict]:
+        value, info = self.loss.actor_loss(batch, num_steps=num_steps, qvalue_params=qvalue_params)
         value.backward()
         return value.detach(), info
-
-    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
-        if self.grad_clip_norm is None:
-            return torch.zeros(())
-        return torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
 
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``)."""
         critic_k, actor_k = self.loss.draw_num_steps(), self.loss.draw_num_steps()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        critic_loss, critic_info = self._critic_backward(batch, critic_k)
-        critic_norm = self._clip(self.critic_params)
-        self.critic_optimizer.step()
-        if not self.loss.detach_next_action:
-            self._clip(self.actor_params)
-            self.actor_optimizer.step()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        actor_loss, actor_info = self._actor_backward(batch, actor_k)
-        actor_norm = self._clip(self.actor_params)
-        self.actor_optimizer.step()
-        self.target_updater.step()
+        step = self._reference_step if self.mode == "reference" else self._separate_step
+        critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm = step(batch, critic_k, actor_k)
         metrics = {"critic/loss": critic_loss, "critic/grad_norm": critic_norm.detach()}
         metrics.update({f"critic/{k}": v for k, v in critic_info.items()})
         metrics.update({"actor/loss": actor_loss, "actor/grad_norm": actor_norm.detach()})
         metrics.update({f"actor/{k}": v for k, v in actor_info.items()})
         return TensorDict(metrics, batch_size=[])
 
+    # -- the reference's joint optimiser ------------------------------------------------------------------
+    def _zero_filled_grads(self, params: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Every parameter's gradient, a zero tensor where the loss did not reach it (Adam then still steps)."""
+        for p in params:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        return [p.grad for p in params]
+
+    def _joint_step(self) -> torch.Tensor:
+        params = self.actor_params + self.critic_params
+        grads = self._zero_filled_grads(params)
+        norm = clip_global_norm_(grads, self.grad_clip_norm) if self.grad_clip_norm else torch.zeros(())
+        self.optimizers["optimizer"].step()
+        self.optimizers["optimizer"].zero_grad(set_to_none=False)  # zeros stay allocated for the next loss
+        return norm
+
+    def _reference_step(self, batch: TensorDictBase, critic_k: int, actor_k: int) -> tuple:
+        loss = self.loss
+        pre_actor = loss.actor_network_params.detach().clone()
+        pre_critic = loss.qvalue_network_params.detach().clone()
+        self.optimizers["optimizer"].zero_grad(set_to_none=False)
+        critic_loss, critic_info = self._critic_backward(batch, critic_k)
+        critic_norm = self._joint_step()
+        actor_loss, actor_info = self._actor_backward(batch, actor_k, pre_critic)
+        actor_norm = self._joint_step()
+        for target, source in (
+            (loss.target_actor_network_params, pre_actor), (loss.target_qvalue_network_params, pre_critic)
+        ):
+            keys = list(source.keys(True, True))
+            torch._foreach_lerp_([target[k] for k in keys], [source[k] for k in keys], self.tau)
+        return critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm
+
+    # -- one optimiser per network ------------------------------------------------------------------------
+    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
+        if self.grad_clip_norm is None:
+            return torch.zeros(())
+        return torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
+
+    def _separate_step(self, batch: TensorDictBase, critic_k: int, actor_k: int) -> tuple:
+        actor_opt, critic_opt = self.optimizers["actor_optimizer"], self.optimizers["critic_optimizer"]
+        critic_opt.zero_grad(set_to_none=True)
+        actor_opt.zero_grad(set_to_none=True)
+        critic_loss, critic_info = self._critic_backward(batch, critic_k)
+        critic_norm = self._clip(self.critic_params)
+        critic_opt.step()
+        if not self.loss.detach_next_action:
+            self._clip(self.actor_params)
+            actor_opt.step()
+            actor_opt.zero_grad(set_to_none=True)
+        critic_opt.zero_grad(set_to_none=True)
+        actor_loss, actor_info = self._actor_backward(batch, actor_k)
+        actor_norm = self._clip(self.actor_params)
+        actor_opt.step()
+        self.target_updater.step()
+        return critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm
+
+    # -- checkpoints --------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Optimiser states (the loss's own ``state_dict`` holds networks and targets)."""
-        return {"actor_optimizer": self.actor_optimizer.state_dict(), "critic_optimizer": self.critic_optimizer.state_dict()}
+        """Optimiser states by name (the loss's own ``state_dict`` holds networks and targets)."""
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        """Restore optimiser states; refuses a state saved by the other optimiser mode."""
+        if set(state) != set(self.optimizers):
+            raise ValueError(
+                f"optimiser state holds {sorted(state)} but this updater (optimizer={self.mode!r}) has "
+                f"{sorted(self.optimizers)}: it was saved with the other optimizer mode."
+            )
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state[name])
