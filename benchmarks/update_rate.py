@@ -34,10 +34,15 @@ def random_batch(n: int, obs_dim: int, action_dim: int, device: torch.device) ->
     ).to(device)
 
 
-def build(obs_dim: int, action_dim: int, device: torch.device, hidden: int) -> SORLLoss:
+# (optimizer mode, detach_next_action): the trainer's two studied settings and the reference optimiser detached
+MODES = (("reference", False), ("separate", True), ("reference", True))
+
+
+def build(obs_dim: int, action_dim: int, device: torch.device, hidden: int, detach: bool = True) -> SORLLoss:
     sizes = (hidden,) * 4
     actor = ShortcutActor(ShortcutNet(obs_dim, action_dim, hidden_sizes=sizes))
-    loss = SORLLoss(actor, make_sorl_critic(obs_dim, action_dim, hidden_sizes=sizes)).to(device)
+    critic = make_sorl_critic(obs_dim, action_dim, hidden_sizes=sizes)
+    loss = SORLLoss(actor, critic, detach_next_action=detach).to(device)
     loss.make_value_estimator(gamma=0.99)
     return loss
 
@@ -47,14 +52,12 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def updates_per_second(args, device: torch.device, compile: bool) -> float:
+def updates_per_second(args, device: torch.device, optimizer: str, detach: bool, compile: bool) -> float:
     torch.manual_seed(0)
-    updater = SORLUpdater(build(args.obs_dim, args.action_dim, device, args.hidden), compile=compile)
+    loss = build(args.obs_dim, args.action_dim, device, args.hidden, detach)
+    updater = SORLUpdater(loss, optimizer=optimizer, compile=compile)
     batch = random_batch(args.batch, args.obs_dim, args.action_dim, device)
-    # warm-up covers every k of the critic and actor draws (compiled graphs are built per k)
-    for k in updater.loss.k_values:
-        updater._critic_backward(batch, k)
-        updater._actor_backward(batch, k)
+    # warm-up: enough updates that every k of both draws has been seen (compiled graphs are built per k)
     for _ in range(args.warmup):
         updater.step(batch)
     synchronize(device)
@@ -86,7 +89,7 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, default=512)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--updates", type=int, default=30)
-    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=40)
     parser.add_argument("--latency-repeats", type=int, default=50)
     parser.add_argument("--skip-compile", action="store_true")
     parser.add_argument("--markdown", default=None, help="append the result table to this file")
@@ -100,14 +103,15 @@ def main() -> None:
         f"Full SORL update (critic + actor Adam steps + both target updates), batch {args.batch}, "
         f"obs {args.obs_dim}, action {args.action_dim}, MLPs 4 x {args.hidden}:",
         "",
-        "| mode | updates/s | ratio to eager |",
-        "|---|---|---|",
+        "| optimizer | detach_next_action | compile | updates/s | ratio to the first row |",
+        "|---|---|---|---|---|",
     ]
-    eager = updates_per_second(args, device, compile=False)
-    lines.append(f"| eager | {eager:.2f} | 1.00 |")
-    if not args.skip_compile:
-        compiled = updates_per_second(args, device, compile=True)
-        lines.append(f"| torch.compile | {compiled:.2f} | {compiled / eager:.2f} |")
+    first = None
+    for optimizer, detach in MODES:
+        for compile in (False,) if args.skip_compile else (False, True):
+            rate = updates_per_second(args, device, optimizer, detach, compile)
+            first = first or rate
+            lines.append(f"| {optimizer} | {detach} | {compile} | {rate:.2f} | {rate / first:.2f} |")
 
     torch.manual_seed(0)
     loss = build(args.obs_dim, args.action_dim, device, args.hidden)

@@ -1,0 +1,66 @@
+"""Seed aggregation: the 95% Student-t interval by hand, the report files, and the study's report-only mode."""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from pathlib import Path
+
+import matplotlib.image
+import pytest
+
+from torchrl_sorl.seeds import aggregate_seeds, t_interval, write_seed_report
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "sorl"))
+import study  # noqa: E402
+
+
+def test_t_interval_by_hand():
+    # values 0.2, 0.4, 0.9: mean 0.5, sample sd sqrt(((-.3)^2 + (-.1)^2 + .4^2) / 2) = sqrt(0.13), t(0.975, 2) = 4.303
+    mean, half = t_interval([0.2, 0.4, 0.9])
+    assert mean == pytest.approx(0.5)
+    assert half == pytest.approx(4.303 * math.sqrt(0.13) / math.sqrt(3))
+    assert t_interval([0.7]) == (0.7, 0.0)
+    with pytest.raises(ValueError, match="at least one"):
+        t_interval([])
+
+
+def test_aggregate_groups_clips_and_keeps_seed_values():
+    rows = [{"variant": v, "num_steps": 1, "success_rate": s} for v, s in
+            (("a", 1.0), ("a", 0.9), ("a", 0.2), ("b", 0.0), ("b", 0.0))]
+    a, b = aggregate_seeds(rows, ["variant", "num_steps"])
+    assert (a["variant"], a["n"], a["values"]) == ("a", 3, [1.0, 0.9, 0.2])
+    assert a["high"] == 1.0 and a["low"] == 0.0  # clipped to [0, 1]
+    assert (b["mean"], b["low"], b["high"]) == (0.0, 0.0, 0.0)
+    with pytest.raises(KeyError, match="success_rate"):
+        aggregate_seeds([{"variant": "a", "num_steps": 1}], ["variant", "num_steps"])
+
+
+def test_seed_report_files(tmp_path):
+    rows = [{"v": v, "num_steps": m, "success_rate": s} for v in ("x", "y") for m in (1, 2, 4) for s in (0.1, 0.3)]
+    paths = write_seed_report(aggregate_seeds(rows, ["v", "num_steps"]), tmp_path, series_keys=["v"],
+                              prefix="r", title="t", notes="n")
+    with paths["csv"].open() as file:
+        read = list(csv.DictReader(file))
+    assert len(read) == 6 and read[0]["values"] == "0.1 0.3"
+    assert "| 1 | 0.20 [0.00, 1.00] | 0.20 [0.00, 1.00] |" in paths["markdown"].read_text()
+    assert matplotlib.image.imread(paths["plot"]).shape[-1] in (3, 4)
+
+
+def test_fidelity_report_only_reads_runs_and_names_missing_ones(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    for seed, success in ((0, 1.0), (1, 0.5)):
+        path = runs / "reference" / f"seed{seed}" / "scaling" / "scaling.csv"
+        path.parent.mkdir(parents=True)
+        with path.open("w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=["num_steps", "num_samples", "success_rate"])
+            writer.writeheader()
+            writer.writerows([{"num_steps": m, "num_samples": n, "success_rate": success}
+                              for n in (1, 8) for m in (1, 2)])
+    study.main(["fidelity", "--runs", str(runs), "--out", str(tmp_path / "out"), "--variants", "reference",
+                "--seeds", "0", "1", "2", "--report-only"])
+    printed = capsys.readouterr().out
+    assert "missing: " in printed and "seed2" in printed
+    text = (tmp_path / "out" / "fidelity.md").read_text()
+    assert "| 1 | 1 | 1.00 / 0.50 | 1.00-1.00 | 1/2 |" in text  # authors: 1.00 / 1.00 at M=1, N=1

@@ -1,0 +1,139 @@
+"""Results over several seeds: mean and 95% Student-t interval per cell, as a CSV, markdown table and plot.
+
+Used by the matched-budget studies (``examples/sorl/study.py``) on the rows that
+:func:`torchrl_sorl.scaling.run_scaling_sweep` writes, one row per (seed, M, N). SORL, arXiv 2505.22866.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import statistics
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["aggregate_seeds", "t_interval", "write_seed_report"]
+
+# two-sided 95% quantiles of Student's t, by degrees of freedom (beyond 30 the normal 1.96 is within 4%)
+_T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+          2.045, 2.042)
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and half-width of the 95% Student-t interval of the mean (half-width 0 for one value).
+
+    Examples:
+        >>> mean, half = t_interval([0.0, 0.5, 1.0])
+        >>> round(mean, 3), round(half, 3)
+        (0.5, 1.242)
+    """
+    if not values:
+        raise ValueError("t_interval needs at least one value")
+    mean = statistics.fmean(values)
+    if len(values) == 1:
+        return mean, 0.0
+    df = len(values) - 1
+    quantile = _T_975[df - 1] if df <= len(_T_975) else 1.96
+    return mean, quantile * statistics.stdev(values) / math.sqrt(len(values))
+
+
+def aggregate_seeds(
+    rows: Sequence[Mapping[str, Any]], group_keys: Sequence[str], value_key: str = "success_rate",
+    bounds: tuple[float, float] | None = (0.0, 1.0),
+) -> list[dict[str, Any]]:
+    """One row per distinct ``group_keys`` value: ``mean``, ``low``, ``high`` (95% interval clipped to
+    ``bounds``), ``n`` and the per-seed ``values`` in row order.
+
+    Examples:
+        >>> rows = [{"variant": "a", "num_steps": 1, "success_rate": s} for s in (0.8, 1.0, 0.9)]
+        >>> cell = aggregate_seeds(rows, ["variant", "num_steps"])[0]
+        >>> cell["n"], round(cell["mean"], 2), cell["high"]
+        (3, 0.9, 1.0)
+    """
+    groups: dict[tuple, list[float]] = {}
+    for row in rows:
+        missing = [k for k in (*group_keys, value_key) if k not in row]
+        if missing:
+            raise KeyError(f"row lacks {missing}: {dict(row)}")
+        groups.setdefault(tuple(row[k] for k in group_keys), []).append(float(row[value_key]))
+    cells = []
+    for key, values in groups.items():
+        mean, half = t_interval(values)
+        low, high = mean - half, mean + half
+        if bounds is not None:
+            low, high = max(low, bounds[0]), min(high, bounds[1])
+        cells.append({**dict(zip(group_keys, key, strict=True)), "mean": mean, "low": low, "high": high,
+                      "n": len(values), "values": values})
+    return cells
+
+
+def _cell_text(cell: Mapping[str, Any] | None) -> str:
+    if cell is None:
+        return ""
+    if cell["n"] == 1:
+        return f"{cell['mean']:.2f}"
+    return f"{cell['mean']:.2f} [{cell['low']:.2f}, {cell['high']:.2f}]"
+
+
+def write_seed_report(
+    cells: Sequence[Mapping[str, Any]],
+    out_dir: str | Path,
+    *,
+    series_keys: Sequence[str],
+    x_key: str = "num_steps",
+    prefix: str,
+    title: str,
+    notes: str = "",
+) -> dict[str, Path]:
+    """Write ``<prefix>.csv``, ``<prefix>.md`` (rows: ``x_key``; columns: one per series, "mean [low, high]")
+    and ``<prefix>.png`` (mean per series vs ``x_key`` on a log2 axis, the interval shaded).
+
+    Examples:
+        >>> import tempfile
+        >>> cells = aggregate_seeds([{"v": "a", "num_steps": m, "success_rate": 0.5} for m in (1, 2)], ["v", "num_steps"])
+        >>> sorted(write_seed_report(cells, tempfile.mkdtemp(), series_keys=["v"], prefix="t", title="t"))
+        ['csv', 'markdown', 'plot']
+    """
+    from matplotlib.figure import Figure  # Agg canvas, no pyplot global state
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"csv": out / f"{prefix}.csv", "markdown": out / f"{prefix}.md", "plot": out / f"{prefix}.png"}
+    columns = [*series_keys, x_key, "mean", "low", "high", "n", "values"]
+    with paths["csv"].open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        for cell in cells:
+            writer.writerow({**cell, "values": " ".join(f"{v:g}" for v in cell["values"])})
+    series = list(dict.fromkeys(tuple(c[k] for k in series_keys) for c in cells))
+    xs = sorted({c[x_key] for c in cells})
+    lookup = {(tuple(c[k] for k in series_keys), c[x_key]): c for c in cells}
+    label = lambda s: ", ".join(f"{k}={v}" for k, v in zip(series_keys, s, strict=True))  # noqa: E731
+    lines = [f"# {title}", ""] + ([notes, ""] if notes else [])
+    lines += [f"Mean success [95% interval] by {x_key} (rows) and {', '.join(series_keys)} (columns).", ""]
+    header = [x_key] + [label(s) for s in series]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for x in xs:
+        lines.append("| " + " | ".join([str(x)] + [_cell_text(lookup.get((s, x))) for s in series]) + " |")
+    paths["markdown"].write_text("\n".join(lines) + "\n")
+
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for s in series:
+        present = [x for x in xs if (s, x) in lookup]
+        mean = [lookup[(s, x)]["mean"] for x in present]
+        (line,) = ax.plot(present, mean, marker="o", label=label(s))
+        ax.fill_between(present, [lookup[(s, x)]["low"] for x in present],
+                        [lookup[(s, x)]["high"] for x in present], color=line.get_color(), alpha=0.12)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(xs, [str(x) for x in xs])
+    ax.set_xlabel(x_key)
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.savefig(paths["plot"], dpi=120)
+    return paths
