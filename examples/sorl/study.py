@@ -7,7 +7,8 @@
         --out docs/results/long_run
 
 Each training run is ``examples/sorl/train.py`` with the overrides below, in its own directory; a run whose
-``scaling/scaling.csv`` exists is not repeated, so a study resumes where it stopped. ``--report-only`` just
+``scaling/scaling.csv`` exists is not repeated and an unfinished one resumes from its last checkpoint, so a
+study continues where it stopped. ``--report-only`` just
 re-aggregates. Workers run with ``OMP_NUM_THREADS=1`` (several torch processes on few cores otherwise spin).
 SORL: Espinosa-Dice et al., arXiv 2505.22866.
 """
@@ -25,7 +26,14 @@ from pathlib import Path
 from torchrl_sorl.seeds import aggregate_seeds, write_seed_report
 
 ROOT = Path(__file__).resolve().parents[2]
-GRID = ["eval.sweep.num_steps=[1,2,4,8,16]", "eval.sweep.num_samples=[1,4,8,16]", "eval.sweep.num_episodes=50"]
+NUM_SAMPLES = [1, 4, 8, 16]
+
+
+def _grid(num_samples: list[int]) -> list[str]:
+    """Sweep overrides: M in {1, ..., 16} x the given N, 50 episodes, one batched env copy per episode."""
+    samples = ",".join(map(str, num_samples))
+    return ["eval.sweep.num_steps=[1,2,4,8,16]", f"eval.sweep.num_samples=[{samples}]",
+            "eval.sweep.num_episodes=50", "eval.num_envs=50"]
 VARIANTS = {  # the embedded default's setting otherwise (conf/task/default.yaml)
     "reference": ["optim.optimizer=reference", "loss.detach_next_action=false"],
     "separate": ["optim.optimizer=separate", "loss.detach_next_action=true"],
@@ -87,8 +95,8 @@ def fidelity(args: argparse.Namespace) -> None:
         for seed in args.seeds:
             run_dir = args.runs / variant / f"seed{seed}"
             if not (run_dir / "scaling" / "scaling.csv").is_file() and not args.report_only:
-                command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "eval.interval=0",
-                           "eval.final=false", "logger.progress=false", *GRID, *VARIANTS[variant],
+                command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true", "eval.interval=0",
+                           "eval.final=false", "logger.progress=false", *_grid(args.num_samples), *VARIANTS[variant],
                            f"hydra.run.dir={run_dir.resolve()}"]
                 jobs.append((command, run_dir / "train.log"))
     _pool(jobs, args.jobs)
@@ -119,7 +127,7 @@ def checkpoints(args: argparse.Namespace) -> None:
         out = args.run / f"eval_step{step}"
         if not (out / "scaling.csv").is_file() and not args.report_only:
             command = [sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}",
-                       *[g.replace("eval.", "", 1) for g in GRID], f"hydra.run.dir={out.resolve()}"]
+                       *[g.replace("eval.sweep.", "sweep.").replace("eval.", "") for g in _grid(args.num_samples)], f"hydra.run.dir={out.resolve()}"]
             jobs.append((command, out / "evaluate.log"))
     _pool(jobs, args.jobs)
     for step in args.steps:
@@ -131,7 +139,8 @@ def checkpoints(args: argparse.Namespace) -> None:
     cells = aggregate_seeds(rows, ["step", "num_samples", "num_steps"])
     notes = (f"One run of the embedded default in the reference optimiser mode, evaluated at its checkpoints "
              f"(one seed, 50 episodes per cell). Regenerate: `python examples/sorl/study.py checkpoints "
-             f"--run {args.run} --steps {' '.join(map(str, args.steps))} --out {args.out}`.")
+             f"--run {args.run} --steps {' '.join(map(str, args.steps))} --num-samples "
+             f"{' '.join(map(str, args.num_samples))} --out {args.out}`.")
     paths = write_seed_report(cells, args.out, series_keys=["step", "num_samples"], prefix="long_run",
                               title="Success vs M along one long run", notes=notes)
     print(paths["markdown"].read_text())
@@ -151,6 +160,7 @@ def main(argv: list[str] | None = None) -> None:
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
     for p in (fid, ck):
         p.add_argument("--jobs", type=int, default=1)
+        p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     args = parser.parse_args(argv)
     fidelity(args) if args.study == "fidelity" else checkpoints(args)
