@@ -1,0 +1,92 @@
+# The documentation site: `mkdocs serve` (live preview) or `mkdocs build` (into site/); needs `pip install -e ".[docs]"`.
+# Strict by default: a warning (broken link, unresolved cross-reference, missing snippet) fails the build.
+site_name: torchrl_sorl
+site_description: SORL (offline RL with shortcut-model policies and test-time scaling) as TorchRL modules
+docs_dir: docs
+site_dir: site
+strict: true
+exclude_docs: |
+  _ext/
+  tutorials/*.py
+
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+theme:
+  name: material
+  font: false          # no web fonts: the site builds and reads offline
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            docstring_options:
+              warn_missing_types: false   # types come from the signatures' annotations
+            extensions:
+              - docs/_ext/sphinx_roles.py
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
+            heading_level: 2
+            members_order: source
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+            signature_crossrefs: true
+            docstring_section_style: table
+            filters: ["!^_"]
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.highlight
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: [.]
+      check_paths: true
+
+nav:
+  - Home: index.md
+  - Tutorials:
+      - SORLLoss in your own loop: tutorials/loss_in_your_loop.md
+      - Actors in a TorchRL rollout or Collector: tutorials/actors_in_torchrl.md
+      - Dataset, Hydra trainer and the scaling report: tutorials/train_and_scale.md
+  - Guide:
+      - Architecture: architecture.md
+      - SORL terms and deviations: sorl.md
+      - Offline data: data.md
+      - Evaluation and checkpoints: evaluation.md
+      - The Hydra trainer: trainer.md
+  - Results:
+      - Embedded default (M x N): results/default/scaling.md
+      - Sequential extrapolation: results/extrapolation/extrapolation.md
+      - Benchmarks: results/benchmarks.md
+  - API reference:
+      - api/index.md
+      - Modules and actors: api/modules.md
+      - Losses: api/objectives.md
+      - Data: api/data.md
+      - Trainer: api/trainer.md
+      - Evaluation: api/evaluation.md
+      - Scaling report: api/scaling.md
+      - Checkpoints: api/checkpoint.md
