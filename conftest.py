@@ -1,3 +1,5 @@
+"""Shared by the tests and the doctests: MuJoCo renders headless through EGL (no display, no OSMesa here)."""
+
 from __future__ import annotations
 
 import os
