@@ -34,8 +34,8 @@ def test_site_builds_strict_with_api_reference_and_tutorial_outputs(tmp_path):
     assert 'id="torchrl_sorl.objectives.sorl.SORLLoss"' in api
     assert 'href="../modules/#torchrl_sorl.modules.actors.ShortcutActor"' in api  # a Sphinx role, now a link
     modules = (site / "api/modules/index.html").read_text()
-    for name in ("ShortcutActor", "BestOfNActor", "ShortcutNet", "make_sorl_critic"):
-        assert f'id="torchrl_sorl.modules.' in modules and name in modules
+    for path in ("actors.ShortcutActor", "actors.BestOfNActor", "networks.ShortcutNet", "networks.make_sorl_critic"):
+        assert f'id="torchrl_sorl.modules.{path}"' in modules
     tutorial = (site / "tutorials/loss_in_your_loop/index.html").read_text()
     assert "updater.step" in tutorial and "loss(batch) terms" in tutorial  # the script and its recorded output
     assert (site / "tutorials/output/scaling_success_vs_steps.png").is_file()
