@@ -21,8 +21,12 @@ theme:
   features:
     - navigation.sections
     - navigation.top
+    - navigation.indexes
     - content.code.copy
     - search.highlight
+
+extra_css:
+  - stylesheets/extra.css
 
 plugins:
   - search

@@ -4,7 +4,7 @@ The library's docstrings use Sphinx roles (``:class:`~torchrl_sorl.modules.Short
 which mkdocstrings does not read. Roles naming an object of this package become autorefs links to its API entry
 (resolved from the docstring's own scope, so ``--strict`` fails on a name that does not exist); others become
 inline code. A ``>>>`` block outside an ``Examples:`` section is fenced as Python so that it is not read as a
-Markdown quote. The source files are not changed.
+Markdown quote, and ``# doctest:`` directives are dropped from what is shown. The source files are not changed.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import griffe
 
 PACKAGE = "torchrl_sorl"
 ROLE = re.compile(r":(?:class|func|meth|mod|attr|obj|exc|data):`(~?)([\w.]+)`")
+DIRECTIVE = re.compile(r"\s*# doctest: [+-][A-Z_, +-]+$", re.MULTILINE)  # for the test runner, not the reader
 
 
 def _canonical(obj: griffe.Object, name: str) -> str | None:
@@ -73,7 +74,7 @@ class SphinxRoles(griffe.Extension):
         seen.add(obj.path)
         if obj.docstring is not None:
             value = ROLE.sub(lambda m: _role(obj, m), obj.docstring.value)
-            obj.docstring.value = _fence_bare_doctests(value)
+            obj.docstring.value = _fence_bare_doctests(DIRECTIVE.sub("", value))
         for member in obj.members.values():
             if not isinstance(member, griffe.Alias):
                 self._rewrite(member, seen)
