@@ -82,6 +82,7 @@ nav:
       - Evaluation and checkpoints: evaluation.md
       - The Hydra trainer: trainer.md
   - Results:
+      - results/index.md
       - Embedded default (M x N): results/default/scaling.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md
       - Benchmarks: results/benchmarks.md
