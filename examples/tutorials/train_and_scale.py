@@ -4,7 +4,7 @@
 2. Train SORL on it with the Hydra trainer, `examples/sorl/train.py`, through command-line overrides.
 3. Read what the run wrote: the steps M x best-of-N table (`scaling.csv`, `scaling.md`) and its two plots.
 
-    python examples/tutorials/train_and_scale.py                 # the run shown on the site (a few minutes)
+    python examples/tutorials/train_and_scale.py                 # the run shown on the site (~10 min, 2 cores)
     python examples/tutorials/train_and_scale.py --episodes 2 --episode-steps 60 --updates 50 --hidden 16 \
         --batch-size 32 --eval-episodes 1 --sweep-steps 1 --sweep-samples 1,2             # seconds
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -29,12 +30,12 @@ TASK = "pointmaze-medium-navigate-singletask-task3-v0"  # the same data, relabel
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / "outputs/tutorials/train_and_scale")
-    parser.add_argument("--episodes", type=int, default=30, help="generated training episodes")
+    parser.add_argument("--episodes", type=int, default=100, help="generated training episodes")
     parser.add_argument("--episode-steps", type=int, default=1001, help="steps per generated episode")
-    parser.add_argument("--updates", type=int, default=1500, help="optim.gradient_steps")
+    parser.add_argument("--updates", type=int, default=5000, help="optim.gradient_steps")
     parser.add_argument("--hidden", type=int, default=128, help="width of the 3-layer actor and critic MLPs")
     parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--eval-episodes", type=int, default=4, help="episodes per (M, N) cell")
+    parser.add_argument("--eval-episodes", type=int, default=8, help="episodes per (M, N) cell")
     parser.add_argument("--sweep-steps", default="1,2,4,8", help="Euler steps M to sweep")
     parser.add_argument("--sweep-samples", default="1,4", help="best-of-N values to sweep")
     args = parser.parse_args(argv)
@@ -66,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
         f"eval.sweep.num_episodes={args.eval_episodes}",
         f"checkpoint.interval={args.updates}", "logger.progress=false", f"logger.log_interval={max(args.updates // 5, 1)}",
     ]
+    shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: no checkpoint of an earlier one is resumed or listed
     command = [sys.executable, "examples/sorl/train.py", *overrides]
     shown = " \\\n    ".join(overrides).replace(f"{ROOT}{os.sep}", "")  # paths inside the repository: relative
     print(f"$ python examples/sorl/train.py \\\n    {shown}")
