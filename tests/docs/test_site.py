@@ -8,8 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -42,13 +40,10 @@ def test_site_builds_strict_with_api_reference_and_tutorial_outputs(tmp_path):
     assert "fonts.googleapis.com" not in (site / "index.html").read_text()  # nothing fetched when read offline
 
 
-@pytest.mark.parametrize(
-    "broken", ["[a page that does not exist](nowhere.md)", "[`SORLLoss`][torchrl_sorl.objectives.sorl.NoSuchLoss]"]
-)
-def test_a_broken_link_or_reference_fails_the_build(tmp_path, broken):
+def test_a_broken_link_and_a_broken_reference_fail_the_build(tmp_path):
     docs = shutil.copytree(ROOT / "docs", tmp_path / "docs")
     with (docs / "architecture.md").open("a") as page:
-        page.write(f"\nSee {broken}.\n")
+        page.write("\nSee [a page that does not exist](nowhere.md) and [`SORLLoss`][torchrl_sorl.objectives.sorl.NoSuch].\n")
     run = build(tmp_path, docs)
     assert run.returncode != 0
-    assert "nowhere.md" in run.stderr or "NoSuchLoss" in run.stderr
+    assert "nowhere.md" in run.stderr and "torchrl_sorl.objectives.sorl.NoSuch" in run.stderr, run.stderr[-3000:]
