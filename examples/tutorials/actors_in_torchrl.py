@@ -25,6 +25,7 @@ from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_cri
 
 
 def make_env() -> GymEnv:
+    """The environment of "your" TorchRL code: any env with an "observation" and a bounded action works."""
     return GymEnv("Pendulum-v1")
 
 
