@@ -84,6 +84,8 @@ nav:
   - Results:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
+      - "Matched-budget study: optimiser modes, BC, authors": results/fidelity/fidelity.md
+      - Success vs M along a long run: results/long_run/long_run.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md
       - Benchmarks: results/benchmarks.md
   - API reference:

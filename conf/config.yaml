@@ -19,7 +19,8 @@ loss:
   denoise_timesteps: 8
   max_k_backprop: 8
   normalize_q_loss: true
-  detach_next_action: true   # false reproduces the reference's critic-gradient leak into the actor
+  detach_next_action: false  # false: the reference's TD-target gradient into the actor (with optim.optimizer=reference,
+                             # exactly the authors' update); true detaches it as FQL does (docs/sorl.md)
   num_qvalue_nets: 2
 
 optim:
