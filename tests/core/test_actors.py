@@ -253,3 +253,25 @@ def test_from_loss_uses_the_live_trained_ensemble():
         loss.qvalue_network_params["module", "mlp", "3", "bias"].add_(10.0)
     torch.manual_seed(0)
     torch.testing.assert_close(best(td.clone())["chosen_action_value"], before + 10.0)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_observations_are_refused_and_the_check_can_be_turned_off(bad):
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    td = obs_td(4)
+    td["observation"][2, 1] = bad
+    best = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)), num_samples=2)
+    for policy in (actor, best):
+        with pytest.raises(ValueError, match=r"observation 'observation' holds 1 NaN/inf value\(s\) of 12"):
+            policy(td.clone())
+    unchecked = ShortcutActor(actor.network, check_observations=False)
+    assert unchecked(td.clone())["action"][2].isnan().all()  # what the check protects from
+
+
+def test_non_finite_spec_bounds_and_missing_keys_are_refused():
+    net = ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,))
+    for low, high in [(-float("inf"), float("inf")), (-1.0, float("nan")), (1.0, 1.0)]:
+        with pytest.raises(ValueError, match="bounds must be finite with low < high"):
+            ShortcutActor(net, spec=Bounded(low, high, shape=(ACTION_DIM,)))
+    with pytest.raises(KeyError, match=r"ShortcutActor reads \['observation'\]"):
+        ShortcutActor(net)(TensorDict(obs=torch.zeros(2, OBS_DIM), batch_size=[2]))

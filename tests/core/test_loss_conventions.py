@@ -235,3 +235,31 @@ def test_compiled_loss_evaluation_runs_and_backpropagates(loss):
     value.backward()
     assert torch.isfinite(value)
     assert any(p.grad is not None for p in loss.actor_network_params.values(True, True))
+
+
+@pytest.mark.parametrize(
+    ("key", "method"),
+    [
+        (("next", "terminated"), "qvalue_loss"),  # no silent fallback to ("next", "done")
+        (("next", "done"), "qvalue_loss"),
+        (("next", "reward"), "qvalue_loss"),
+        (("next", "observation"), "qvalue_loss"),
+        ("action", "qvalue_loss"),
+        ("observation", "qvalue_loss"),
+        ("action", "actor_loss"),
+        ("observation", "actor_loss"),
+    ],
+)
+def test_a_missing_key_is_named(loss, key, method):
+    batch = make_batch()
+    del batch[key]
+    with pytest.raises(KeyError, match=rf"SORLLoss.{method} reads \[{key!r}\]".replace("(", r"\(").replace(")", r"\)")):
+        getattr(loss, method)(batch)
+
+
+def test_an_action_width_mismatch_names_the_action_key(loss):
+    batch = make_batch()
+    batch["action"] = torch.zeros(6, ACTION_DIM + 1)
+    for method in (loss.qvalue_loss, loss.actor_loss):
+        with pytest.raises(ValueError, match=r"key 'action' has shape \(6, 3\), but the actor's action_dim is 2"):
+            method(batch)

@@ -140,6 +140,7 @@ def _good(n=10):
         (lambda a: a.update(actions=a["actions"][:, 0]), "'actions' has shape"),
         (lambda a: a["terminals"].fill(True), "no transitions"),
         (lambda a: a.update(terminals=a["terminals"] * 2), "only 0/1"),
+        (lambda a: a.update(terminals=np.stack([a["terminals"]] * 2, 1)), "'terminals' has shape"),
     ],
 )
 def test_bad_files(change, match, tmp_path):
@@ -149,6 +150,14 @@ def test_bad_files(change, match, tmp_path):
     with pytest.raises(ValueError, match=match) as err:
         load_ogbench("cube-single-play-v0", dataset_path=path, use_cache=False)
     assert str(path) in str(err.value)
+
+
+def test_terminals_as_a_column_load_like_a_vector(tmp_path):
+    arrays = _good()
+    flat = load_ogbench("cube-single-play-v0", dataset_path=_write(tmp_path / "a.npz", **arrays), use_cache=False)
+    column = _write(tmp_path / "b.npz", **{**arrays, "terminals": arrays["terminals"][:, None]})
+    loaded = load_ogbench("cube-single-play-v0", dataset_path=column, use_cache=False)
+    assert (loaded[:] == flat[:]).all()
 
 
 def test_missing_qpos_for_singletask(tmp_path):

@@ -131,6 +131,9 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
         if key in data:
             check_finite(data[key], key=key, source=source)
     terminals = data["terminals"]
+    if terminals.ndim == 2 and terminals.shape[1] == 1:  # [N, 1] as TorchRL stores flags
+        terminals = data["terminals"] = terminals[:, 0]
+    check_dims(terminals, 1, key="terminals", source=source)
     if not np.isin(terminals, (0, 1)).all():
         raise ValueError(f"{source}: key 'terminals' must hold only 0/1 values")
     if not terminals[-1]:

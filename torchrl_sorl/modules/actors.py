@@ -26,6 +26,7 @@ from torchrl_sorl.modules.ensemble import (
     step_conditioned_values,
     validate_q_agg,
 )
+from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 
 __all__ = ["ShortcutActor", "BestOfNActor", "validate_num_steps"]
 
@@ -79,6 +80,8 @@ class ShortcutActor(TensorDictModuleBase):
             ``"sample"`` ignores the exploration type and always draws ``x_0 ~ N(0, I)``, as the SORL
             reference evaluates. ``ExplorationType.RANDOM`` or no exploration type set (TorchRL's default)
             always samples noise.
+        check_observations: raise ``ValueError`` on NaN/inf observations (default True; one device sync per call,
+            skipped under ``torch.compile``; turn it off for CUDA graphs or latency-critical loops).
 
     Examples:
         >>> import torch
@@ -102,6 +105,7 @@ class ShortcutActor(TensorDictModuleBase):
         num_steps: int = 1,
         action_dim: int | None = None,
         deterministic: Literal["zero_noise", "sample"] = "zero_noise",
+        check_observations: bool = True,
     ) -> None:
         super().__init__()
         in_keys, out_keys = list(in_keys), list(out_keys)
@@ -112,6 +116,7 @@ class ShortcutActor(TensorDictModuleBase):
         self.in_keys, self.out_keys = in_keys, out_keys
         self.network = network
         self.deterministic = deterministic
+        self.check_observations = check_observations
         self.num_steps = num_steps
 
         leaf = _leaf_action_spec(spec, out_keys[0])
@@ -126,6 +131,11 @@ class ShortcutActor(TensorDictModuleBase):
         self.action_dim = int(action_dim)
         low = leaf.space.low if leaf is not None else torch.full((action_dim,), _MODEL_LOW)
         high = leaf.space.high if leaf is not None else torch.full((action_dim,), _MODEL_HIGH)
+        if not (low.isfinite().all() and high.isfinite().all() and (low < high).all()):
+            raise ValueError(
+                f"the action spec's bounds must be finite with low < high (the model's [-1, 1] is mapped onto "
+                f"them), got low={low.tolist()}, high={high.tolist()}."
+            )
         self.register_buffer("action_low", low.detach().clone().float(), persistent=False)
         self.register_buffer("action_high", high.detach().clone().float(), persistent=False)
         self.spec = Composite({out_keys[0]: leaf}) if leaf is not None else None
@@ -208,7 +218,10 @@ class ShortcutActor(TensorDictModuleBase):
         return torch.randn(shape, device=observation.device, dtype=observation.dtype)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        require_keys(tensordict, self.in_keys, caller="ShortcutActor")
         observation = tensordict.get(self.in_keys[0])
+        if self.check_observations:
+            check_finite_observation(observation, self.in_keys[0])
         action = self.sample(observation, noise=self.initial_noise(observation))
         tensordict.set(self.out_keys[0], action)
         return tensordict
@@ -346,7 +359,10 @@ class BestOfNActor(TensorDictModuleBase):
         return aggregate_members(values, self.q_agg)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        require_keys(tensordict, self.in_keys, caller="BestOfNActor")
         observation = tensordict.get(self.actor.in_keys[0])
+        if self.actor.check_observations:
+            check_finite_observation(observation, self.actor.in_keys[0])
         num_steps = self.num_steps
         noise = self.actor.initial_noise(observation, self.num_samples)
         obs_n = observation.expand(self.num_samples, *observation.shape)

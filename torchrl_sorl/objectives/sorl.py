@@ -21,6 +21,7 @@ from torchrl.objectives.value import ValueEstimatorBase
 
 from torchrl_sorl.modules.actors import ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
+from torchrl_sorl.modules.inputs import require_keys
 
 __all__ = ["SORLLoss"]
 
@@ -208,8 +209,13 @@ class SORLLoss(LossModule):
         skip = (self.tensor_keys.action, self.tensor_keys.num_steps)
         return [k for k in self.qvalue_network.in_keys if k not in skip]
 
+    @property
+    def _state_keys(self) -> list[NestedKey]:
+        """Root keys the actor and the critic read: the observation and the Q network's state keys."""
+        return list(dict.fromkeys([self._observation_key, *self._q_state_keys]))
+
     def _set_in_keys(self) -> None:
-        state_keys = list(dict.fromkeys([self._observation_key, *self._q_state_keys]))
+        state_keys = self._state_keys
         keys = [
             self.tensor_keys.action,
             *state_keys,
@@ -285,8 +291,17 @@ class SORLLoss(LossModule):
             num_steps_key=self.tensor_keys.num_steps, value_key=self.tensor_keys.state_action_value,
         )
 
+    def _data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        action = tensordict.get(self.tensor_keys.action)
+        if action.shape[-1] != self.actor_network.action_dim:
+            raise ValueError(
+                f"key {self.tensor_keys.action!r} has shape {tuple(action.shape)}, but the actor's action_dim is "
+                f"{self.actor_network.action_dim}: the batch's actions do not fit the actor"
+            )
+        return action
+
     def _model_space_data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
-        action = self.actor_network.to_model_space(tensordict.get(self.tensor_keys.action))
+        action = self.actor_network.to_model_space(self._data_action(tensordict))
         bound = 1.0 - self.action_clip_eps
         return action.clamp(-bound, bound)
 
@@ -299,6 +314,7 @@ class SORLLoss(LossModule):
     # -- critic -------------------------------------------------------------------------------------------
     def qvalue_loss(self, tensordict: TensorDictBase, num_steps: int | None = None) -> tuple[torch.Tensor, dict]:
         """TD loss of the step-conditioned Q ensemble; returns ``(loss, metadata)``."""
+        require_keys(tensordict, self.in_keys, caller="SORLLoss.qvalue_loss")
         k = self._resolve_num_steps(num_steps)
         tensordict = tensordict.clone(False)
         next_observation = tensordict.get(_next(self._observation_key))
@@ -311,7 +327,7 @@ class SORLLoss(LossModule):
             next_value = next_value.detach()
         tensordict.set(("next", self.tensor_keys.state_action_value), next_value.unsqueeze(-1))
         target = self.value_estimator.value_estimate(tensordict).squeeze(-1)
-        data_action = tensordict.get(self.tensor_keys.action)
+        data_action = self._data_action(tensordict)
         current = self._q_values(tensordict, (), data_action, k, self.qvalue_network_params)
         td_error = current - target.unsqueeze(0)
         loss = self._reduce_loss(td_error.pow(2).mean(0))
@@ -358,6 +374,7 @@ class SORLLoss(LossModule):
         return (prediction - target).pow(2).mean(-1)
 
     def _actor_terms(self, tensordict: TensorDictBase, num_steps: int | None) -> dict[str, torch.Tensor]:
+        require_keys(tensordict, [self.tensor_keys.action, *self._state_keys], caller="SORLLoss.actor_loss")
         k = self._resolve_num_steps(num_steps)
         batch_shape = tensordict.batch_size
         flat = tensordict.reshape(-1)

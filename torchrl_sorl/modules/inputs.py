@@ -1,0 +1,53 @@
+"""Checks at the TorchRL-module boundary: an input tensordict has the keys a module reads, and finite values.
+
+Both are skipped while ``torch.compile`` traces (they would break the graph); eager calls pay one Python key
+lookup per key and, for :func:`check_finite_observation`, one device sync.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+__all__ = ["MissingKeyError", "check_finite_observation", "require_keys"]
+
+
+class MissingKeyError(KeyError):
+    """A ``KeyError`` whose message prints as written (``KeyError`` itself shows its message's ``repr``)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def require_keys(tensordict: TensorDictBase, keys: Sequence[NestedKey], *, caller: str) -> None:
+    """Raise ``KeyError`` naming every key of ``keys`` that ``tensordict`` lacks (no fallback to other keys).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> require_keys(TensorDict(observation=torch.zeros(2, 3), batch_size=[2]), ["observation"], caller="actor")
+    """
+    if torch.compiler.is_compiling():
+        return
+    present = tensordict.keys(include_nested=True)
+    missing = [key for key in keys if key not in present]
+    if missing:
+        found = sorted(map(str, tensordict.keys(include_nested=True, leaves_only=True)))
+        raise MissingKeyError(f"{caller} reads {missing}, missing from its input tensordict (found {found})")
+
+
+def check_finite_observation(observation: torch.Tensor, key: NestedKey) -> None:
+    """Raise ``ValueError`` if ``observation`` holds NaN or inf, which would make every sampled action NaN.
+
+    Examples:
+        >>> check_finite_observation(torch.zeros(2, 3), "observation")
+    """
+    if torch.compiler.is_compiling() or bool(observation.isfinite().all()):
+        return
+    bad = int((~observation.isfinite()).sum())
+    raise ValueError(
+        f"observation {key!r} holds {bad} NaN/inf value(s) of {observation.numel()}: the policy would return NaN "
+        "actions. Fix the environment or its transforms, or pass check_observations=False to skip this check."
+    )
