@@ -7,7 +7,8 @@ defaults:
 
 seed: 0
 device: cpu
-resume: false
+resume: false      # true: continue from the latest checkpoint in output_dir (changed settings are logged)
+overwrite: false   # true: delete the checkpoints of an earlier run in output_dir and start over
 output_dir: ${hydra:runtime.output_dir}
 
 loss:

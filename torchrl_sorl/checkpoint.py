@@ -37,6 +37,7 @@ __all__ = [
     "restore_rng_state",
     "rotate_checkpoints",
     "save_checkpoint",
+    "step_checkpoints",
 ]
 
 logger = logging.getLogger(__name__)
@@ -339,6 +340,16 @@ def _step_files(directory: Path) -> list[tuple[int, Path]]:
         return []
     found = ((_STEP_FILE.match(p.name), p) for p in directory.iterdir())
     return sorted((int(match.group(1)), p) for match, p in found if match)
+
+
+def step_checkpoints(directory: str | os.PathLike) -> list[Path]:
+    """The step checkpoints in ``directory``, lowest step first (temp files of interrupted writes are ignored).
+
+    >>> import tempfile
+    >>> step_checkpoints(tempfile.mkdtemp())
+    []
+    """
+    return [p for _, p in _step_files(Path(directory))]
 
 
 def latest_checkpoint(directory: str | os.PathLike) -> Path | None:

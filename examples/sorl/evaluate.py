@@ -9,18 +9,24 @@ Espinosa-Dice et al., arXiv 2505.22866.
 from __future__ import annotations
 
 import logging
+import sys
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
+from torchrl_sorl.trainer.loop import USER_ERRORS
 
 log = logging.getLogger(__name__)
 
 
 @hydra.main(config_path="../../conf", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    rows, report = evaluate_checkpoint(OmegaConf.to_container(cfg, resolve=True))
+    try:
+        rows, report = evaluate_checkpoint(OmegaConf.to_container(cfg, resolve=True))
+    except USER_ERRORS as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     print(report["markdown"].read_text())
     log.info("scaling report: %s", {k: str(v) for k, v in report.items()})
 

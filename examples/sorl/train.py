@@ -11,18 +11,23 @@ Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut 
 from __future__ import annotations
 
 import logging
+import sys
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sorl.trainer.loop import train
+from torchrl_sorl.trainer.loop import USER_ERRORS, train
 
 log = logging.getLogger(__name__)
 
 
 @hydra.main(config_path="../../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    summary = train(OmegaConf.to_container(cfg, resolve=True))
+    try:
+        summary = train(OmegaConf.to_container(cfg, resolve=True))
+    except USER_ERRORS as err:  # the message says what to change; a traceback would only hide it
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     log.info("final evaluation (N=%s): %s", cfg.eval.num_samples, summary["eval"])
     if "report" in summary:
         print(summary["report"]["markdown"].read_text())

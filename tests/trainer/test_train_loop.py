@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
+from tests.trainer.configs import CONF, ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
 from torchrl_sorl.checkpoint import (
     CheckpointMismatchError,
     NonFiniteLossError,
@@ -19,39 +18,7 @@ from torchrl_sorl.checkpoint import (
 )
 from torchrl_sorl.trainer.loop import train
 
-ROOT = Path(__file__).resolve().parents[2]
-CONF = ROOT / "conf"
 TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml"))
-
-
-def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12) -> list[str]:
-    return [
-        f"output_dir={out_dir}",
-        f"task.dataset_dir={data_dir}",
-        "task.generate.num_episodes=2",
-        "task.generate.max_episode_steps=60",
-        "task.generate.num_workers=1",
-        "network.actor_hidden=[16]",
-        "network.critic_hidden=[16]",
-        f"optim.gradient_steps={steps}",
-        "optim.batch_size=32",
-        "eval.interval=0",
-        "eval.num_episodes=1",
-        "eval.num_envs=1",
-        "eval.num_steps=[1,2,4,8]",
-        "eval.sweep.num_steps=[1,2]",
-        "eval.sweep.num_samples=[1,2]",
-        "eval.sweep.num_episodes=1",
-        "checkpoint.interval=4",
-        "checkpoint.keep_last=2",
-        "logger.log_interval=4",
-        "logger.progress=false",
-    ]
-
-
-def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +109,7 @@ def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
     overrides = tiny_overrides(data_dir, out, steps=4)
     train_run = subprocess.run(
         [sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides, f"hydra.run.dir={out}"],
-        capture_output=True, text=True, timeout=600, cwd=ROOT,
+        capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,
     )
     assert train_run.returncode == 0, train_run.stderr[-3000:]
     assert "success" in train_run.stdout
@@ -153,7 +120,7 @@ def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
             f"output_dir={tmp_path / 'eval'}", f"hydra.run.dir={tmp_path / 'eval'}", "num_envs=1",
             "sweep.num_steps=[1,4]", "sweep.num_samples=[1,3]", "sweep.num_episodes=1",
         ],
-        capture_output=True, text=True, timeout=600, cwd=ROOT,
+        capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,
     )
     assert evaluate_run.returncode == 0, evaluate_run.stderr[-3000:]
     assert (tmp_path / "eval" / "scaling.csv").is_file()

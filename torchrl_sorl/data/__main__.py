@@ -9,6 +9,7 @@ import argparse
 import json
 import logging
 import os
+import sys
 
 from torchrl_sorl.data.generation import generate_ogbench_dataset
 from torchrl_sorl.data.ogbench import OGBenchName, load_ogbench
@@ -57,9 +58,23 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status."""
+    """Run the command line; returns the exit status (2 with a one-line message for a user error).
+
+    Bad names, arguments and files (``ValueError``, ``OSError``) print ``error: ...`` to stderr instead of a
+    traceback; ``--verbose`` shows the traceback too.
+    """
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
+    try:
+        return _run(args)
+    except (ValueError, OSError) as err:
+        if args.verbose:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "generate":
         paths = generate_ogbench_dataset(
             args.dataset,

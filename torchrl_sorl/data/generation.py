@@ -22,6 +22,8 @@ import logging
 import multiprocessing as mp
 import os
 import tempfile
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +75,13 @@ class GenerationConfig:
         return cls(
             dataset_name=dataset_name, env_name=env_name, dataset_type=dataset_type, **defaults
         )
+
+    def __post_init__(self) -> None:
+        steps = self.max_episode_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(
+                f"max_episode_steps must be an integer >= 1 (an episode must end), got {steps!r}"
+            )
 
     @property
     def is_maze(self) -> bool:
@@ -240,8 +249,26 @@ class _Rows:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(config: GenerationConfig) -> None:
+def _exit_with_parent(parent_pid: int, interval: float = 0.5) -> None:
+    """End this worker process as soon as ``parent_pid`` is no longer its parent (killed, crashed).
+
+    A pool cleans up its workers only when the parent exits normally; after ``kill -9`` they would generate on
+    (forever, with a long episode limit). A daemon thread polls ``os.getppid()``, which works on every POSIX
+    platform and needs no cooperation from the episode loop.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(interval)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init_worker(config: GenerationConfig, parent_pid: int | None = None) -> None:
     global _WORKER
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
     os.environ.setdefault("MUJOCO_GL", "egl")
     _WORKER = _Worker(config)
 
@@ -257,7 +284,7 @@ def _episodes(config: GenerationConfig, seeds: list[int], num_workers: int) -> I
         yield from map(_run_episode, seeds)
         return
     ctx = mp.get_context("spawn")  # MuJoCo/EGL state must not be forked
-    with ctx.Pool(num_workers, initializer=_init_worker, initargs=(config,)) as pool:
+    with ctx.Pool(num_workers, initializer=_init_worker, initargs=(config, os.getpid())) as pool:
         yield from pool.imap(_run_episode, seeds)
 
 
@@ -323,10 +350,16 @@ def generate_ogbench_dataset(
         raise ValueError(
             f"need at least one train and one val episode, got {num_episodes}, {num_val}"
         )
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers must be an integer >= 1, got {num_workers!r}")
     out_path = Path(out_path)
     if out_path.suffix != ".npz":
         raise ValueError(f"out_path must end in .npz, got {out_path}")
     val_path = out_path.with_name(out_path.name.replace(".npz", "-val.npz"))
+    for path in (out_path, val_path):
+        if path.is_dir():
+            raise ValueError(f"{path} is a directory; out_path must name an .npz file")
+    out_path.parent.mkdir(parents=True, exist_ok=True)  # fails now, not after generating
     seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(num_episodes + num_val)]
     logger.info("generating %s: %d + %d episodes of %d steps, %d worker(s)",
                 dataset_name, num_episodes, num_val, config.max_episode_steps, num_workers)  # fmt: skip

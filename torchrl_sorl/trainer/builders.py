@@ -7,13 +7,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorSpec
+from torchrl.envs import EnvBase
 
 from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 
-__all__ = ["build_loss", "dataset_path", "load_task_dataset"]
+__all__ = ["build_loss", "check_dataset_matches_env", "dataset_path", "load_task_dataset"]
 
 log = logging.getLogger(__name__)
 
@@ -108,3 +110,22 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
         task["name"], dataset_path=path, storage=storage, device=device, batch_size=batch_size,
         download=bool(task.get("download", False)),
     )
+
+
+def check_dataset_matches_env(data: TensorDictBase, env: EnvBase, task: Mapping[str, Any]) -> None:
+    """Raise ``ValueError`` naming the dataset file if its observation or action width differs from the env's.
+
+    Examples:
+        >>> # check_dataset_matches_env(buffer[:], make_ogbench_env(task["name"]), task)
+    """
+    expected = {
+        "observation": env.observation_spec_unbatched["observation"].shape[-1],
+        "action": env.action_spec_unbatched.shape[-1],
+    }
+    for key, width in expected.items():
+        found = data.get(key).shape[-1]
+        if found != width:
+            raise ValueError(
+                f"{dataset_path(task)}: key {key!r} has width {found}, but the environment of task.name="
+                f"{task['name']!r} has {key} width {width}: the file belongs to another task"
+            )

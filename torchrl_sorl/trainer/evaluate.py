@@ -9,6 +9,7 @@ from typing import Any
 from torchrl_sorl.checkpoint import load_checkpoint, parameter_shapes, verify_checkpoint
 from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.trainer.builders import build_loss
+from torchrl_sorl.trainer.config_schema import validate_evaluate_config
 from torchrl_sorl.trainer.loop import scaling_sweep
 
 __all__ = ["evaluate_checkpoint"]
@@ -17,12 +18,13 @@ __all__ = ["evaluate_checkpoint"]
 def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
     """Rebuild the checkpoint's networks from its own config, load them, and run the scaling sweep.
 
-    The checkpoint is loaded safely (weights only) and refused if its parameter shapes do not match the
+    ``cfg`` is validated first (``conf/evaluate.yaml``'s keys, ranges and paths). The checkpoint is loaded safely (weights only) and refused if its parameter shapes do not match the
     networks its config describes.
 
     Examples:
         >>> # rows, report = evaluate_checkpoint({"checkpoint": "step_0000020000.pt", "seed": 0, ...})
     """
+    validate_evaluate_config(cfg)
     path = Path(cfg["checkpoint"])
     state = load_checkpoint(path)
     train_cfg = state["config"]

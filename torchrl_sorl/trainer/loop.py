@@ -19,14 +19,12 @@ from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from tqdm import tqdm
 
 from torchrl_sorl.checkpoint import (
+    CheckpointMismatchError,
     capture_rng_state,
     check_finite,
     checkpoint_path,
     dataset_fingerprint,
-    latest_checkpoint,
-    load_checkpoint,
     parameter_shapes,
-    restore_rng_state,
     rotate_checkpoints,
     save_checkpoint,
 )
@@ -34,12 +32,19 @@ from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_vi
 from torchrl_sorl.modules import BestOfNActor
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
-from torchrl_sorl.trainer.builders import build_loss, load_task_dataset
+from torchrl_sorl.trainer.builders import build_loss, check_dataset_matches_env, load_task_dataset
+from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
+from torchrl_sorl.trainer.resume import resume_run
+from torchrl_sorl.trainer.run_dir import own_output_dir
 from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["acting_policy", "make_policy", "run_identity", "scaling_sweep", "train"]
+__all__ = ["USER_ERRORS", "acting_policy", "make_policy", "run_identity", "scaling_sweep", "train"]
 
 log = logging.getLogger(__name__)
+
+#: Errors caused by the config, the output directory or a checkpoint of another run: the scripts print their
+#: message and exit with status 2 instead of a traceback.
+USER_ERRORS = (ConfigError, CheckpointMismatchError)
 
 
 def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
@@ -104,7 +109,7 @@ def _as_list(value: Any) -> list:
     return list(value) if isinstance(value, (list, tuple)) else [value]
 
 
-def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, identity: Mapping,
+def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, record: Mapping,
           keep_last: int) -> Path:
     path = save_checkpoint(
         checkpoint_path(path_dir, step),
@@ -114,7 +119,7 @@ def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: 
             "optimizers": updater.state_dict(),
             "rng": capture_rng_state(),
             "config": dict(cfg),
-            **identity,
+            **record,
         },
     )
     rotate_checkpoints(path_dir, keep_last)
@@ -124,11 +129,17 @@ def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: 
 def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """Train SORL offline on ``cfg.task``'s dataset, evaluate in its OGBench env, write the scaling report.
 
-    ``cfg`` is the resolved Hydra config as plain containers (see ``conf/config.yaml``). Returns a summary
-    with the final evaluation, the sweep rows and the output paths.
+    ``cfg`` is the resolved Hydra config as plain containers (see ``conf/config.yaml``), validated in full
+    before anything is loaded or generated; the run then owns ``cfg.output_dir`` (see ``docs/validation.md``).
+    Returns a summary with the final evaluation, the sweep rows and the output paths.
     """
+    validate_train_config(cfg)
     out_dir = Path(cfg["output_dir"])
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with own_output_dir(out_dir, resume=bool(cfg["resume"]), overwrite=bool(cfg["overwrite"])) as ckpt_dir:
+        return _train(cfg, out_dir, ckpt_dir)
+
+
+def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, Any]:
     seed = int(cfg["seed"])
     torch.manual_seed(seed)
     device = torch.device(cfg["device"])
@@ -141,6 +152,10 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     data = buffer[:]
     fingerprint = dataset_fingerprint(data, sample_rows=cfg["checkpoint"].get("fingerprint_rows"))
     env = make_ogbench_env(cfg["task"]["name"], num_envs=int(cfg["eval"]["num_envs"]), seed=seed)
+    check_dataset_matches_env(data, env, cfg["task"])
+    if int(optim["batch_size"]) > len(buffer):
+        log.warning("optim.batch_size=%d exceeds the dataset's %d transitions: batches repeat transitions",
+                    int(optim["batch_size"]), len(buffer))
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
     loss = build_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
     updater = SORLUpdater(
@@ -148,19 +163,8 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
         compile=bool(cfg["compile"]["enabled"]),
     )
     identity = run_identity(cfg, loss, fingerprint)
-    ckpt_dir = out_dir / "checkpoints"
-    start_step = 0
-    if cfg["resume"]:
-        latest = latest_checkpoint(ckpt_dir)
-        if latest is None:
-            log.info("resume=true but no checkpoint in %s: starting from scratch", ckpt_dir)
-        else:
-            state = load_checkpoint(latest, expected=identity)
-            loss.load_state_dict(state["loss"])
-            updater.load_state_dict(state["optimizers"])
-            restore_rng_state(state["rng"])
-            start_step = int(state["step"])
-            log.info("resumed from %s at step %d", latest, start_step)
+    start_step, resumes = resume_run(ckpt_dir, cfg, loss, updater, identity) if cfg["resume"] else (0, [])
+    record = {**identity, "resumes": resumes}
 
     logger = _make_logger(cfg, out_dir)
     total = int(optim["gradient_steps"])
@@ -190,9 +194,9 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
             _log(logger, eval_metrics, done)
             log.info("step %d: %s", done, eval_metrics)
         if ckpt_every > 0 and done % ckpt_every == 0:
-            _save(ckpt_dir, done, loss, updater, cfg, identity, keep_last)
+            _save(ckpt_dir, done, loss, updater, cfg, record, keep_last)
     if start_step < total:
-        _save(ckpt_dir, total, loss, updater, cfg, identity, keep_last)
+        _save(ckpt_dir, total, loss, updater, cfg, record, keep_last)
     summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir)}
     if cfg["eval"]["final"]:
         eval_metrics = _evaluate(loss, env, cfg["eval"], seed)

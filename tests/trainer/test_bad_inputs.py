@@ -1,0 +1,176 @@
+"""A table of bad inputs through the trainer and the command lines: each fails with a clear error before training.
+
+"Before training" is checked by the file system: the dataset directory is never created (nothing was generated
+or downloaded) and no checkpoint is written.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.trainer.configs import ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
+from torchrl_sorl.data.__main__ import main as data_cli
+from torchrl_sorl.trainer.config_schema import ConfigError, validate_evaluate_config
+from torchrl_sorl.trainer.loop import train
+
+NO_CUDA = "cuda" if not torch.cuda.is_available() else "cuda:99"
+
+BAD_TRAIN = [
+    (["optim.tau=2"], r"optim.tau=2: allowed: a number in \(0, 1\]"),
+    (["optim.batch_size=0"], r"optim.batch_size=0: allowed: an integer >= 1"),
+    (["optim.batch_size=32.5"], r"optim.batch_size=32.5: allowed: an integer >= 1"),
+    (["optim.gradient_steps=0"], r"optim.gradient_steps=0: allowed: an integer >= 1"),
+    (["optim.gradient_steps=-5"], r"optim.gradient_steps=-5"),
+    (["optim.lr=0"], r"optim.lr=0: allowed: a number > 0"),
+    (["optim.grad_clip_norm=-1"], r"optim.grad_clip_norm=-1: allowed: null or a number > 0"),
+    (["+optim.optimizer=adam"], r"optim.optimizer='adam': allowed: one of 'reference', 'separate'"),
+    (["+optim.learning_rate=1e-3"], r"optim.learning_rate: unknown key \(allowed here: .*optim.lr"),
+    (["loss.discount=1.5"], r"loss.discount=1.5: allowed: a number in \[0, 1\]"),
+    (["loss.q_agg=max"], r"loss.q_agg='max': allowed: one of 'mean', 'min'"),
+    (["loss.denoise_timesteps=6"], r"loss.denoise_timesteps=6: allowed: a power of two >= 2"),
+    (["loss.max_k_backprop=3"], r"loss.max_k_backprop=3: allowed: a power of two"),
+    (["loss.q_loss_coef=-1"], r"loss.q_loss_coef=-1"),
+    (["loss.num_qvalue_nets=0"], r"loss.num_qvalue_nets=0"),
+    (["eval.num_steps=[1,3]"], r"eval.num_steps=\[1, 3\]: allowed: a power of two"),
+    (["eval.num_steps=6"], r"eval.num_steps=6"),
+    (["eval.sweep.num_steps=[1,2,5]"], r"eval.sweep.num_steps=\[1, 2, 5\]: allowed: a non-empty list"),
+    (["eval.sweep.num_samples=[0]"], r"eval.sweep.num_samples=\[0\]"),
+    (["eval.num_episodes=0"], r"eval.num_episodes=0: allowed: an integer >= 1"),
+    (["eval.num_envs=0"], r"eval.num_envs=0"),
+    (["eval.num_samples=0"], r"eval.num_samples=0"),
+    (["eval.video_max_steps=0"], r"eval.video_max_steps=0"),
+    (["checkpoint.keep_last=0"], r"checkpoint.keep_last=0: allowed: an integer >= 1"),
+    (["checkpoint.interval=-1"], r"checkpoint.interval=-1: allowed: an integer >= 0"),
+    (["checkpoint.fingerprint_rows=0"], r"checkpoint.fingerprint_rows=0"),
+    (["logger.log_interval=0"], r"logger.log_interval=0"),
+    (["logger.backend=csvv"], r"logger.backend='csvv': allowed: null or one of"),
+    (["replay_buffer.storage=gpu"], r"replay_buffer.storage='gpu'"),
+    (["network.actor_hidden=[0]"], r"network.actor_hidden=\[0\]"),
+    ([f"device={NO_CUDA}"], r"device='cuda.*': allowed: 'cpu' or a CUDA device"),
+    (["device=banana"], r"device='banana': not a torch device"),
+    (["seed=-1"], r"seed=-1: allowed: an integer >= 0"),
+    (["resume=true", "overwrite=true"], r"resume=True and overwrite=True: allowed: at most one"),
+    (["task.generate.max_episode_steps=-1"], r"task.generate.max_episode_steps=-1: allowed: null or an integer >= 1"),
+    (["task.generate.num_episodes=0"], r"task.generate.num_episodes=0"),
+    (["task.generate.num_workers=0"], r"task.generate.num_workers=0"),
+    (["task.name=pointmaze-medium-navigate-singletask-task9-v0"], r"task.name=.*task9.*OGBench does not register"),
+    (["task.name=cube"], r"task.name='cube': allowed: an OGBench single-task name"),
+    (["task.generate.enabled=false"], r"task.dataset_dir=.*does not exist; .*task.generate.enabled=true"),
+    (["task.name=antmaze-large-navigate-singletask-task1-v0"], r"antmaze-large-navigate-v0 cannot be generated here"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "match"), BAD_TRAIN, ids=[" ".join(o) for o, _ in BAD_TRAIN])
+def test_bad_config_fails_before_any_data_or_checkpoint(overrides, match, tmp_path):
+    data, out = tmp_path / "data", tmp_path / "run"
+    with pytest.raises(ConfigError, match=match):
+        train(compose_cfg(tiny_overrides(data, out) + overrides))
+    assert not data.exists()
+    assert not (out / "checkpoints").exists()
+
+
+def test_every_problem_is_reported_at_once(tmp_path):
+    with pytest.raises(ConfigError, match=r"\(3 problem\(s\)\)") as err:
+        train(compose_cfg(tiny_overrides(tmp_path / "d", tmp_path / "o") + ["optim.tau=2", "seed=-1", "loss.discount=2"]))
+    assert len(str(err.value).splitlines()) == 4
+
+
+@pytest.mark.parametrize("where", ["output_dir", "dataset_dir", "dataset_file"])
+def test_bad_paths_fail_before_any_data(where, tmp_path):
+    data, out = tmp_path / "data", tmp_path / "run"
+    if where == "output_dir":
+        out.write_text("a file")
+        match = r"output_dir=.*run exists and is not a directory"
+    elif where == "dataset_dir":
+        data.write_text("a file")
+        match = r"task.dataset_dir=.*data is a file, so .* cannot be created"
+    else:  # the dataset path a generated run would write is a directory: found only after generating, before
+        (data / "pointmaze-medium-navigate-v0-2ep-60steps-seed0" / "pointmaze-medium-navigate-v0.npz").mkdir(parents=True)
+        match = r"the dataset path .*pointmaze-medium-navigate-v0.npz is a directory"
+    with pytest.raises(ConfigError, match=match):
+        train(compose_cfg(tiny_overrides(data, out)))
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_evaluate_config_is_validated(tmp_path):
+    cfg = compose_cfg([f"checkpoint={tmp_path / 'missing.pt'}", f"output_dir={tmp_path}", "sweep.num_steps=[3]"],
+                      config_name="evaluate")
+    with pytest.raises(ConfigError, match=r"sweep.num_steps=\[3\]") as err:
+        validate_evaluate_config(cfg)
+    cfg["sweep"]["num_steps"] = [1]
+    with pytest.raises(ConfigError, match=r"checkpoint=.*missing.pt': allowed: an existing checkpoint file") as err:
+        validate_evaluate_config(cfg)
+    assert "sweep" not in str(err.value)
+
+
+def _one_line_error(stderr: str, match: str) -> None:
+    assert "Traceback" not in stderr
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert any(line.startswith("error: ") for line in lines), stderr
+    assert any(re.search(match, line) for line in lines), stderr
+
+
+def test_train_script_prints_the_problems_without_a_traceback(tmp_path):
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "examples/sorl/train.py"), *tiny_overrides(tmp_path / "data", out),
+         "optim.tau=2", "eval.num_steps=[3]", f"hydra.run.dir={out}"],
+        capture_output=True, text=True, timeout=300, cwd=ROOT, env=SCRIPT_ENV,
+    )
+    assert result.returncode == 2
+    _one_line_error(result.stderr, r"optim.tau=2: allowed")
+    assert "eval.num_steps=[3]" in result.stderr
+    assert not (tmp_path / "data").exists()
+
+
+def _terminals_2d(path: Path) -> Path:
+    term = np.zeros((10, 2), bool)
+    term[-1] = True
+    np.savez(path, observations=np.zeros((10, 4), np.float32), actions=np.zeros((10, 2), np.float32), terminals=term)
+    return path
+
+
+BAD_DATA_CLI = [
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/x.npz", "--max-episode-steps", "-1"],
+     r"max_episode_steps must be an integer >= 1"),
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/x.npz", "--max-episode-steps", "0"],
+     r"max_episode_steps must be an integer >= 1"),
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/x.npz", "--num-episodes", "0"], r"at least one train"),
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/x.npz", "--workers", "0"], r"num_workers must be"),
+    (["generate", "antmaze-large-navigate-v0", "{tmp}/x.npz"], r"cannot generate 'antmaze-large-navigate-v0'"),
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/x.txt"], r"out_path must end in .npz"),
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/adir.npz"], r"adir.npz is a directory"),
+    (["generate", "pointmaze-medium-navigate-v0", "{tmp}/afile/x.npz"], r"afile"),
+    (["info", "{tmp}/missing.npz"], r"OGBench dataset file not found: .*missing.npz"),
+    (["info", "{tmp}/terminals.npz"], r"terminals.npz: key 'terminals' has shape \(10, 2\)"),
+    (["convert", "cube", "--dataset-path", "{tmp}/x.npz"], r"not an OGBench dataset name"),
+]
+
+
+@pytest.mark.parametrize(("argv", "match"), BAD_DATA_CLI, ids=[" ".join(a[:2]) + " " + m[:20] for a, m in BAD_DATA_CLI])
+def test_data_cli_user_errors_are_one_line(argv, match, tmp_path, capsys):
+    (tmp_path / "adir.npz").mkdir()
+    (tmp_path / "afile").write_text("not a directory")
+    _terminals_2d(tmp_path / "terminals.npz")
+    assert data_cli([a.format(tmp=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    _one_line_error(err, match)
+    assert not list(tmp_path.glob("x*"))
+
+
+def test_data_cli_as_a_program_exits_2_without_a_traceback(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "torchrl_sorl.data", "generate", "pointmaze-medium-navigate-v0",
+         str(tmp_path / "x.npz"), "--max-episode-steps", "-1"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT, env=SCRIPT_ENV,
+    )
+    assert result.returncode == 2
+    _one_line_error(result.stderr, r"max_episode_steps must be an integer >= 1 .*got -1")

@@ -1,0 +1,124 @@
+"""Resume a run from its latest checkpoint, saying what was restored and what changed.
+
+Every setting that differs from the checkpoint's config is either refused (it defines what the checkpoint
+learned: :data:`FIXED`) or applied from now on and recorded: logged as a warning and appended to the
+``"resumes"`` list that every later checkpoint carries (``{"step", "checkpoint", "changes": {key: [old, new]}}``).
+The two settings a checkpoint also stores in its state, the optimisers' learning rate and the TD discount, are
+written over the restored state so that the config, not the checkpoint, decides them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state
+from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.trainer.config_schema import ConfigError, flatten
+
+__all__ = ["FIXED", "ResumeError", "config_changes", "resume_run", "with_learning_rate"]
+
+log = logging.getLogger(__name__)
+
+#: Settings (a key, or a group ending in ".") that cannot change on resume.
+FIXED = ("seed", "task.name", "network.", "loss.num_qvalue_nets", "loss.denoise_timesteps", "optim.optimizer")
+#: Where and how a run was started, not what it is.
+IGNORED = ("resume", "overwrite", "output_dir")
+#: Stands for a key that one of the two configs does not have.
+ABSENT = "<absent>"
+_NOTES = {
+    "optim.lr": "the optimisers' learning rate is set to the new value",
+    "loss.discount": "the TD discount is set to the new value",
+}
+
+
+class ResumeError(ConfigError):
+    """A resume the run refuses: a changed setting that defines the run, or a step budget already passed."""
+
+
+def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """``{"a.b": (saved value, current value)}`` for every setting that differs (:data:`ABSENT` if missing).
+
+    >>> config_changes({"optim": {"lr": 1e-4}, "resume": False}, {"optim": {"lr": 1e-3}, "resume": True})
+    {'optim.lr': (0.0001, 0.001)}
+    """
+    old, new = flatten(saved), flatten(current)
+    changes = {}
+    for key in sorted(old.keys() | new.keys()):
+        before, after = old.get(key, ABSENT), new.get(key, ABSENT)
+        if key not in IGNORED and before != after:
+            changes[key] = (before, after)
+    return changes
+
+
+def _is_fixed(key: str) -> bool:
+    return any(key == fixed or (fixed.endswith(".") and key.startswith(fixed)) for fixed in FIXED)
+
+
+def _check(changes: Mapping[str, tuple[Any, Any]], step: int, total: int, path: Path) -> None:
+    # a fixed key absent from the checkpoint predates the setting: the run used the behaviour before it existed
+    refused = [f"{key}: {old!r} in the checkpoint, {new!r} now" for key, (old, new) in changes.items()
+               if _is_fixed(key) and old != ABSENT]
+    if refused:
+        raise ResumeError(
+            f"refusing to resume {path}: these settings define the run and cannot change on resume "
+            "(set them back, or start a new run in another output_dir):\n  " + "\n  ".join(refused)
+        )
+    if total < step:
+        raise ResumeError(
+            f"optim.gradient_steps={total}: the checkpoint {path} is already at step {step}; allowed: >= {step} "
+            f"({step} evaluates without training)"
+        )
+
+
+def with_learning_rate(optimizer_state: Any, lr: float) -> Any:
+    """A copy of a (nested) optimiser ``state_dict`` whose every param group has learning rate ``lr``.
+
+    >>> import torch
+    >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-4)
+    >>> with_learning_rate({"actor": opt.state_dict()}, 1e-3)["actor"]["param_groups"][0]["lr"]
+    0.001
+    """
+    if not isinstance(optimizer_state, Mapping):
+        return optimizer_state
+    out = {key: with_learning_rate(value, lr) for key, value in optimizer_state.items()}
+    if "param_groups" in optimizer_state:
+        out["param_groups"] = [{**group, "lr": lr} for group in optimizer_state["param_groups"]]
+    return out
+
+
+def _config_buffers(loss: SORLLoss) -> dict[str, Any]:
+    """The loss's buffers that hold settings rather than learned values (the value estimator's ``gamma``)."""
+    return {key: value for key, value in loss.state_dict().items() if key.startswith("_value_estimator.")}
+
+
+def resume_run(ckpt_dir: Path, cfg: Mapping[str, Any], loss: SORLLoss, updater: Any,
+               identity: Mapping[str, Any]) -> tuple[int, list[dict]]:
+    """Restore the latest checkpoint of ``ckpt_dir`` into ``loss``, ``updater`` and the global RNGs.
+
+    Returns the restored step and the resume history to store in later checkpoints; ``(0, [])`` without a
+    checkpoint. Raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError` for another run's checkpoint
+    and :class:`ResumeError` for a refused change.
+
+    Examples:
+        >>> # start_step, resumes = resume_run(out_dir / "checkpoints", cfg, loss, updater, identity)
+    """
+    latest = latest_checkpoint(ckpt_dir)
+    if latest is None:
+        log.warning("resume=true but no checkpoint in %s: starting from scratch", ckpt_dir)
+        return 0, []
+    state = load_checkpoint(latest, expected=identity)
+    step = int(state["step"])
+    changes = config_changes(state["config"], cfg)
+    _check(changes, step, int(cfg["optim"]["gradient_steps"]), latest)
+    loss.load_state_dict({**state["loss"], **_config_buffers(loss)})
+    updater.load_state_dict(with_learning_rate(state["optimizers"], float(cfg["optim"]["lr"])))
+    restore_rng_state(state["rng"])
+    for key, (old, new) in changes.items():
+        log.warning("resume: %s changed from %r to %r: %s", key, old, new, _NOTES.get(key, "used from now on"))
+    log.info("resumed from %s at step %d: restored networks, target networks, optimiser states and RNG states; "
+             "%d setting(s) changed", latest, step, len(changes))
+    record = {"step": step, "checkpoint": latest.name, "changes": {k: list(v) for k, v in changes.items()}}
+    return step, [*state.get("resumes", []), record]

@@ -1,0 +1,100 @@
+"""A run owns its output directory: a lock against a second trainer, and no silent reuse of another run's files.
+
+``<output_dir>/.lock`` is held with ``flock`` for the whole run (the kernel releases it when the process dies,
+so a killed run never leaves a stale lock). A directory that already holds step checkpoints is refused unless
+the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import logging
+import os
+import socket
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+from torchrl_sorl.checkpoint import latest_checkpoint, step_checkpoints
+from torchrl_sorl.trainer.config_schema import ConfigError
+
+try:
+    import fcntl
+except ImportError:  # Windows: no flock
+    fcntl = None
+
+__all__ = ["OutputDirectoryError", "own_output_dir"]
+
+log = logging.getLogger(__name__)
+
+LOCK_NAME = ".lock"
+
+
+class OutputDirectoryError(ConfigError):
+    """An output directory this run may not use: locked by another trainer, or holding another run's checkpoints."""
+
+
+@contextlib.contextmanager
+def _locked(out_dir: Path) -> Iterator[None]:
+    path = out_dir / LOCK_NAME
+    if fcntl is None:
+        log.warning("no flock on this platform: %s is not protected against a second trainer", out_dir)
+        yield
+        return
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            owner = handle.read().strip() or "unknown process"
+            raise OutputDirectoryError(
+                f"output_dir={str(out_dir)!r} is in use by another trainer ({owner}); wait for it to finish or "
+                "choose another output_dir"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        handle.write(f"pid {os.getpid()} on {socket.gethostname()}, started {started}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            handle.truncate(0)
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _claim_checkpoints(ckpt_dir: Path, *, resume: bool, overwrite: bool) -> None:
+    existing = step_checkpoints(ckpt_dir)
+    if existing and not resume:
+        if not overwrite:
+            raise OutputDirectoryError(
+                f"output_dir={str(ckpt_dir.parent)!r} holds {len(existing)} checkpoint(s) of another run (latest: "
+                f"{latest_checkpoint(ckpt_dir).name}); set resume=true to continue that run, overwrite=true to "
+                "delete them and start over, or choose another output_dir"
+            )
+        log.warning("overwrite=true: deleting %d checkpoint(s) of the previous run in %s: %s",
+                    len(existing), ckpt_dir, ", ".join(p.name for p in existing))
+        for path in existing:
+            path.unlink()
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=ckpt_dir, prefix=".probe-"):
+        pass  # the checkpoint directory takes files now, not only at the first save
+
+
+@contextlib.contextmanager
+def own_output_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> Iterator[Path]:
+    """Lock ``out_dir`` for this run and make sure its checkpoints are this run's; yields the checkpoint dir.
+
+    Examples:
+        >>> import tempfile
+        >>> with own_output_dir(Path(tempfile.mkdtemp()), resume=False, overwrite=False) as ckpt_dir:
+        ...     ckpt_dir.name
+        'checkpoints'
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _locked(out_dir):
+        ckpt_dir = out_dir / "checkpoints"
+        _claim_checkpoints(ckpt_dir, resume=resume, overwrite=overwrite)
+        yield ckpt_dir
