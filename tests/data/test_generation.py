@@ -1,6 +1,13 @@
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,6 +104,64 @@ def test_unsupported_and_bad_arguments(tmp_path):
     assert gen.GenerationConfig.from_name("cube-double-play-v0").noise == 0.1
     assert gen.GenerationConfig.from_name("pointmaze-large-navigate-v0").noise == 0.5
     assert gen.default_num_episodes("puzzle-4x6-play-v0") == 5000
+    for steps in (-1, 0):  # an episode that never ends generated forever, memory growing
+        with pytest.raises(ValueError, match=rf"max_episode_steps must be an integer >= 1 .*got {steps}"):
+            generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "x.npz", max_episode_steps=steps)
+    with pytest.raises(ValueError, match="num_workers must be an integer >= 1"):
+        generate_ogbench_dataset("pointmaze-medium-navigate-v0", tmp_path / "x.npz", num_workers=0)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _children(pid: int) -> list[int]:
+    """Live child processes of ``pid`` (read from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid and fields[0] != "Z":
+                found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    with contextlib.suppress(OSError):
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    return False
+
+
+def _pool_workers(pid: int) -> list[int]:
+    return [c for c in _children(pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+
+
+def _generating(pid: int) -> bool:
+    """The worker has made its MuJoCo env (its initializer ran), so it is in or about to start its episodes."""
+    with contextlib.suppress(OSError):
+        return b"mujoco" in Path(f"/proc/{pid}/maps").read_bytes()
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_exit_when_the_generating_process_is_killed(tmp_path):
+    cmd = [sys.executable, "-m", "torchrl_sorl.data", "generate", "pointmaze-medium-navigate-v0", str(tmp_path / "x.npz"),
+           "--num-episodes", "50", "--max-episode-steps", "1000000", "--workers", "2", "--no-progress"]  # fmt: skip
+    workers: list[int] = []
+    with subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2]) as parent:
+        try:
+            deadline = time.monotonic() + 180  # imports take long on a busy 2-core machine
+            while not (len(workers) == 2 and all(map(_generating, workers))) and time.monotonic() < deadline:
+                time.sleep(0.5)
+                workers = _pool_workers(parent.pid)
+            assert len(workers) == 2, "the generator did not start its two workers"
+        finally:
+            parent.kill()  # kill -9: no clean-up code of the parent runs
+    try:
+        deadline = time.monotonic() + 15
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.25)
+        assert not any(map(_alive, workers)), "generator workers outlived the process that started them"
+    finally:
+        for pid in filter(_alive, workers):
+            os.kill(pid, signal.SIGKILL)
 
 
 def test_cli_generate_info_convert(tmp_path, capsys):

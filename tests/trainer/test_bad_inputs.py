@@ -99,6 +99,21 @@ def test_bad_paths_fail_before_any_data(where, tmp_path):
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
+def test_a_dataset_of_another_action_width_is_named_before_training(tmp_path):
+    data, out = tmp_path / "data", tmp_path / "run"
+    data.mkdir()
+    n = 20
+    terminals = np.zeros(n, bool)
+    terminals[[9, n - 1]] = True
+    xy = np.random.default_rng(0).uniform(0, 5, (n, 2)).astype(np.float32)
+    np.savez(data / "pointmaze-medium-navigate-v0.npz", observations=xy, actions=np.zeros((n, 3), np.float32),
+             terminals=terminals, qpos=xy, qvel=np.zeros((n, 2), np.float32))
+    with pytest.raises(ValueError, match=r"pointmaze-medium-navigate-v0.npz: key 'action' has width 3, but the "
+                                         r"environment of task.name=.* has action width 2"):
+        train(compose_cfg(tiny_overrides(data, out) + ["task.generate.enabled=false"]))
+    assert not list((out / "checkpoints").iterdir())
+
+
 def test_evaluate_config_is_validated(tmp_path):
     cfg = compose_cfg([f"checkpoint={tmp_path / 'missing.pt'}", f"output_dir={tmp_path}", "sweep.num_steps=[3]"],
                       config_name="evaluate")

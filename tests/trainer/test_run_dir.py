@@ -92,3 +92,9 @@ def test_resume_refuses_a_changed_seed_and_a_step_budget_already_passed(data_dir
     with pytest.raises(ResumeError, match=r"optim.gradient_steps=4: the checkpoint .* is already at step 8"):
         run(data_dir, tmp_path, 4, "resume=true")
     assert list(_snapshot(tmp_path / "checkpoints")) == ["step_0000000004.pt", "step_0000000008.pt"]
+
+
+def test_a_batch_larger_than_the_dataset_is_noted(data_dir, tmp_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="torchrl_sorl.trainer.loop"):
+        run(data_dir, tmp_path, 1, "optim.batch_size=1000", "checkpoint.interval=0")
+    assert "optim.batch_size=1000 exceeds the dataset's 118 transitions" in caplog.text
