@@ -45,7 +45,11 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
     parser.add_argument("--out", type=Path, default=Path("extrapolation"))
     parser.add_argument("--series", nargs="+", default=["max_k_backprop", "num_samples"])
     args = parser.parse_args(argv)
-    report = write_scaling_report(read_rows(args.csv), args.out, series_keys=args.series, prefix="extrapolation",
+    try:
+        rows = read_rows(args.csv)
+    except (OSError, ValueError) as err:  # a wrong path or an empty file: say so, no traceback
+        parser.exit(2, f"error: {err}\n")
+    report = write_scaling_report(rows, args.out, series_keys=args.series, prefix="extrapolation",
                                   title="Sequential extrapolation: success vs inference steps")
     print(report["markdown"].read_text())
     return report

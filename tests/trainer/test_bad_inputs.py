@@ -181,6 +181,15 @@ def test_data_cli_user_errors_are_one_line(argv, match, tmp_path, capsys):
     assert not list(tmp_path.glob("x*"))
 
 
+def test_combine_reports_names_a_missing_csv_without_a_traceback(tmp_path):
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "examples/sorl/combine_reports.py"), str(tmp_path / "missing.csv")],
+        capture_output=True, text=True, timeout=120, cwd=ROOT, env=SCRIPT_ENV,
+    )
+    assert result.returncode == 2
+    _one_line_error(result.stderr, r"No such file or directory: .*missing.csv")
+
+
 def test_data_cli_as_a_program_exits_2_without_a_traceback(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "torchrl_sorl.data", "generate", "pointmaze-medium-navigate-v0",

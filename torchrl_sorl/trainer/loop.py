@@ -19,6 +19,7 @@ from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from tqdm import tqdm
 
 from torchrl_sorl.checkpoint import (
+    CheckpointError,
     CheckpointMismatchError,
     capture_rng_state,
     check_finite,
@@ -42,9 +43,9 @@ __all__ = ["USER_ERRORS", "acting_policy", "make_policy", "run_identity", "scali
 
 log = logging.getLogger(__name__)
 
-#: Errors caused by the config, the output directory or a checkpoint of another run: the scripts print their
-#: message and exit with status 2 instead of a traceback.
-USER_ERRORS = (ConfigError, CheckpointMismatchError)
+#: Errors caused by the config, the output directory, or a checkpoint file (another run's, or damaged): the
+#: scripts print their message and exit with status 2 instead of a traceback.
+USER_ERRORS = (ConfigError, CheckpointError, CheckpointMismatchError)
 
 
 def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
