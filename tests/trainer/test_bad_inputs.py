@@ -6,6 +6,7 @@ or downloaded) and no checkpoint is written.
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import subprocess
 import sys
@@ -181,13 +182,14 @@ def test_data_cli_user_errors_are_one_line(argv, match, tmp_path, capsys):
     assert not list(tmp_path.glob("x*"))
 
 
-def test_combine_reports_names_a_missing_csv_without_a_traceback(tmp_path):
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "examples/sorl/combine_reports.py"), str(tmp_path / "missing.csv")],
-        capture_output=True, text=True, timeout=120, cwd=ROOT, env=SCRIPT_ENV,
-    )
-    assert result.returncode == 2
-    _one_line_error(result.stderr, r"No such file or directory: .*missing.csv")
+def test_combine_reports_names_a_missing_csv_without_a_traceback(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("combine_reports", ROOT / "examples/sorl/combine_reports.py")
+    combine = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(combine)
+    with pytest.raises(SystemExit) as exit_info:
+        combine.main([str(tmp_path / "missing.csv")])
+    assert exit_info.value.code == 2
+    _one_line_error(capsys.readouterr().err, r"No such file or directory: .*missing.csv")
 
 
 def test_data_cli_as_a_program_exits_2_without_a_traceback(tmp_path):

@@ -120,5 +120,7 @@ def resume_run(ckpt_dir: Path, cfg: Mapping[str, Any], loss: SORLLoss, updater: 
         log.warning("resume: %s changed from %r to %r: %s", key, old, new, _NOTES.get(key, "used from now on"))
     log.info("resumed from %s at step %d: restored networks, target networks, optimiser states and RNG states; "
              "%d setting(s) changed", latest, step, len(changes))
+    if step == int(cfg["optim"]["gradient_steps"]):
+        log.info("the checkpoint is already at optim.gradient_steps=%d: no training, evaluation only", step)
     record = {"step": step, "checkpoint": latest.name, "changes": {k: list(v) for k, v in changes.items()}}
     return step, [*state.get("resumes", []), record]
