@@ -85,13 +85,17 @@ def test_resume_applies_and_records_changed_settings(data_dir, tmp_path, caplog)
     assert "resumed from" in caplog.text and "restored networks, target networks, optimiser states" in caplog.text
 
 
-def test_resume_refuses_a_changed_seed_and_a_step_budget_already_passed(data_dir, tmp_path):
+def test_resume_refuses_a_changed_seed_or_a_passed_budget_and_only_evaluates_at_it(data_dir, tmp_path, caplog):
     run(data_dir, tmp_path, 8)
+    before = _snapshot(tmp_path / "checkpoints")
     with pytest.raises(ResumeError, match=r"seed: 0 in the checkpoint, 1 now"):
         run(data_dir, tmp_path, 12, "resume=true", "seed=1")
     with pytest.raises(ResumeError, match=r"optim.gradient_steps=4: the checkpoint .* is already at step 8"):
         run(data_dir, tmp_path, 4, "resume=true")
-    assert list(_snapshot(tmp_path / "checkpoints")) == ["step_0000000004.pt", "step_0000000008.pt"]
+    with caplog.at_level(logging.INFO, logger="torchrl_sorl.trainer.resume"):
+        assert run(data_dir, tmp_path, 8, "resume=true")["step"] == 8
+    assert "already at optim.gradient_steps=8: no training, evaluation only" in caplog.text
+    assert _snapshot(tmp_path / "checkpoints") == before
 
 
 def test_a_batch_larger_than_the_dataset_is_noted(data_dir, tmp_path, caplog):
