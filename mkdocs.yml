@@ -81,6 +81,7 @@ nav:
       - Offline data: data.md
       - Evaluation and checkpoints: evaluation.md
       - The Hydra trainer: trainer.md
+      - Validation: validation.md
   - Results:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
