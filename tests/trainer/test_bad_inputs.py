@@ -31,7 +31,7 @@ BAD_TRAIN = [
     (["optim.gradient_steps=-5"], r"optim.gradient_steps=-5"),
     (["optim.lr=0"], r"optim.lr=0: allowed: a number > 0"),
     (["optim.grad_clip_norm=-1"], r"optim.grad_clip_norm=-1: allowed: null or a number > 0"),
-    (["+optim.optimizer=adam"], r"optim.optimizer='adam': allowed: one of 'reference', 'separate'"),
+    (["optim.optimizer=adam"], r"optim.optimizer='adam': allowed: one of 'reference', 'separate'"),
     (["+optim.learning_rate=1e-3"], r"optim.learning_rate: unknown key \(allowed here: .*optim.lr"),
     (["loss.discount=1.5"], r"loss.discount=1.5: allowed: a number in \[0, 1\]"),
     (["loss.q_agg=max"], r"loss.q_agg='max': allowed: one of 'mean', 'min'"),
