@@ -20,13 +20,14 @@ loss:
   denoise_timesteps: 8
   max_k_backprop: 8
   normalize_q_loss: true
-  detach_next_action: false  # false: the reference's TD-target gradient into the actor (with optim.optimizer=reference,
-                             # exactly the authors' update); true detaches it as FQL does (docs/sorl.md)
+  detach_next_action: true   # false: the reference's TD-target gradient into the actor (with optim.optimizer=reference,
+                             # exactly the authors' update; the 40 paper task configs set both); true detaches it
   num_qvalue_nets: 2
 
 optim:
-  optimizer: reference   # reference: one Adam over actor + critic, stepped twice per batch (the authors' code);
-                         # separate: one Adam per network, each clipped on its own (docs/sorl.md)
+  optimizer: separate    # separate: one Adam per network, each clipped on its own (measured at least as good here,
+                         # docs/trainer.md); reference: one Adam over actor + critic stepped twice per batch, as the
+                         # authors' code (docs/sorl.md)
   lr: 1.0e-4
   grad_clip_norm: 1.0
   tau: 0.005

@@ -14,3 +14,7 @@ loss:
   discount: 0.995
   q_agg: mean
   q_loss_coef: 500.0
+  detach_next_action: false   # with optim.optimizer=reference: the authors' update exactly (docs/sorl.md)
+
+optim:
+  optimizer: reference

@@ -18,3 +18,7 @@ loss:
   discount: 0.99
   q_agg: mean
   q_loss_coef: 100.0
+  detach_next_action: false   # with optim.optimizer=reference: the authors' update exactly (docs/sorl.md)
+
+optim:
+  optimizer: reference

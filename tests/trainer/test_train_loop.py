@@ -41,6 +41,12 @@ def test_every_task_config_composes_and_its_environment_is_created():
     assert compose_cfg(["task=antmaze-giant-navigate-singletask-task3", "output_dir=/x"])["loss"]["discount"] == 0.995
     assert compose_cfg(["task=cube-double-play-singletask-task1", "output_dir=/x"])["loss"]["q_loss_coef"] == 50.0
     assert compose_cfg(["task=antmaze-large-navigate-singletask-task1", "output_dir=/x"])["loss"]["q_agg"] == "min"
+    for task in TASKS:  # the paper's 40 tasks train with the authors' update exactly; the rest with the default
+        cfg = compose_cfg([f"task={task}", "output_dir=/x"])
+        paper = not task.startswith(("pointmaze", "default"))
+        assert (cfg["optim"]["optimizer"], cfg["loss"]["detach_next_action"]) == (
+            ("reference", False) if paper else ("separate", True)
+        ), task
     for task in TASKS:
         name = compose_cfg([f"task={task}", "output_dir=/x"])["task"]["name"]
         env = make_ogbench_env(name)

@@ -45,7 +45,9 @@ class SORLUpdater:
     """Owns the optimiser(s) and target updates of a :class:`~torchrl_sorl.SORLLoss` and performs updates.
 
     ``step(batch)`` runs the reference order: critic loss -> clip -> Adam step -> actor loss -> clip -> Adam
-    step -> Polyak update of both targets. ``optimizer`` picks how:
+    step -> Polyak update of both targets. ``optimizer`` picks how (the default ``"separate"`` did at least as
+    well as ``"reference"`` in the matched-budget study, ``docs/trainer.md``; ``"reference"`` with
+    ``SORLLoss(..., detach_next_action=False)`` is the authors' update exactly):
 
     - ``"reference"`` (the authors' code): ONE Adam over actor and critic together, applied twice per batch
       (once per loss). In each application the other network's gradient is zero, not absent, so Adam's moments
@@ -78,7 +80,7 @@ class SORLUpdater:
         betas: tuple[float, float] = (0.9, 0.999),
         grad_clip_norm: float | None = 1.0,
         tau: float = 0.005,
-        optimizer: Literal["reference", "separate"] = "reference",
+        optimizer: Literal["reference", "separate"] = "separate",
         compile: bool = False,
     ) -> None:
         if optimizer not in OPTIMIZER_MODES:
