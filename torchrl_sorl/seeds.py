@@ -88,7 +88,8 @@ def write_seed_report(
     notes: str = "",
 ) -> dict[str, Path]:
     """Write ``<prefix>.csv``, ``<prefix>.md`` (rows: ``x_key``; columns: one per series, "mean [low, high]")
-    and ``<prefix>.png`` (mean per series vs ``x_key`` on a log2 axis, the interval shaded).
+    and ``<prefix>.png`` (mean vs ``x_key`` on a log2 axis, the interval shaded; one panel per value of the last
+    series key, one line per value of the others).
 
     Examples:
         >>> import tempfile
@@ -119,21 +120,29 @@ def write_seed_report(
         lines.append("| " + " | ".join([str(x)] + [_cell_text(lookup.get((s, x))) for s in series]) + " |")
     paths["markdown"].write_text("\n".join(lines) + "\n")
 
-    fig = Figure(figsize=(7, 4.5), layout="constrained")
-    ax = fig.subplots()
-    for s in series:
-        present = [x for x in xs if (s, x) in lookup]
-        mean = [lookup[(s, x)]["mean"] for x in present]
-        (line,) = ax.plot(present, mean, marker="o", label=label(s))
-        ax.fill_between(present, [lookup[(s, x)]["low"] for x in present],
-                        [lookup[(s, x)]["high"] for x in present], color=line.get_color(), alpha=0.12)
-    ax.set_xscale("log", base=2)
-    ax.set_xticks(xs, [str(x) for x in xs])
-    ax.set_xlabel(x_key)
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=9)
+    panel_key = series_keys[-1]  # one panel per value of the last series key (e.g. N), a line per the rest
+    panels = list(dict.fromkeys(s[-1] for s in series))
+    fig = Figure(figsize=(3.2 * len(panels) + 1, 3.6), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)[0]
+    colors = {}
+    for ax, panel in zip(axes, panels, strict=True):
+        for s in (s for s in series if s[-1] == panel):
+            present = [x for x in xs if (s, x) in lookup]
+            kept = len(series_keys) - 1 or 1  # the panel names the last key; lines name the others
+            line_label = ", ".join(f"{k}={v}" for k, v in zip(series_keys[:kept], s[:kept], strict=True))
+            (line,) = ax.plot(present, [lookup[(s, x)]["mean"] for x in present], marker="o", label=line_label,
+                              color=colors.get(s[:-1]))
+            colors.setdefault(s[:-1], line.get_color())
+            ax.fill_between(present, [lookup[(s, x)]["low"] for x in present],
+                            [lookup[(s, x)]["high"] for x in present], color=line.get_color(), alpha=0.12)
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(xs, [str(x) for x in xs])
+        ax.set_xlabel(x_key)
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(True, alpha=0.3)
+        ax.set_title(f"{panel_key}={panel}", fontsize=9)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("success rate (mean, 95% interval shaded)")
+    fig.suptitle(title, fontsize=10)
     fig.savefig(paths["plot"], dpi=120)
     return paths
