@@ -97,6 +97,8 @@ class SORLUpdater:
                 "actor_optimizer": torch.optim.Adam(self.actor_params, lr=lr, betas=betas),
                 "critic_optimizer": torch.optim.Adam(self.critic_params, lr=lr, betas=betas),
             }
+        # registered in both modes (TorchRL warns about a loss with targets and no updater); stepped only by the
+        # separate mode, the reference mode averages towards its pre-step snapshot itself
         self.target_updater = SoftUpdate(loss, tau=tau)
         self.grad_clip_norm = grad_clip_norm
         self._critic_backward = self._critic_loss_backward
