@@ -203,6 +203,9 @@ def test_optimiser_state_of_the_other_mode_is_refused():
         separate.load_state_dict(reference.state_dict())
 
 
-def test_unknown_optimizer_mode_is_refused():
+def test_unknown_optimizer_mode_and_non_positive_clip_norm_are_refused():
     with pytest.raises(ValueError, match="optimizer must be one of"):
         SORLUpdater(make_loss(), optimizer="adamw")
+    for optimizer in ("reference", "separate"):  # 0 would mean "no clipping" to optax, "zero the gradients" to torch
+        with pytest.raises(ValueError, match="grad_clip_norm must be > 0"):
+            SORLUpdater(make_loss(), optimizer=optimizer, grad_clip_norm=0.0)

@@ -85,13 +85,16 @@ class SORLUpdater:
     ) -> None:
         if optimizer not in OPTIMIZER_MODES:
             raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
+        if grad_clip_norm is not None and not grad_clip_norm > 0:
+            raise ValueError(f"grad_clip_norm must be > 0, or None for no clipping; got {grad_clip_norm!r}.")
         self.loss = loss
         self.mode = optimizer
         self.tau = tau
         self.actor_params = _trainable(loss.actor_network_params)
         self.critic_params = _trainable(loss.qvalue_network_params)
+        self.joint_params = self.actor_params + self.critic_params
         if optimizer == "reference":
-            self.optimizers = {"optimizer": torch.optim.Adam(self.actor_params + self.critic_params, lr=lr, betas=betas)}
+            self.optimizers = {"optimizer": torch.optim.Adam(self.joint_params, lr=lr, betas=betas)}
         else:
             self.optimizers = {
                 "actor_optimizer": torch.optim.Adam(self.actor_params, lr=lr, betas=betas),
@@ -133,17 +136,16 @@ class SORLUpdater:
         return TensorDict(metrics, batch_size=[])
 
     # -- the reference's joint optimiser ------------------------------------------------------------------
-    def _zero_filled_grads(self, params: list[torch.Tensor]) -> list[torch.Tensor]:
+    def _zero_filled_grads(self) -> list[torch.Tensor]:
         """Every parameter's gradient, a zero tensor where the loss did not reach it (Adam then still steps)."""
-        for p in params:
+        for p in self.joint_params:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
-        return [p.grad for p in params]
+        return [p.grad for p in self.joint_params]
 
     def _joint_step(self) -> torch.Tensor:
-        params = self.actor_params + self.critic_params
-        grads = self._zero_filled_grads(params)
-        norm = clip_global_norm_(grads, self.grad_clip_norm) if self.grad_clip_norm else torch.zeros(())
+        grads = self._zero_filled_grads()
+        norm = torch.zeros(()) if self.grad_clip_norm is None else clip_global_norm_(grads, self.grad_clip_norm)
         self.optimizers["optimizer"].step()
         self.optimizers["optimizer"].zero_grad(set_to_none=False)  # zeros stay allocated for the next loss
         return norm
