@@ -1,0 +1,122 @@
+"""Train and evaluate the authors' JAX SORL on a dataset of ours, for side-by-side studies (not part of the package).
+
+Runs in a scratch environment with JAX, Flax, optax, distrax, ml_collections and ogbench, against a checkout of
+the authors' repository (github.com/nico-espinosadice/SORL); none of their code is copied here. It imports their
+agent, dataset and evaluation code and replaces only what their ``main.py`` ties to the network: OGBench reads the
+dataset from ``--dataset-dir`` (the files ``examples/sorl/train.py`` generates) instead of ``~/.ogbench``, and
+wandb is not used. Evaluation runs their ``agent.sample_actions`` one observation per call, as their
+``utils/evaluation.py`` does, but vmapped over ``--episodes`` environments stepped in lockstep (each episode its
+own key; their evaluation runs the episodes one after the other, about 50x slower here). Their batched
+best-of-N pairs observations with the wrong candidates when a call holds more than one observation
+(``jnp.repeat`` of the observations against a candidate-major reshape of the actions), so one observation per
+call is also what keeps it correct. Success rates go to a CSV with the columns of our ``scaling.csv``::
+
+    /work/jaxvenv/bin/python scripts/authors_reference_run.py --reference /tmp/sorl_ref \\
+        --dataset-dir data_cache/generated/pointmaze-medium-navigate-v0-300ep-defaultsteps-seed0 \\
+        --seed 2 --out runs/authors/seed2.csv
+
+The agent's settings default to our embedded default (3 x 128 networks, lr 1e-3, tau 0.02, 15k updates, batch
+256); every other value is the authors' ``agents/sorl.py`` default. SORL: Espinosa-Dice et al., arXiv 2505.22866.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import random
+import sys
+import time
+from pathlib import Path
+
+
+def _load_reference(reference: Path, dataset_dir: Path):
+    sys.path.insert(0, str(reference.resolve()))
+    import ogbench
+    from envs import env_utils
+
+    env_utils.ogbench.make_env_and_datasets = functools.partial(ogbench.make_env_and_datasets,
+                                                                 dataset_dir=str(dataset_dir.resolve()))
+    from agents import agents
+    from agents.sorl import get_config
+    from utils.datasets import Dataset, ReplayBuffer
+    return env_utils.make_env_and_datasets, agents, get_config, Dataset, ReplayBuffer
+
+
+def _success_rate(agent, make_env, num_episodes: int, num_steps: int, num_samples: int, seed: int) -> float:
+    """Run ``num_episodes`` episodes in lockstep; each action is the authors' one-observation sample_actions."""
+    import jax
+    import numpy as np
+
+    envs = [make_env() for _ in range(num_episodes)]
+    observations = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
+    policy = jax.jit(jax.vmap(lambda obs, key: agent.sample_actions(
+        obs, seed=key, temperature=0, inference_timesteps=num_steps, n=num_samples)))
+    running, success = np.ones(num_episodes, bool), np.zeros(num_episodes)
+    key = jax.random.PRNGKey(seed)
+    while running.any():
+        key, sub = jax.random.split(key)
+        actions = np.clip(np.asarray(policy(observations, jax.random.split(sub, num_episodes))), -1, 1)
+        for i in np.flatnonzero(running):
+            observations[i], _, terminated, truncated, info = envs[i].step(actions[i])
+            if terminated or truncated:
+                running[i], success[i] = False, float(info["success"])
+    return float(success.mean())
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
+    parser.add_argument("--dataset-dir", type=Path, required=True, help="folder with <dataset>.npz and -val.npz")
+    parser.add_argument("--env-name", default="pointmaze-medium-navigate-singletask-task3-v0")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=15_000)
+    parser.add_argument("--hidden", type=int, nargs=2, default=[128, 3], metavar=("WIDTH", "LAYERS"))
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--tau", type=float, default=0.02)
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16])
+    parser.add_argument("--num-samples", type=int, nargs="+", default=[1, 4, 8, 16])
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+
+    import jax
+    import numpy as np
+
+    make_env_and_datasets, agents, get_config, Dataset, ReplayBuffer = _load_reference(
+        args.reference, args.dataset_dir)
+    config = get_config()
+    width, layers = args.hidden
+    config.update(actor_layer_size=width, actor_num_layers=layers, value_layer_size=width,
+                  value_num_layers=layers, lr=args.lr, tau=args.tau)
+    import ogbench
+
+    _, _, train_dataset, _ = make_env_and_datasets(args.env_name)
+    make_eval_env = functools.partial(ogbench.make_env_and_datasets, args.env_name, env_only=True)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    train_dataset = ReplayBuffer.create_from_initial_dataset(dict(Dataset.create(**train_dataset)),
+                                                             size=train_dataset.size + 1)
+    example = train_dataset.sample(1)
+    agent = agents[config["agent_name"]].create(args.seed, example["observations"], example["actions"], config)
+    start = time.time()
+    for step in range(1, args.steps + 1):
+        agent, info = agent.update(train_dataset.sample(config["batch_size"]))
+        if step % 1000 == 0:
+            losses = {k: float(v) for k, v in info.items() if k.endswith("loss")}
+            print(f"step {step}: {step / (time.time() - start):.1f} updates/s, {losses}", flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with args.out.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["num_steps", "num_samples", "success_rate", "episodes"])
+        for m in args.num_steps:
+            for n in args.num_samples:
+                rate = _success_rate(agent, make_eval_env, args.episodes, m, n, seed=1000 * args.seed)
+                writer.writerow([m, n, rate, args.episodes])
+                file.flush()
+                print(f"M={m} N={n}: success {rate:.2f}", flush=True)
+    jax.clear_caches()
+
+
+if __name__ == "__main__":
+    main()
