@@ -2,6 +2,10 @@
 
     # ours in each optimiser mode and BC, seeds 0-2, M x N grid, 50 episodes per cell (issue: fidelity)
     python examples/sorl/study.py fidelity --runs runs/fidelity --out docs/results/fidelity --jobs 2
+    # the authors' JAX code on the same data and budget, seeds 0-4 (a scratch venv with JAX + their checkout);
+    # the fidelity report then shows it as the variant "authors"
+    python examples/sorl/study.py authors --python /path/to/jaxvenv/bin/python --reference /path/to/SORL \
+        --runs runs/authors --seeds 0 1 2 3 4
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -23,6 +27,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from torchrl_sorl.seeds import aggregate_seeds, write_seed_report
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,11 +45,7 @@ VARIANTS = {  # the embedded default's setting otherwise (conf/task/default.yaml
     "separate": ["optim.optimizer=separate", "loss.detach_next_action=true"],
     "bc": ["optim.optimizer=reference", "loss.detach_next_action=true", "loss.q_loss_coef=0"],
 }
-# The authors' JAX code on the same data and budget (20 episodes per cell, seeds 0 and 1; issue 7's table)
-AUTHORS = {
-    1: {1: (1.00, 1.00), 2: (0.95, 1.00), 4: (0.95, 0.80), 8: (0.05, 0.00), 16: (0.0, 0.0)},
-    8: {1: (0.75, 0.65), 2: (1.00, 0.55), 4: (1.00, 0.00), 8: (0.45, 0.45), 16: (0.0, 0.0)},
-}
+AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/authors_reference_run.py)
 
 
 def _run(command: list[str], log: Path) -> None:
@@ -65,28 +67,40 @@ def _pool(jobs: list[tuple[list[str], Path]], workers: int) -> None:
             future.result()
 
 
-def _authors_table() -> str:
-    lines = ["The authors' JAX code on the same data and budget (seeds 0 / 1, 20 episodes per cell):", "",
-             "| M | authors N=1 | authors N=8 |", "|---|---|---|"]
-    for m in AUTHORS[1]:
-        lines.append(f"| {m} | {' / '.join(f'{v:.2f}' for v in AUTHORS[1][m])} | "
-                     f"{' / '.join(f'{v:.2f}' for v in AUTHORS[8][m])} |")
-    return "\n".join(lines)
-
-
 def _within_authors(cells: list[dict], variant: str) -> str:
-    """Where the authors have figures: is each of our seeds inside the authors' seed range?"""
-    lines = [f"Variant `{variant}` against the authors' seed range (cells where they have figures):", "",
-             "| M | N | ours per seed | authors' range | ours inside |", "|---|---|---|---|---|"]
+    """Where the authors have figures: how many of our seeds fall inside the authors' seed range per cell?"""
+    authors = {(c["num_samples"], c["num_steps"]): c["values"] for c in cells if c["variant"] == AUTHORS}
+    lines = [f"Variant `{variant}` against the authors' seed range (min-max over their seeds):", "",
+             "| M | N | ours per seed | authors per seed | ours inside |", "|---|---|---|---|---|"]
     for cell in cells:
-        n, m = cell["num_samples"], cell["num_steps"]
-        if cell["variant"] != variant or n not in AUTHORS or m not in AUTHORS[n]:
+        theirs = authors.get((cell["num_samples"], cell["num_steps"]))
+        if cell["variant"] != variant or theirs is None:
             continue
-        low, high = min(AUTHORS[n][m]), max(AUTHORS[n][m])
-        inside = sum(low <= v <= high for v in cell["values"])
-        lines.append(f"| {m} | {n} | {' / '.join(f'{v:.2f}' for v in cell['values'])} | "
-                     f"{low:.2f}-{high:.2f} | {inside}/{len(cell['values'])} |")
+        inside = sum(min(theirs) <= v <= max(theirs) for v in cell["values"])
+        lines.append(f"| {cell['num_steps']} | {cell['num_samples']} | "
+                     f"{' / '.join(f'{v:.2f}' for v in cell['values'])} | "
+                     f"{' / '.join(f'{v:.2f}' for v in theirs)} | {inside}/{len(cell['values'])} |")
     return "\n".join(lines)
+
+
+def _complete(path: Path, cells: int) -> bool:
+    return path.is_file() and len(path.read_text().splitlines()) > cells
+
+
+def authors(args: argparse.Namespace) -> None:
+    """Train and evaluate the authors' JAX code per seed on the embedded default's data (its own interpreter)."""
+    dataset_dir = ROOT / "data_cache" / "generated" / "pointmaze-medium-navigate-v0-300ep-defaultsteps-seed0"
+    if not (dataset_dir / "pointmaze-medium-navigate-v0.npz").is_file():
+        raise FileNotFoundError(f"{dataset_dir}: run `python examples/sorl/train.py` once to generate the data")
+    jobs = []
+    for seed in args.seeds:
+        out = args.runs / f"seed{seed}.csv"
+        if not _complete(out, 5 * len(args.num_samples)):
+            command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
+                       f"--dataset-dir={dataset_dir}", f"--seed={seed}", f"--out={out.resolve()}",
+                       "--num-samples", *map(str, args.num_samples)]
+            jobs.append((command, args.runs / f"seed{seed}.log"))
+    _pool(jobs, args.jobs)
 
 
 def fidelity(args: argparse.Namespace) -> None:
@@ -107,13 +121,22 @@ def fidelity(args: argparse.Namespace) -> None:
                 rows += _read(path, variant=variant, seed=seed)
             else:
                 print(f"missing: {path}")
+    authors_seeds = sorted(int(p.stem.removeprefix("seed")) for p in args.authors.glob("seed*.csv")
+                           if _complete(p, 5 * len(args.num_samples)))
+    for seed in authors_seeds:
+        rows += [row for row in _read(args.authors / f"seed{seed}.csv", variant=AUTHORS, seed=seed)
+                 if row["num_samples"] in args.num_samples]
     cells = aggregate_seeds(rows, ["variant", "num_samples", "num_steps"])
     notes = "\n\n".join([
         f"Embedded default (pointmaze-medium task 3, 300 generated episodes, 3 x 128, lr 1e-3, tau 0.02, 15k "
         f"updates), seeds {', '.join(map(str, args.seeds))}, 50 episodes per cell. Variants: "
         + "; ".join(f"`{v}`: {' '.join(VARIANTS[v])}" for v in args.variants) + ".",
-        f"Regenerate: `python examples/sorl/study.py fidelity --runs {args.runs} --out {args.out}`.",
-        _authors_table(), _within_authors(cells, "reference"),
+        f"`{AUTHORS}`: the authors' JAX code (github.com/nico-espinosadice/SORL) trained on the same data with "
+        f"the same settings, seeds {', '.join(map(str, authors_seeds)) or 'none'}, evaluated on 50 episodes per "
+        f"cell by `scripts/authors_reference_run.py` (`study.py authors`).",
+        f"Regenerate: `python examples/sorl/study.py fidelity --runs {args.runs} --authors {args.authors} "
+        f"--out {args.out}`.",
+        *(_within_authors(cells, v) for v in ("reference", "separate") if v in args.variants and authors_seeds),
     ])
     paths = write_seed_report(cells, args.out, series_keys=["variant", "num_samples"], prefix="fidelity",
                               title="SORL matched-budget study: optimiser modes and BC", notes=notes)
@@ -137,8 +160,10 @@ def checkpoints(args: argparse.Namespace) -> None:
         else:
             print(f"missing: {path}")
     cells = aggregate_seeds(rows, ["step", "num_samples", "num_steps"])
-    notes = (f"One run of the embedded default in the reference optimiser mode, evaluated at its checkpoints "
-             f"(one seed, 50 episodes per cell). Regenerate: `python examples/sorl/study.py checkpoints "
+    config = OmegaConf.load(args.run / ".hydra" / "config.yaml")
+    notes = (f"One run of the embedded default ({config.optim.gradient_steps} updates, optim.optimizer="
+             f"{config.optim.optimizer}, loss.detach_next_action={str(config.loss.detach_next_action).lower()}, "
+             f"seed {config.seed}), evaluated at its checkpoints (50 episodes per cell). Regenerate: `python examples/sorl/study.py checkpoints "
              f"--run {args.run} --steps {' '.join(map(str, args.steps))} --num-samples "
              f"{' '.join(map(str, args.num_samples))} --out {args.out}`.")
     paths = write_seed_report(cells, args.out, series_keys=["step", "num_samples"], prefix="long_run",
@@ -154,16 +179,22 @@ def main(argv: list[str] | None = None) -> None:
     fid.add_argument("--out", type=Path, default=Path("docs/results/fidelity"))
     fid.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     fid.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
+    fid.add_argument("--authors", type=Path, default=Path("runs/authors"), help="the `authors` runs' CSVs")
+    au = sub.add_parser("authors", help="the authors' JAX code over seeds, on the same data and budget")
+    au.add_argument("--python", type=Path, required=True, help="an interpreter with JAX, Flax, optax, ogbench")
+    au.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
+    au.add_argument("--runs", type=Path, default=Path("runs/authors"))
+    au.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ck = sub.add_parser("checkpoints", help="the M x N grid on the checkpoints of one run")
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
-    for p in (fid, ck):
+    for p in (fid, ck, au):
         p.add_argument("--jobs", type=int, default=1)
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     args = parser.parse_args(argv)
-    fidelity(args) if args.study == "fidelity" else checkpoints(args)
+    {"fidelity": fidelity, "checkpoints": checkpoints, "authors": authors}[args.study](args)
 
 
 if __name__ == "__main__":

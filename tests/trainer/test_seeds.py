@@ -48,19 +48,29 @@ def test_seed_report_files(tmp_path):
     assert matplotlib.image.imread(paths["plot"]).shape[-1] in (3, 4)
 
 
+def _write_rows(path, rows):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=["num_steps", "num_samples", "success_rate"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def test_fidelity_report_only_reads_runs_and_names_missing_ones(tmp_path, capsys):
-    runs = tmp_path / "runs"
+    runs, authors = tmp_path / "runs", tmp_path / "authors"
     for seed, success in ((0, 1.0), (1, 0.5)):
-        path = runs / "reference" / f"seed{seed}" / "scaling" / "scaling.csv"
-        path.parent.mkdir(parents=True)
-        with path.open("w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=["num_steps", "num_samples", "success_rate"])
-            writer.writeheader()
-            writer.writerows([{"num_steps": m, "num_samples": n, "success_rate": success}
-                              for n in (1, 8) for m in (1, 2)])
-    study.main(["fidelity", "--runs", str(runs), "--out", str(tmp_path / "out"), "--variants", "reference",
-                "--seeds", "0", "1", "2", "--report-only"])
+        _write_rows(runs / "reference" / f"seed{seed}" / "scaling" / "scaling.csv",
+                    [{"num_steps": m, "num_samples": n, "success_rate": success} for n in (1, 8) for m in (1, 2)])
+    grid = [(m, n) for m in (1, 2, 4, 8, 16) for n in (1, 4, 8, 16)]
+    for seed, success in ((0, 0.9), (1, 0.5)):  # complete authors' runs
+        _write_rows(authors / f"seed{seed}.csv", [{"num_steps": m, "num_samples": n, "success_rate": success}
+                                                  for m, n in grid])
+    _write_rows(authors / "seed2.csv", [{"num_steps": 1, "num_samples": 1, "success_rate": 0.0}])  # unfinished
+    study.main(["fidelity", "--runs", str(runs), "--authors", str(authors), "--out", str(tmp_path / "out"),
+                "--variants", "reference", "--seeds", "0", "1", "2", "--report-only"])
     printed = capsys.readouterr().out
     assert "missing: " in printed and "seed2" in printed
     text = (tmp_path / "out" / "fidelity.md").read_text()
-    assert "| 1 | 1 | 1.00 / 0.50 | 1.00-1.00 | 1/2 |" in text  # authors: 1.00 / 1.00 at M=1, N=1
+    assert "seeds 0, 1, evaluated" in text  # the unfinished authors' run is left out
+    assert "| 1 | 1 | 1.00 / 0.50 | 0.90 / 0.50 | 1/2 |" in text
+    assert "variant=authors, num_samples=8" in text
