@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
     _, _, train_dataset, _ = make_env_and_datasets(args.env_name)
     make_eval_env = functools.partial(ogbench.make_env_and_datasets, args.env_name, env_only=True)
     random.seed(args.seed)
-    np.random.seed(args.seed)
+    np.random.seed(args.seed)  # noqa: NPY002 - the authors' Dataset samples from numpy's global RNG
     train_dataset = ReplayBuffer.create_from_initial_dataset(dict(Dataset.create(**train_dataset)),
                                                              size=train_dataset.size + 1)
     example = train_dataset.sample(1)
