@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -17,12 +18,14 @@ def ensemble_values(
     params: TensorDictBase | None,
     tensordict: TensorDictBase,
     value_key,
+    randomness: Literal["error", "same", "different"] = "different",
 ) -> torch.Tensor:
     """Q values of every ensemble member, shape ``[E, *B, 1]``.
 
     ``params`` holds the members' parameters stacked along a leading dimension ``E`` (as
     ``LossModule.convert_to_functional(..., expand_dim=E)`` builds them); ``None`` calls the network with its
-    own parameters (``E = 1``).
+    own parameters (``E = 1``). ``randomness`` is ``torch.vmap``'s: what random ops (dropout) do across members
+    (``SORLLoss`` passes its ``vmap_randomness``).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -41,7 +44,7 @@ def ensemble_values(
         with member_params.to_module(qvalue_network, preserve_module_state=False):
             return qvalue_network(td.copy()).get(value_key)
 
-    return torch.vmap(member, in_dims=(0, None), randomness="different")(params, tensordict)
+    return torch.vmap(member, in_dims=(0, None), randomness=randomness)(params, tensordict)
 
 
 def check_qvalue_keys(qvalue_network: TensorDictModuleBase, action_key: NestedKey, value_key: NestedKey) -> None:
@@ -64,6 +67,7 @@ def step_conditioned_values(
     action_key: NestedKey,
     num_steps_key: NestedKey,
     value_key: NestedKey,
+    randomness: Literal["error", "same", "different"] = "different",
 ) -> torch.Tensor:
     """Q of every member at ``(states, action)``, ``[E, *B]``; the step count goes in if the network reads it.
 
@@ -84,7 +88,7 @@ def step_conditioned_values(
     q_input.set(action_key, action)
     if num_steps_key in qvalue_network.in_keys:
         q_input.set(num_steps_key, action.new_full((*batch, 1), float(num_steps)))
-    return ensemble_values(qvalue_network, params, q_input, value_key).squeeze(-1)
+    return ensemble_values(qvalue_network, params, q_input, value_key, randomness).squeeze(-1)
 
 
 def validate_q_agg(q_agg: str) -> str:

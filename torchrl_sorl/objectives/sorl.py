@@ -13,7 +13,7 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _cache_values, dispatch_value_estimator
@@ -51,6 +51,17 @@ class SORLLoss(LossModule):
     that key (the reference critic), so a plain ``ValueOperator(in_keys=["observation", "action"])`` works too.
     Dataset actions are mapped to the actor's [-1, 1] model space and clipped to ``1 - action_clip_eps``.
 
+    Prioritized replay and masks follow TorchRL's losses (``TD3BCLoss``, ``FQLLoss``): every per-sample term is
+    weighted by the input's ``tensor_keys.priority_weight`` entry when present (``use_prioritized_weights``) and
+    positions marked invalid by the entries of ``loss_mask_key`` (``"auto"``: ``("collector", "mask")`` and
+    ``"shifted_valid"``) are left out of the reduction. :meth:`forward` writes the per-sample squared TD error
+    (max over members) to ``tensor_keys.priority``, which ``update_tensordict_priority`` reads.
+
+    The actor may be a :class:`~tensordict.nn.TensorDictSequential` whose last module is the
+    :class:`~torchrl_sorl.modules.ShortcutActor` (e.g. a pixel encoder writing the shortcut actor's observation
+    key first): the encoder is trained by the actor loss, its target copy feeds the consistency teacher, as in
+    the reference. The Q network reads its own inputs (give it its own encoder the same way).
+
     Update order of the reference: :meth:`qvalue_loss` -> critic step -> target update -> :meth:`actor_loss`
     -> actor step -> target update (``SoftUpdate(loss, tau=0.005)`` moves both targets). :meth:`forward` returns
     every term (summable ``loss_*`` names) plus diagnostics. Each public loss method accepts ``num_steps=`` to fix
@@ -58,7 +69,8 @@ class SORLLoss(LossModule):
     global CPU generator, so ``torch.manual_seed`` makes a run reproducible.
 
     Args:
-        actor_network: the :class:`~torchrl_sorl.modules.ShortcutActor` to train.
+        actor_network: the :class:`~torchrl_sorl.modules.ShortcutActor` to train, or a ``TensorDictSequential``
+            ending in one.
         qvalue_network: one Q ``TensorDictModule`` (expanded into ``num_qvalue_nets`` re-initialised copies, as
             in TorchRL) or a list of them (e.g. :func:`~torchrl_sorl.modules.make_sorl_critic`).
 
@@ -73,6 +85,8 @@ class SORLLoss(LossModule):
         detach_next_action: build the TD target's ``a'`` without gradient (default True, as FQL). ``False``
             reproduces the reference, whose critic loss also back-propagates into the actor.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-sample terms of the batch's shape).
+        use_prioritized_weights: ``"auto"``/``True`` (default ``"auto"``): weight by ``priority_weight`` when the
+            input holds it; ``False``: ignore it.
 
     Examples:
         >>> import torch
@@ -101,7 +115,8 @@ class SORLLoss(LossModule):
         Attributes:
             action: dataset action. state_action_value: the Q network's output. num_steps: where the step
             count ``k`` is written for a step-conditioned Q network. priority: where ``forward`` writes the
-            per-sample TD error. reward, done, terminated: read under ``"next"`` by the value estimator.
+            per-sample squared TD error. priority_weight: the importance weights a prioritized replay buffer
+            writes. reward, done, terminated: read under ``"next"`` by the value estimator.
         """
 
         action: NestedKey = "action"
@@ -111,6 +126,7 @@ class SORLLoss(LossModule):
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
+        priority_weight: NestedKey = "priority_weight"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -134,7 +150,7 @@ class SORLLoss(LossModule):
         "actor_num_steps",
     ]
 
-    actor_network: ShortcutActor
+    actor_network: ShortcutActor | TensorDictSequential
     qvalue_network: TensorDictModuleBase
     actor_network_params: TensorDictParams
     qvalue_network_params: TensorDictParams
@@ -143,7 +159,7 @@ class SORLLoss(LossModule):
 
     def __init__(
         self,
-        actor_network: ShortcutActor,
+        actor_network: ShortcutActor | TensorDictSequential,
         qvalue_network: TensorDictModuleBase | list[TensorDictModuleBase],
         *,
         num_qvalue_nets: int | None = None,
@@ -158,10 +174,10 @@ class SORLLoss(LossModule):
         action_clip_eps: float = 1e-5,
         detach_next_action: bool = True,
         reduction: str | None = None,
+        use_prioritized_weights: str | bool = "auto",
     ) -> None:
         super().__init__()
-        if not isinstance(actor_network, ShortcutActor):
-            raise TypeError(f"actor_network must be a ShortcutActor, got {type(actor_network).__name__}.")
+        shortcut_actor, actor_encoder = _split_actor(actor_network)
         if isinstance(qvalue_network, (list, tuple)):
             if num_qvalue_nets is not None and num_qvalue_nets != len(qvalue_network):
                 raise ValueError(f"num_qvalue_nets={num_qvalue_nets} but {len(qvalue_network)} Q networks given.")
@@ -181,6 +197,10 @@ class SORLLoss(LossModule):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
 
         self._in_keys = None
+        self.use_prioritized_weights = use_prioritized_weights
+        # Not registered as submodules: they share actor_network's modules, whose parameters live in the params.
+        self.__dict__["shortcut_actor"] = shortcut_actor
+        self.__dict__["_actor_encoder"] = actor_encoder
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
         self.convert_to_functional(
             qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=True
@@ -201,18 +221,14 @@ class SORLLoss(LossModule):
 
     # -- keys ---------------------------------------------------------------------------------------------
     @property
-    def _observation_key(self) -> NestedKey:
-        return self.actor_network.in_keys[0]
-
-    @property
     def _q_state_keys(self) -> list[NestedKey]:
         skip = (self.tensor_keys.action, self.tensor_keys.num_steps)
         return [k for k in self.qvalue_network.in_keys if k not in skip]
 
     @property
     def _state_keys(self) -> list[NestedKey]:
-        """Root keys the actor and the critic read: the observation and the Q network's state keys."""
-        return list(dict.fromkeys([self._observation_key, *self._q_state_keys]))
+        """Root keys the actor and the critic read: the actor's inputs and the Q network's state keys."""
+        return list(dict.fromkeys([*self.actor_network.in_keys, *self._q_state_keys]))
 
     def _set_in_keys(self) -> None:
         state_keys = self._state_keys
@@ -246,14 +262,16 @@ class SORLLoss(LossModule):
             )
         self._set_in_keys()
 
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
-        """Build the TD estimator (``gamma`` as a keyword, e.g. ``make_value_estimator(gamma=0.995)``)."""
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> SORLLoss:
+        """Build the TD estimator (``gamma`` as a keyword, e.g. ``make_value_estimator(gamma=0.995)``); returns ``self``."""
         if value_type is None:
             value_type = self.default_value_estimator
         if isinstance(value_type, ValueEstimatorBase) or (
             isinstance(value_type, type) and issubclass(value_type, ValueEstimatorBase)
         ):
-            return LossModule.make_value_estimator(self, value_type, **hyperparams)
+            LossModule.make_value_estimator(self, value_type, **hyperparams)
+            self._forward_value_estimator_keys()
+            return self
         dispatch_value_estimator(
             self,
             value_type,
@@ -267,6 +285,10 @@ class SORLLoss(LossModule):
             value_network=None,
             **hyperparams,
         )
+        return self
+
+    def _make_vmap(self) -> None:
+        """Nothing to cache: every ensemble call passes :attr:`vmap_randomness` to ``torch.vmap`` itself."""
 
     # -- helpers ------------------------------------------------------------------------------------------
     @property
@@ -281,6 +303,21 @@ class SORLLoss(LossModule):
     def _resolve_num_steps(self, num_steps: int | None) -> int:
         return self.draw_num_steps() if num_steps is None else validate_num_steps(num_steps)
 
+    def _reduce(self, loss: torch.Tensor, tensordict: TensorDictBase, reduction: str | None = None) -> torch.Tensor:
+        """Reduce per-sample ``loss`` with TorchRL's masks and the batch's prioritized-replay weights."""
+        weights = self._maybe_get_priority_weight(tensordict)
+        return self._reduce_loss(loss, tensordict, reduction=reduction, weights=weights)
+
+    def _actor_observation(self, tensordict: TensorDictBase, prefix: tuple = ()) -> torch.Tensor:
+        """The shortcut actor's observation from ``tensordict[prefix]``, through the actor's encoder if any.
+
+        Call it inside a ``to_module`` context: the encoder runs with whichever parameters are swapped in.
+        """
+        source = tensordict.get(prefix) if prefix else tensordict
+        if self._actor_encoder is not None:
+            source = self._actor_encoder(source.select(*self._actor_encoder.in_keys))
+        return source.get(self.shortcut_actor.in_keys[0])
+
     def _q_values(
         self, source: TensorDictBase, prefix: tuple, action: torch.Tensor, num_steps: int, params: TensorDictBase
     ) -> torch.Tensor:
@@ -289,19 +326,20 @@ class SORLLoss(LossModule):
         return step_conditioned_values(
             self.qvalue_network, params, states, action, num_steps, action_key=self.tensor_keys.action,
             num_steps_key=self.tensor_keys.num_steps, value_key=self.tensor_keys.state_action_value,
+            randomness=self.vmap_randomness,
         )
 
     def _data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
         action = tensordict.get(self.tensor_keys.action)
-        if action.shape[-1] != self.actor_network.action_dim:
+        if action.shape[-1] != self.shortcut_actor.action_dim:
             raise ValueError(
                 f"key {self.tensor_keys.action!r} has shape {tuple(action.shape)}, but the actor's action_dim is "
-                f"{self.actor_network.action_dim}: the batch's actions do not fit the actor"
+                f"{self.shortcut_actor.action_dim}: the batch's actions do not fit the actor"
             )
         return action
 
     def _model_space_data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
-        action = self.actor_network.to_model_space(self._data_action(tensordict))
+        action = self.shortcut_actor.to_model_space(self._data_action(tensordict))
         bound = 1.0 - self.action_clip_eps
         return action.clamp(-bound, bound)
 
@@ -317,10 +355,10 @@ class SORLLoss(LossModule):
         require_keys(tensordict, self.in_keys, caller="SORLLoss.qvalue_loss")
         k = self._resolve_num_steps(num_steps)
         tensordict = tensordict.clone(False)
-        next_observation = tensordict.get(_next(self._observation_key))
         grad_context = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
         with grad_context, self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            next_action = self.actor_network.sample(next_observation, num_steps=k)
+            next_observation = self._actor_observation(tensordict, ("next",))
+            next_action = self.shortcut_actor.sample(next_observation, num_steps=k)
         next_values = self._q_values(tensordict, ("next",), next_action, k, self.target_qvalue_network_params)
         next_value = aggregate_members(next_values, self.q_agg)
         if self.detach_next_action:
@@ -330,9 +368,10 @@ class SORLLoss(LossModule):
         data_action = self._data_action(tensordict)
         current = self._q_values(tensordict, (), data_action, k, self.qvalue_network_params)
         td_error = current - target.unsqueeze(0)
-        loss = self._reduce_loss(td_error.pow(2).mean(0))
+        squared_error = td_error.pow(2)
+        loss = self._reduce(squared_error.mean(0), tensordict)
         metadata = {
-            "td_error": td_error.detach().abs().amax(0),
+            "td_error": squared_error.detach().amax(0),
             "q_data_mean": _scalar(current),
             "target_value_mean": _scalar(target),
             "td_error_mean": _scalar(td_error),
@@ -348,7 +387,7 @@ class SORLLoss(LossModule):
         t = torch.randint(steps, (*action.shape[:-1], 1), device=action.device).to(action.dtype) / steps
         x_t, velocity = self._flow_path(action, t)
         log2_steps = torch.full_like(t, math.log2(steps))
-        prediction = self.actor_network.velocity(observation, x_t, t, log2_steps)
+        prediction = self.shortcut_actor.velocity(observation, x_t, t, log2_steps)
         return (prediction - velocity).pow(2).mean(-1)
 
     def consistency_log2_steps(self, batch_size: int, device: torch.device | None = None) -> torch.Tensor:
@@ -357,8 +396,13 @@ class SORLLoss(LossModule):
         ladder = torch.arange(sections - 1, -1, -1, device=device).repeat_interleave(batch_size // sections)
         return torch.cat([ladder, ladder.new_zeros(batch_size - ladder.numel())])
 
-    def _consistency_error(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Per-sample MSE of one jump of ``d`` against two target-actor jumps of ``d/2``."""
+    def _consistency_error(
+        self, tensordict: TensorDictBase, observation: torch.Tensor, action: torch.Tensor
+    ) -> torch.Tensor:
+        """Per-sample MSE of one jump of ``d`` against two target-actor jumps of ``d/2``.
+
+        ``observation`` is the live actor's; the teacher encodes ``tensordict`` with the target parameters.
+        """
         log2_steps = self.consistency_log2_steps(action.shape[0], action.device).to(action.dtype).unsqueeze(-1)
         sections = torch.exp2(log2_steps)
         t = torch.floor(torch.rand_like(sections) * sections) / sections
@@ -367,10 +411,11 @@ class SORLLoss(LossModule):
         with torch.no_grad(), self.target_actor_network_params.to_module(
             self.actor_network, preserve_module_state=False
         ):
-            v1 = self.actor_network.velocity(observation, x_t, t, log2_steps + 1)
-            v2 = self.actor_network.velocity(observation, x_t + half * v1, t + half, log2_steps + 1)
+            teacher_observation = observation if self._actor_encoder is None else self._actor_observation(tensordict)
+            v1 = self.shortcut_actor.velocity(teacher_observation, x_t, t, log2_steps + 1)
+            v2 = self.shortcut_actor.velocity(teacher_observation, x_t + half * v1, t + half, log2_steps + 1)
             target = (v1 + v2) / 2
-        prediction = self.actor_network.velocity(observation, x_t, t, log2_steps)
+        prediction = self.shortcut_actor.velocity(observation, x_t, t, log2_steps)
         return (prediction - target).pow(2).mean(-1)
 
     def _actor_terms(
@@ -383,20 +428,23 @@ class SORLLoss(LossModule):
         )
         batch_shape = tensordict.batch_size
         flat = tensordict.reshape(-1)
-        observation = flat.get(self._observation_key)
         action = self._model_space_data_action(flat)
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            observation = self._actor_observation(flat)
             flow_error = self._flow_matching_error(observation, action)
-            consistency_error = self._consistency_error(observation, action)
-            policy_x = self.actor_network.sample_model_space(observation, num_steps=k)
-            policy_action = self.actor_network.from_model_space(policy_x)
+            consistency_error = self._consistency_error(flat, observation, action)
+            policy_x = self.shortcut_actor.sample_model_space(observation, num_steps=k)
+            policy_action = self.shortcut_actor.from_model_space(policy_x)
         q = self._q_values(flat, (), policy_action, k, qvalue_params).mean(0)
-        normalizer = 1.0 / q.abs().mean().detach() if self.normalize_q_loss else q.new_ones(())
+        if self.normalize_q_loss:
+            normalizer = 1.0 / self._reduce(q.detach().abs(), flat, reduction="mean")
+        else:
+            normalizer = q.new_ones(())
         unflatten = (lambda x: x.reshape(batch_shape)) if self.reduction == "none" else (lambda x: x)
         return {
-            "loss_flow": self.bc_flow_coef * unflatten(self._reduce_loss(flow_error)),
-            "loss_consistency": self.consistency_coef * unflatten(self._reduce_loss(consistency_error)),
-            "loss_q": self.q_loss_coef * unflatten(self._reduce_loss(-q * normalizer)),
+            "loss_flow": self.bc_flow_coef * unflatten(self._reduce(flow_error, flat)),
+            "loss_consistency": self.consistency_coef * unflatten(self._reduce(consistency_error, flat)),
+            "loss_q": self.q_loss_coef * unflatten(self._reduce(-q * normalizer, flat)),
             "flow_mse": _scalar(flow_error),
             "consistency_mse": _scalar(consistency_error),
             "q_policy_mean": _scalar(q),
@@ -425,12 +473,28 @@ class SORLLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """All terms for one batch: ``loss_qvalue``, ``loss_flow``, ``loss_consistency``, ``loss_q`` + diagnostics.
 
-        Writes the per-sample TD error (max over members) to ``tensor_keys.priority`` of the input.
+        Writes the per-sample squared TD error (max over members, as TorchRL's losses) to
+        ``tensor_keys.priority`` of the input, so ``PrioritizedReplayBuffer.update_tensordict_priority`` works.
         """
         loss_qvalue, critic_info = self.qvalue_loss(tensordict)
         tensordict.set(self.tensor_keys.priority, critic_info.pop("td_error"))
         actor_terms = self._actor_terms(tensordict, None)
         return TensorDict({"loss_qvalue": loss_qvalue, **critic_info, **actor_terms}, batch_size=[])
+
+
+def _split_actor(
+    actor_network: ShortcutActor | TensorDictSequential,
+) -> tuple[ShortcutActor, TensorDictSequential | None]:
+    """The shortcut actor and the modules before it (``None`` for a bare ``ShortcutActor``)."""
+    if isinstance(actor_network, ShortcutActor):
+        return actor_network, None
+    if isinstance(actor_network, TensorDictSequential) and isinstance(actor_network[-1], ShortcutActor):
+        encoder = actor_network[:-1] if len(actor_network) > 1 else None
+        return actor_network[-1], encoder
+    raise TypeError(
+        f"actor_network must be a ShortcutActor or a TensorDictSequential whose last module is one, got "
+        f"{type(actor_network).__name__}."
+    )
 
 
 def _as_tuple(key: NestedKey) -> tuple:
