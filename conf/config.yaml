@@ -65,6 +65,8 @@ logger:
   project_name: torchrl_sorl
   exp_name: null
   log_interval: 1000
+  validation_interval: 25000   # the loss terms on a batch of the -val split (validation/...), as the reference;
+                               # 0 disables; skipped, with a log line, when the dataset has no -val file
   progress: true
 
 hydra:

@@ -32,3 +32,4 @@ checkpoint:
 
 logger:
   log_interval: 500
+  validation_interval: 5000   # on the generated validation episodes (30, a tenth of the training episodes)

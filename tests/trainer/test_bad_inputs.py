@@ -51,6 +51,7 @@ BAD_TRAIN = [
     (["checkpoint.interval=-1"], r"checkpoint.interval=-1: allowed: an integer >= 0"),
     (["checkpoint.fingerprint_rows=0"], r"checkpoint.fingerprint_rows=0"),
     (["logger.log_interval=0"], r"logger.log_interval=0"),
+    (["logger.validation_interval=-1"], r"logger.validation_interval=-1: allowed: an integer >= 0"),
     (["logger.backend=csvv"], r"logger.backend='csvv': allowed: null or one of"),
     (["replay_buffer.storage=gpu"], r"replay_buffer.storage='gpu'"),
     (["network.actor_hidden=[0]"], r"network.actor_hidden=\[0\]"),

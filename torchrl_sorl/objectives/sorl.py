@@ -94,8 +94,7 @@ class SORLLoss(LossModule):
         >>> from torchrl.objectives import SoftUpdate
         >>> from torchrl_sorl.modules import ShortcutNet, ShortcutActor, make_sorl_critic
         >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(16,)))
-        >>> loss = SORLLoss(actor, make_sorl_critic(3, 2, hidden_sizes=(16,)))
-        >>> loss.make_value_estimator(gamma=0.99)
+        >>> loss = SORLLoss(actor, make_sorl_critic(3, 2, hidden_sizes=(16,))).make_value_estimator(gamma=0.99)
         >>> updater = SoftUpdate(loss, tau=0.005)
         >>> n = 6
         >>> data = TensorDict({

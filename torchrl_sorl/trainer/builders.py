@@ -12,10 +12,11 @@ from torchrl.data import TensorDictReplayBuffer, TensorSpec
 from torchrl.envs import EnvBase
 
 from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
+from torchrl_sorl.data.ogbench import dataset_file
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 
-__all__ = ["build_loss", "check_dataset_matches_env", "dataset_path", "load_task_dataset"]
+__all__ = ["build_loss", "check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset"]
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,28 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
     return load_ogbench(
         task["name"], dataset_path=path, storage=storage, device=device, batch_size=batch_size,
         download=bool(task.get("download", False)),
+    )
+
+
+def load_validation_dataset(
+    task: Mapping[str, Any], *, batch_size: int, storage: str, device=None
+) -> TensorDictReplayBuffer | None:
+    """The task's ``-val`` split beside :func:`dataset_path`, or ``None`` (logged) when there is no such file.
+
+    Call it after :func:`load_task_dataset`: OGBench's downloader and this project's generator write both splits.
+
+    Examples:
+        >>> load_validation_dataset({"name": "cube-single-play-singletask-task2-v0", "dataset_dir": "/nowhere"},
+        ...                         batch_size=256, storage="memory") is None
+        True
+    """
+    train_path = dataset_path(task)
+    path = dataset_file(task["name"], dataset_path=train_path, split="val")
+    if not path.is_file():
+        log.info("no validation split %s: validation losses are not computed", path)
+        return None
+    return load_ogbench(
+        task["name"], dataset_path=train_path, split="val", storage=storage, device=device, batch_size=batch_size
     )
 
 

@@ -155,6 +155,7 @@ TRAIN = {
     "logger.project_name": STRING,
     "logger.exp_name": nullable(STRING),
     "logger.log_interval": POSITIVE,
+    "logger.validation_interval": integer(0),
     "logger.progress": BOOLEAN,
     "network.actor_hidden": list_of(POSITIVE, nonempty=False),
     "network.actor_layer_norm": BOOLEAN,

@@ -33,11 +33,17 @@ from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_vi
 from torchrl_sorl.modules import BestOfNActor
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
-from torchrl_sorl.trainer.builders import build_loss, check_dataset_matches_env, load_task_dataset
+from torchrl_sorl.trainer.builders import (
+    build_loss,
+    check_dataset_matches_env,
+    load_task_dataset,
+    load_validation_dataset,
+)
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.trainer.validation import validation_losses
 
 __all__ = ["USER_ERRORS", "acting_policy", "make_policy", "run_identity", "scaling_sweep", "train"]
 
@@ -132,7 +138,7 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
     ``cfg`` is the resolved Hydra config as plain containers (see ``conf/config.yaml``), validated in full
     before anything is loaded or generated; the run then owns ``cfg.output_dir`` (see ``docs/validation.md``).
-    Returns a summary with the final evaluation, the sweep rows and the output paths.
+    Returns a summary with the final evaluation, the last validation losses, the sweep rows and the output paths.
     """
     validate_train_config(cfg)
     out_dir = Path(cfg["output_dir"])
@@ -147,6 +153,11 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     optim = cfg["optim"]
 
     buffer = load_task_dataset(
+        cfg["task"], batch_size=int(optim["batch_size"]), storage=cfg["replay_buffer"]["storage"],
+        device=device if cfg["replay_buffer"]["storage"] == "device" else None,
+    )
+    val_every = int(cfg["logger"]["validation_interval"])
+    val_buffer = None if val_every == 0 else load_validation_dataset(
         cfg["task"], batch_size=int(optim["batch_size"]), storage=cfg["replay_buffer"]["storage"],
         device=device if cfg["replay_buffer"]["storage"] == "device" else None,
     )
@@ -174,6 +185,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     eval_every = int(cfg["eval"]["interval"])
     keep_last = int(cfg["checkpoint"]["keep_last"])
     eval_metrics: dict[str, float] = {}
+    val_metrics: dict[str, float] = {}
     progress = tqdm(range(start_step, total), initial=start_step, total=total, desc="SORL",
                     disable=not cfg["logger"].get("progress", True))
     window_start, window_steps = time.perf_counter(), 0
@@ -190,6 +202,9 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
             _log(logger, scalars, done)
             progress.set_postfix(q=f"{scalars['critic/q_data_mean']:.2f}", ups=f"{rate:.1f}")
             window_start, window_steps = time.perf_counter(), 0
+        if val_buffer is not None and done % val_every == 0:
+            val_metrics = validation_losses(loss, val_buffer, seed=seed, step=done)
+            _log(logger, val_metrics, done)
         if eval_every > 0 and done % eval_every == 0 and done != total:
             eval_metrics = _evaluate(loss, env, cfg["eval"], seed)
             _log(logger, eval_metrics, done)
@@ -204,6 +219,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
         _log(logger, eval_metrics, total)
         log.info("final evaluation: %s", eval_metrics)
     summary["eval"] = eval_metrics
+    summary["validation"] = val_metrics
     if cfg["eval"].get("video", False):
         summary["video"] = _video(loss, cfg, out_dir / "videos" / f"step_{total}.gif", seed)
     sweep = cfg["eval"]["sweep"]
