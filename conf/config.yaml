@@ -1,9 +1,12 @@
 # SORL offline training (examples/sorl/train.py). Reference defaults from SORL.md; the embedded default task
-# (task=default) is sized to learn on a 2-core CPU in about 15 minutes.
+# (ogbench=default) is sized to learn on a 2-core CPU in about 15 minutes.
+# Pick a task with ogbench=<environment> task_id=<N> (conf/ogbench/: the paper's 8 environments, 4 pointmazes;
+# each sets its per-environment settings), or task=<environment>-singletask-task<N> (examples/sorl/train.py
+# expands it to the same two overrides).
 defaults:
-  - _self_          # first, so that a task config's values override these defaults
-  - network: small  # before task, so that a task may override it (paper tasks select network=reference)
-  - task: default
+  - _self_           # first, so that an environment config's values override these defaults
+  - network: small   # before ogbench, so that an environment may override it (paper environments select reference)
+  - ogbench: default
 
 seed: 0
 device: cpu

@@ -34,7 +34,7 @@ def _grid(num_samples: list[int]) -> list[str]:
     samples = ",".join(map(str, num_samples))
     return ["eval.sweep.num_steps=[1,2,4,8,16]", f"eval.sweep.num_samples=[{samples}]",
             "eval.sweep.num_episodes=50", "eval.num_envs=50"]
-VARIANTS = {  # the embedded default's setting otherwise (conf/task/default.yaml)
+VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.yaml)
     "reference": ["optim.optimizer=reference", "loss.detach_next_action=false"],
     "separate": ["optim.optimizer=separate", "loss.detach_next_action=true"],
     "bc": ["optim.optimizer=reference", "loss.detach_next_action=true", "loss.q_loss_coef=0"],

@@ -1,7 +1,8 @@
 """Train SORL offline on an OGBench task, evaluate it, and write the test-time scaling report.
 
     python examples/sorl/train.py                                   # embedded default (CPU, ~15 min)
-    python examples/sorl/train.py task=cube-single-play-singletask-task2 seed=3
+    python examples/sorl/train.py ogbench=cube-single-play task_id=2 seed=3
+    python examples/sorl/train.py task=cube-single-play-singletask-task2 seed=3     # the same run
     python examples/sorl/train.py -m seed=0,1,2                     # multirun, local launcher
     python examples/sorl/train.py resume=true                       # continue from the last checkpoint
 
@@ -17,6 +18,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sorl.trainer.loop import USER_ERRORS, train
+from torchrl_sorl.trainer.task_override import expand_task_overrides
 
 log = logging.getLogger(__name__)
 
@@ -35,4 +37,9 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    try:  # task=<OGBench task name> -> ogbench=<environment> task_id=<N>, before Hydra parses the command line
+        sys.argv[1:] = expand_task_overrides(sys.argv[1:])
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     main()

@@ -8,6 +8,8 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from torchrl_sorl.trainer.task_override import expand_task_overrides
+
 ROOT = Path(__file__).resolve().parents[2]
 CONF = ROOT / "conf"
 #: For scripts run as subprocesses: import this checkout's package, not whichever one the venv has installed.
@@ -41,6 +43,10 @@ def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12) -> list[str]:
 
 
 def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
-    """The resolved config as plain containers, as ``examples/sorl/train.py`` passes it to ``train``."""
+    """The resolved config as plain containers, as ``examples/sorl/train.py`` passes it to ``train``.
+
+    ``task=<name>`` overrides are expanded as the script does (``ogbench=<environment> task_id=<N>``).
+    """
+    overrides = expand_task_overrides(overrides)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)

@@ -18,7 +18,8 @@ from torchrl_sorl.checkpoint import (
 )
 from torchrl_sorl.trainer.loop import train
 
-TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml"))
+ENVIRONMENTS = sorted(p.stem for p in (CONF / "ogbench").glob("*.yaml") if p.stem != "default")
+TASKS = ["default"] + [f"{env}-singletask-task{i}" for env in ENVIRONMENTS for i in range(1, 6)]
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +113,7 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_
 
 def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
     out = tmp_path / "run"
-    overrides = tiny_overrides(data_dir, out, steps=4)
+    overrides = ["task=default", *tiny_overrides(data_dir, out, steps=4)]  # task= goes through the expansion
     train_run = subprocess.run(
         [sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides, f"hydra.run.dir={out}"],
         capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,

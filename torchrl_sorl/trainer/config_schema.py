@@ -161,6 +161,7 @@ TRAIN = {
     "network.actor_layer_norm": BOOLEAN,
     "network.critic_hidden": list_of(POSITIVE, nonempty=False),
     "network.critic_layer_norm": BOOLEAN,
+    "task_id": POSITIVE,
     "task.name": STRING,
     "task.dataset_dir": STRING,
     "task.download": BOOLEAN,

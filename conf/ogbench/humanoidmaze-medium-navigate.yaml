@@ -1,0 +1,14 @@
+# @package _global_
+# OGBench humanoidmaze-medium-navigate (SORL paper), tasks 1-5: task_id=<N> (OGBench's default task: 1). The reference's
+# per-environment settings (SORL.md); the rest is shared with the other paper environments (conf/setup/paper.yaml).
+defaults:
+  - /setup/paper
+
+task_id: 1
+task:
+  name: humanoidmaze-medium-navigate-singletask-task${task_id}-v0
+
+loss:
+  discount: 0.995
+  q_agg: mean
+  q_loss_coef: 100.0
