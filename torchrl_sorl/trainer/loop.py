@@ -39,7 +39,7 @@ from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["USER_ERRORS", "acting_policy", "make_policy", "run_identity", "scaling_sweep", "train"]
+__all__ = ["USER_ERRORS", "acting_policy", "evaluate_steps", "make_policy", "run_identity", "scaling_sweep", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -94,8 +94,15 @@ def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None
             logger.log_scalar(name, float(value), step=step)
 
 
-def _evaluate(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
-    """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8)."""
+def evaluate_steps(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
+    """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
+
+    ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
+    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``.
+
+    Examples:
+        >>> # evaluate_steps(loss, env, {"num_steps": [1, 8], "num_samples": 1, "num_episodes": 50}, seed=0)
+    """
     start = time.perf_counter()
     metrics: dict[str, float] = {}
     for num_steps in _as_list(cfg_eval["num_steps"]):
@@ -191,7 +198,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
             progress.set_postfix(q=f"{scalars['critic/q_data_mean']:.2f}", ups=f"{rate:.1f}")
             window_start, window_steps = time.perf_counter(), 0
         if eval_every > 0 and done % eval_every == 0 and done != total:
-            eval_metrics = _evaluate(loss, env, cfg["eval"], seed)
+            eval_metrics = evaluate_steps(loss, env, cfg["eval"], seed)
             _log(logger, eval_metrics, done)
             log.info("step %d: %s", done, eval_metrics)
         if ckpt_every > 0 and done % ckpt_every == 0:
@@ -200,7 +207,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
         _save(ckpt_dir, total, loss, updater, cfg, record, keep_last)
     summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir)}
     if cfg["eval"]["final"]:
-        eval_metrics = _evaluate(loss, env, cfg["eval"], seed)
+        eval_metrics = evaluate_steps(loss, env, cfg["eval"], seed)
         _log(logger, eval_metrics, total)
         log.info("final evaluation: %s", eval_metrics)
     summary["eval"] = eval_metrics

@@ -1,0 +1,148 @@
+"""TorchRL trainer hooks for SORL: evaluation at every step count M, and the online phase's episode outcomes.
+
+Espinosa-Dice et al., arXiv 2505.22866 evaluate every k in {1, 2, 4, 8} (OGBench success at an episode's last
+step); the reference script's online fine-tuning logs the outcome of the episodes it collects.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.trainers.trainers import Trainer, TrainerHookBase
+
+from torchrl_sorl.trainer.loop import evaluate_steps
+
+__all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook"]
+
+log = logging.getLogger(__name__)
+
+
+class SORLEvaluationHook(TrainerHookBase):
+    """Evaluate the trainer's SORL policy in ``env`` every ``interval`` updates and once when training ends.
+
+    At every step count in ``num_steps`` (best-of-``num_samples`` when N > 1), ``num_episodes`` episodes with
+    :func:`~torchrl_sorl.evaluation.evaluate_policy`; metrics ``eval/M<m>/success_rate``, ``return_mean``, ...
+    are logged at the update count and kept in :attr:`last`. ``interval=0`` evaluates only at the end
+    (``final=True``). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
+    and ``shutdown``.
+
+    Examples:
+        >>> from torchrl_sorl.evaluation import make_ogbench_env
+        >>> hook = SORLEvaluationHook(make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0"),
+        ...                           interval=1000, num_steps=(1, 8), num_episodes=5)
+        >>> hook.num_steps
+        [1, 8]
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        *,
+        interval: int = 0,
+        num_steps: Sequence[int] = (1, 2, 4, 8),
+        num_episodes: int = 50,
+        num_samples: int = 1,
+        final: bool = True,
+        seed: int = 0,
+    ) -> None:
+        if interval < 0:
+            raise ValueError(f"interval must be >= 0 (0: only at the end), got {interval}.")
+        self.env = env
+        self.interval = interval
+        self.num_steps = [int(m) for m in num_steps]
+        self.num_episodes = num_episodes
+        self.num_samples = num_samples
+        self.final = final
+        self.seed = seed
+        self.last: dict[str, float] = {}
+        self._trainer: Trainer | None = None
+
+    def evaluate(self, step: int) -> dict[str, float]:
+        """Evaluate now and log at ``step``; returns the metrics."""
+        cfg = {"num_steps": self.num_steps, "num_samples": self.num_samples, "num_episodes": self.num_episodes}
+        self.last = evaluate_steps(self._trainer.loss_module, self.env, cfg, self.seed)
+        logger = self._trainer.logger
+        if logger is not None:
+            for name, value in self.last.items():
+                logger.log_scalar(name, float(value), step=step)
+        log.info("update %d: %s", step, self.last)
+        return self.last
+
+    def __call__(self, step: int, losses: TensorDictBase | None = None) -> None:
+        if self.interval and step % self.interval == 0:
+            self.evaluate(step)
+
+    def at_end(self) -> None:
+        if self.final:
+            self.evaluate(self._trainer.completed_steps)
+
+    def register(self, trainer: Trainer, name: str = "sorl_evaluation") -> None:
+        self._trainer = trainer
+        trainer.register_op("post_optim_complete_log", self)
+        trainer.register_op("shutdown", self.at_end)
+
+
+class OnlineEpisodeLogger(TrainerHookBase):
+    """Log the outcome of the episodes that end in each collected batch (the online phase).
+
+    For every batch with finished episodes (``("next", "done")``): ``online/success_rate`` (``("next",
+    "success")`` at the last step, OGBench's metric), ``online/return_mean`` (``("next", return_key)``, as
+    TorchRL's ``RewardSum`` writes it; skipped when absent) and the running ``online/episodes``, at the
+    trainer's collected frames (logged here, not returned, so the trainer's frame-interval gating does not drop
+    them). The latest values are in :attr:`last`; totals over the phase in :attr:`episodes` and
+    :attr:`successes`, saved in checkpoints.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> hook = OnlineEpisodeLogger()
+        >>> nxt = TensorDict(done=torch.tensor([[False], [True]]), success=torch.tensor([[False], [True]]),
+        ...                  episode_reward=torch.tensor([[-1.0], [-5.0]]), batch_size=[2])
+        >>> hook(TensorDict(next=nxt, batch_size=[2]))
+        >>> hook.last, hook.episodes
+        ({'online/success_rate': 1.0, 'online/return_mean': -5.0, 'online/episodes': 1.0}, 1)
+    """
+
+    def __init__(self, *, return_key: str = "episode_reward") -> None:
+        self.return_key = return_key
+        self.episodes = 0
+        self.successes = 0.0
+        self.last: dict[str, float] = {}
+        self._trainer: Trainer | None = None
+
+    def __call__(self, batch: TensorDictBase | None) -> None:
+        if batch is None:
+            return
+        step = batch.get("next")
+        done = step.get("done").reshape(-1)
+        if not bool(done.any()):
+            return
+        success = step.get("success").reshape(-1)[done].float()
+        self.episodes += int(done.sum())
+        self.successes += float(success.sum())
+        metrics = {"online/success_rate": float(success.mean())}
+        if self.return_key in step.keys():
+            metrics["online/return_mean"] = float(step.get(self.return_key).reshape(-1)[done].mean())
+        metrics["online/episodes"] = float(self.episodes)
+        logger = None if self._trainer is None else self._trainer.logger
+        if logger is not None:
+            for name, value in metrics.items():
+                logger.log_scalar(name, value, step=self._trainer.collected_frames)
+        self.last = metrics
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"episodes": torch.tensor(self.episodes), "successes": torch.tensor(self.successes)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.episodes = int(state_dict["episodes"])
+        self.successes = float(state_dict["successes"])
+
+    def register(self, trainer: Trainer, name: str = "online_episodes") -> None:
+        self._trainer = trainer
+        trainer.register_op("pre_steps_log", self)
+        trainer.register_module(name, self)

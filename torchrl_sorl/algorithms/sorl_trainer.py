@@ -1,0 +1,215 @@
+"""``SORLTrainer``: SORL on TorchRL's :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer`.
+
+Espinosa-Dice et al., arXiv 2505.22866: ``offline_steps`` updates on the dataset, then optional online
+fine-tuning (``total_frames`` env steps acting with the current policy, one update per step, as the reference
+``main.py``), with SORL's own update order and optimiser modes (:class:`SORLOptimizationStepper`).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import warnings
+from collections.abc import Callable, Mapping
+from typing import Any, Literal
+
+import torch
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
+from torchrl.collectors import BaseCollector
+from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.offline_to_online import OfflineToOnlineReplayBuffer
+from torchrl.record.loggers import Logger
+from torchrl.trainers import Trainer
+from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
+from torchrl.trainers.trainers import TargetNetUpdaterHook
+
+from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
+from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.trainer.update import SORLUpdater
+
+__all__ = ["SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
+
+_ADAM_DEFAULTS = {"weight_decay": 0.0, "amsgrad": False, "maximize": False, "decoupled_weight_decay": False}
+
+
+def apply_adam_settings(updater: SORLUpdater, optimizer: Callable[..., torch.optim.Optimizer] | None) -> None:
+    """Copy ``lr``, ``betas`` and ``eps`` of an Adam partial (TorchRL's ``optimizer=adam`` group) into the
+    updater's Adam(s); ``None`` keeps the updater's own (the reference: lr 1e-4, betas (0.9, 0.999), eps 1e-8).
+
+    Both optimiser modes are Adam by definition (the reference mode reproduces optax's), so another optimiser,
+    or an Adam option that would change the update (weight decay, amsgrad, ...), is refused.
+
+    Examples:
+        >>> import functools, torch
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> updater = SORLUpdater(loss)
+        >>> apply_adam_settings(updater, functools.partial(torch.optim.Adam, lr=3e-4, eps=1e-8))
+        >>> updater.optimizers["actor_optimizer"].param_groups[0]["lr"]
+        0.0003
+    """
+    if optimizer is None:
+        return
+    func = getattr(optimizer, "func", optimizer)
+    if func is not torch.optim.Adam:
+        raise ValueError(f"SORL's update steps Adam (both optimiser modes); got optimizer={func!r}.")
+    keywords = dict(getattr(optimizer, "keywords", {}))
+    for name, default in _ADAM_DEFAULTS.items():
+        if keywords.get(name, default) != default:
+            raise ValueError(f"optimizer.{name}={keywords[name]!r} is not supported by SORL's update (use {default!r}).")
+    settings = {k: keywords[k] for k in ("lr", "betas", "eps") if keywords.get(k) is not None}
+    if "betas" in settings:
+        settings["betas"] = tuple(settings["betas"])
+    for opt in updater.optimizers.values():
+        for group in opt.param_groups:
+            group.update(settings)
+
+
+def online_replay_buffer(
+    dataset: ReplayBuffer, *, online_frames: int, offline_fraction: float | None = 0.5, batch_size: int = 256
+) -> ReplayBuffer | OfflineToOnlineReplayBuffer:
+    """The replay an offline-to-online run samples from, as the reference ``main.py`` builds it.
+
+    ``offline_fraction`` in (0, 1): TorchRL's :class:`~torchrl.data.OfflineToOnlineReplayBuffer`, each batch
+    that fraction from ``dataset`` and the rest from the online transitions (the reference's
+    ``balanced_sampling`` is 0.5). ``None``: one buffer holding a copy of the dataset plus room for
+    ``online_frames`` transitions, sampled uniformly (the reference's default).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sorl.data.arrays import buffer_from_tensordict
+        >>> data = buffer_from_tensordict(TensorDict(observation=torch.zeros(8, 3), batch_size=[8]), batch_size=4)
+        >>> len(online_replay_buffer(data, online_frames=10, offline_fraction=None))
+        8
+    """
+    if offline_fraction is not None:
+        return OfflineToOnlineReplayBuffer(
+            dataset, online_capacity=max(online_frames, 1), offline_fraction=offline_fraction, batch_size=batch_size
+        )
+    union = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(len(dataset) + max(online_frames, 1)), sampler=RandomSampler(), batch_size=batch_size
+    )
+    union.extend(dataset[:].exclude("index"))
+    return union
+
+
+class SORLTrainer(OfflineToOnlineTrainer):
+    """Train SORL offline, then optionally fine-tune online, with TorchRL's trainer lifecycle and hooks.
+
+    Like :class:`~torchrl.trainers.algorithms.FQLTrainer` on
+    :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer`, but the optimisation step
+    is SORL's (:class:`SORLOptimizationStepper` over :class:`~torchrl_sorl.trainer.SORLUpdater`): critic step,
+    actor step, then both target updates, with ``optimizer_mode`` ``"separate"`` (one Adam per network) or
+    ``"reference"`` (the authors' joint Adam; exact with ``SORLLoss(detach_next_action=False)``). The updater
+    owns the target updates, so the target hook of TorchRL's base trainer is not registered.
+
+    ``collector`` (a :class:`~torchrl.collectors.BaseCollector` or a factory, created after the offline phase)
+    acts with ``loss_module.actor_network`` for ``total_frames`` online frames; ``replay_buffer`` then should
+    have room for them (:func:`online_replay_buffer`). Checkpoints (``checkpoint`` + ``checkpoint_rotation``,
+    :mod:`torchrl.checkpoint`) hold the loss, the optimiser state, the counters, the online replay and the
+    global RNG; :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` resumes from them.
+
+    Args:
+        loss_module (SORLLoss): actor, critic ensemble and their targets.
+        replay_buffer (ReplayBuffer): the dataset, or a buffer mixing it with online data.
+        offline_steps (int): gradient updates before online collection.
+
+    Keyword Args:
+        optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
+            ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, lr: see ``SORLUpdater``.
+        stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
+        enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase).
+        See :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer` for the rest.
+
+    .. note:: Builds on TorchRL's prototype offline-to-online trainer; its API may change.
+
+    Examples:
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+        >>> from torchrl_sorl.data.arrays import buffer_from_tensordict
+        >>> from tensordict import TensorDict
+        >>> import torch
+        >>> td = TensorDict(observation=torch.randn(16, 3), action=torch.rand(16, 2) * 2 - 1,
+        ...                 next=TensorDict(observation=torch.randn(16, 3), reward=torch.zeros(16, 1),
+        ...                                 done=torch.zeros(16, 1, dtype=torch.bool),
+        ...                                 terminated=torch.zeros(16, 1, dtype=torch.bool), batch_size=[16]),
+        ...                 batch_size=[16])
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(td, batch_size=4),
+        ...                       offline_steps=3, optimizer_mode="reference")
+        >>> trainer.train(); trainer.completed_steps
+        3
+    """
+
+    def __init__(
+        self,
+        *,
+        loss_module: SORLLoss,
+        replay_buffer: ReplayBuffer | OfflineToOnlineReplayBuffer,
+        offline_steps: int,
+        optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+        optimizer_mode: Literal["separate", "reference"] = "separate",
+        lr: float = 1e-4,
+        grad_clip_norm: float | None = 1.0,
+        tau: float = 0.005,
+        compile: bool = False,
+        stop_on_nonfinite: bool = True,
+        collector: BaseCollector | Callable[[], BaseCollector] | None = None,
+        total_frames: int = 0,
+        optim_steps_per_batch: int = 1,
+        device: torch.device | str | None = None,
+        batch_size: int | None = None,
+        logger: Logger | None = None,
+        progress_bar: bool = False,
+        seed: int | None = None,
+        save_trainer_interval: int = 10000,
+        log_interval: int = 10000,
+        save_trainer_file: str | pathlib.Path | None = None,
+        checkpoint: Checkpoint | None = None,
+        checkpoint_rotation: CheckpointRotation | None = None,
+        checkpoint_metadata: Callable[[Trainer], Mapping[str, Any]] | None = None,
+        enable_logging: bool = True,
+        log_timings: bool = False,
+        auto_log_optim_steps: bool = True,
+    ) -> None:
+        if not isinstance(loss_module, SORLLoss):
+            raise TypeError(f"loss_module must be a SORLLoss, got {type(loss_module).__name__}.")
+        updater = SORLUpdater(
+            loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
+        )
+        apply_adam_settings(updater, optimizer)
+        with warnings.catch_warnings():
+            # the base class is TorchRL's SACTrainer, whose prototype notice names SAC; this class's note says it
+            warnings.filterwarnings("ignore", message="SACTrainer is an experimental", category=UserWarning)
+            super().__init__(
+                loss_module=loss_module,
+                replay_buffer=replay_buffer,
+                offline_steps=offline_steps,
+                target_net_updater=updater.target_updater,
+                collector=collector,
+                total_frames=total_frames,
+                optim_steps_per_batch=optim_steps_per_batch,
+                device=device,
+                batch_size=batch_size,
+                anneal_frames=0,  # the reference keeps its dataset/online split fixed
+                logger=logger,
+                progress_bar=progress_bar,
+                seed=seed,
+                save_trainer_interval=save_trainer_interval,
+                log_interval=log_interval,
+                save_trainer_file=save_trainer_file,
+                checkpoint=checkpoint,
+                checkpoint_rotation=checkpoint_rotation,
+                checkpoint_metadata=checkpoint_metadata,
+                enable_logging=enable_logging,
+                log_timings=log_timings,
+                auto_log_optim_steps=auto_log_optim_steps,
+            )
+        # SORLUpdater performs both target updates inside the step (see SORLOptimizationStepper)
+        self._post_optim_ops = [
+            (op, kwargs) for op, kwargs in self._post_optim_ops
+            if not isinstance(getattr(op, "__wrapped__", op), TargetNetUpdaterHook)
+        ]
+        self.updater = updater
+        self.optimization_stepper = SORLOptimizationStepper(updater, stop_on_nonfinite=stop_on_nonfinite)
+        self.optimization_stepper.register(self)
+
