@@ -28,7 +28,7 @@ class SORLEvaluationHook(TrainerHookBase):
     At every step count in ``num_steps`` (best-of-``num_samples`` when N > 1), ``num_episodes`` episodes with
     :func:`~torchrl_sorl.evaluation.evaluate_policy`; metrics ``eval/M<m>/success_rate``, ``return_mean``, ...
     are logged at the update count and kept in :attr:`last`. ``interval=0`` evaluates only at the end
-    (``final=True``). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
+    (``final=True``; skipped when the last periodic evaluation was at the final update). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
     and ``shutdown``.
 
     Examples:
@@ -60,6 +60,7 @@ class SORLEvaluationHook(TrainerHookBase):
         self.final = final
         self.seed = seed
         self.last: dict[str, float] = {}
+        self._last_step: int | None = None
         self._trainer: Trainer | None = None
 
     def evaluate(self, step: int) -> dict[str, float]:
@@ -71,6 +72,7 @@ class SORLEvaluationHook(TrainerHookBase):
             for name, value in self.last.items():
                 logger.log_scalar(name, float(value), step=step)
         log.info("update %d: %s", step, self.last)
+        self._last_step = step
         return self.last
 
     def __call__(self, step: int, losses: TensorDictBase | None = None) -> None:
@@ -78,7 +80,7 @@ class SORLEvaluationHook(TrainerHookBase):
             self.evaluate(step)
 
     def at_end(self) -> None:
-        if self.final:
+        if self.final and self._last_step != self._trainer.completed_steps:
             self.evaluate(self._trainer.completed_steps)
 
     def register(self, trainer: Trainer, name: str = "sorl_evaluation") -> None:

@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.collectors import BaseCollector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
@@ -23,10 +24,11 @@ from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
 from torchrl.trainers.trainers import TargetNetUpdaterHook
 
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
+from torchrl_sorl.checkpoint import CheckpointMismatchError, dataset_fingerprint
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
+__all__ = ["DatasetIdentity", "SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
 
 _ADAM_DEFAULTS = {"weight_decay": 0.0, "amsgrad": False, "maximize": False, "decoupled_weight_decay": False}
 
@@ -93,6 +95,41 @@ def online_replay_buffer(
     return union
 
 
+class DatasetIdentity:
+    """A checkpoint component that records which dataset a run trains on and refuses to resume on another.
+
+    Saved instead of the dataset itself (which TorchRL's trainer would otherwise copy into every checkpoint):
+    its size and :func:`~torchrl_sorl.checkpoint.dataset_fingerprint` (of ``sample_rows`` evenly spaced rows,
+    every row by default), computed once.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ident = DatasetIdentity(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))
+        >>> ident.load_state_dict(ident.state_dict())
+        >>> other = DatasetIdentity(TensorDict(observation=torch.ones(4, 2), batch_size=[4]))
+        >>> other.load_state_dict(ident.state_dict())
+        Traceback (most recent call last):
+        ...
+        torchrl_sorl.checkpoint.CheckpointMismatchError: the checkpoint was trained on another dataset: ...
+    """
+
+    def __init__(self, data: TensorDictBase, *, sample_rows: int | None = None) -> None:
+        self.identity = {"num_transitions": int(data.shape[0]),
+                         "fingerprint": dataset_fingerprint(data.exclude("index"), sample_rows=sample_rows)}
+
+    def state_dict(self) -> dict[str, Any]:
+        return dict(self.identity)
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        saved = {k: state_dict[k] for k in self.identity}
+        saved["num_transitions"] = int(saved["num_transitions"])
+        if saved != self.identity:
+            raise CheckpointMismatchError(
+                f"the checkpoint was trained on another dataset: saved {saved}, this run's dataset {self.identity}"
+            )
+
+
 class SORLTrainer(OfflineToOnlineTrainer):
     """Train SORL offline, then optionally fine-tune online, with TorchRL's trainer lifecycle and hooks.
 
@@ -107,7 +144,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
     acts with ``loss_module.actor_network`` for ``total_frames`` online frames; ``replay_buffer`` then should
     have room for them (:func:`online_replay_buffer`). Checkpoints (``checkpoint`` + ``checkpoint_rotation``,
     :mod:`torchrl.checkpoint`) hold the loss, the optimiser state, the counters, the online replay and the
-    global RNG; :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` resumes from them.
+    global RNG, and the dataset's identity (:class:`DatasetIdentity`: a run does not resume on another dataset;
+    an offline-only run does not copy the dataset into its checkpoints);
+    :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` resumes from them.
 
     Args:
         loss_module (SORLLoss): actor, critic ensemble and their targets.
@@ -177,6 +216,12 @@ class SORLTrainer(OfflineToOnlineTrainer):
             loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
         )
         apply_adam_settings(updater, optimizer)
+        if checkpoint is not None:
+            # pre-registered names win over the trainer's defaults: an offline-only run saves the dataset's
+            # identity instead of a copy of it; an online run's replay (its online part) is saved as usual
+            offline_only = total_frames == 0 and not isinstance(replay_buffer, OfflineToOnlineReplayBuffer)
+            offline = getattr(replay_buffer, "offline_buffer", replay_buffer)
+            checkpoint.register("replay_buffer" if offline_only else "dataset", DatasetIdentity(offline[:]))
         with warnings.catch_warnings():
             # the base class is TorchRL's SACTrainer, whose prototype notice names SAC; this class's note says it
             warnings.filterwarnings("ignore", message="SACTrainer is an experimental", category=UserWarning)

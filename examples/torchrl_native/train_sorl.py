@@ -1,0 +1,19 @@
+"""Train SORL with TorchRL's trainer and configs (``loss=sorl trainer=sorl``); ``resume=<checkpoints dir>`` continues.
+
+    python examples/torchrl_native/train_sorl.py trainer.offline_steps=20000 trainer.total_frames=10000
+"""
+import hydra
+from torchrl.trainers.algorithms.configs import instantiate_trainer
+
+import torchrl_sorl.algorithms.configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench)
+
+
+@hydra.main(config_path="config", config_name="config", version_base="1.3")
+def main(cfg) -> None:
+    trainer = instantiate_trainer(cfg)
+    with trainer.stop_on_signal():
+        trainer.train()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,361 @@
+"""Hydra configs for SORL, registered at import in TorchRL's ``ConfigStore`` beside TorchRL's own groups.
+
+``loss=sorl`` (:class:`SORLLossConfig`), ``trainer=sorl`` (:class:`SORLTrainerConfig`), ``model=sorl_actor`` /
+``model=sorl_critic`` (the networks, sized from the dataset when their dims are unset),
+``replay_buffer=ogbench`` (an OGBench dataset, generated locally once if allowed) and ``env=ogbench`` (the
+task's simulator, for evaluation and online collection). They compose with TorchRL's ``optimizer``,
+``logger``, ``collector``, ``checkpoint`` and ``checkpoint_rotation`` groups, and
+:func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` builds (or resumes) the trainer, as for
+TorchRL's ``fql``. Espinosa-Dice et al., arXiv 2505.22866.
+
+Examples:
+    >>> from hydra.core.config_store import ConfigStore
+    >>> "sorl.yaml" in ConfigStore.instance().repo["trainer"]
+    True
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+from torch import nn
+from torchrl.collectors import BaseCollector
+from torchrl.data import Bounded, ReplayBuffer
+from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEnv
+from torchrl.objectives.common import LossModule
+from torchrl.trainers.algorithms.configs.common import ConfigBase
+from torchrl.trainers.algorithms.configs.objectives import LossConfig
+from torchrl.trainers.algorithms.configs.trainers import TrainerConfig, _register_trainer_hooks
+
+from torchrl_sorl.algorithms.hooks import OnlineEpisodeLogger, SORLEvaluationHook
+from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
+from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
+from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.trainer.builders import load_task_dataset
+
+__all__ = [
+    "OGBenchDatasetConfig",
+    "OGBenchEnvConfig",
+    "SORLCriticConfig",
+    "SORLLossConfig",
+    "SORLTrainerConfig",
+    "ShortcutActorConfig",
+    "make_ogbench_dataset",
+    "make_ogbench_training_env",
+    "make_shortcut_actor",
+    "make_sorl_loss",
+    "make_sorl_trainer",
+]
+
+_REFERENCE_HIDDEN = [512, 512, 512, 512]
+
+
+@dataclass
+class ShortcutActorConfig(ConfigBase):
+    """:class:`~torchrl_sorl.ShortcutActor` over a :class:`~torchrl_sorl.ShortcutNet` (reference: 4 x 512, no
+    LayerNorm). A partial: ``obs_dim`` / ``action_dim`` left ``None`` are read from the dataset."""
+
+    obs_dim: int | None = None
+    action_dim: int | None = None
+    hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
+    layer_norm: bool = False
+    num_steps: int = 8
+    deterministic: str = "zero_noise"
+    _target_: str = "torchrl_sorl.algorithms.configs.make_shortcut_actor"
+    _partial_: bool = True
+
+    def __post_init__(self) -> None:
+        """Nothing to check before instantiation."""
+
+
+@dataclass
+class SORLCriticConfig(ConfigBase):
+    """:func:`~torchrl_sorl.make_sorl_critic`: the step-conditioned Q ensemble (reference: 2 x 4 x 512,
+    LayerNorm after GELU). A partial, sized like :class:`ShortcutActorConfig`."""
+
+    obs_dim: int | None = None
+    action_dim: int | None = None
+    num_qvalue_nets: int = 2
+    hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
+    layer_norm: bool = True
+    _target_: str = "torchrl_sorl.modules.make_sorl_critic"
+    _partial_: bool = True
+    _convert_: str = "all"
+
+    def __post_init__(self) -> None:
+        """Nothing to check before instantiation."""
+
+
+@dataclass
+class SORLLossConfig(LossConfig):
+    """:class:`~torchrl_sorl.SORLLoss` with the reference hyperparameters; ``gamma`` sets its TD(0) estimator.
+
+    A partial by default, so that :func:`make_sorl_trainer` can size the networks from the dataset."""
+
+    actor_network: Any = field(default_factory=ShortcutActorConfig)
+    qvalue_network: Any = field(default_factory=SORLCriticConfig)
+    denoise_timesteps: int = 8
+    max_k_backprop: int = 8
+    bc_flow_coef: float = 10.0
+    consistency_coef: float = 10.0
+    q_loss_coef: float = 100.0
+    q_agg: str = "mean"
+    normalize_q_loss: bool = True
+    detach_next_action: bool = True
+    gamma: float = 0.99
+    _partial_: bool = True
+    _target_: str = "torchrl_sorl.algorithms.configs.make_sorl_loss"
+    _convert_: str = "object"
+
+
+@dataclass
+class OGBenchDatasetConfig(ConfigBase):
+    """An OGBench single-task dataset as a replay buffer (``torchrl_sorl.data.load_ogbench``).
+
+    ``generate=true`` makes a missing pointmaze / cube / scene / puzzle file locally once with OGBench's own
+    oracles (``generate_*`` as in ``examples/sorl/train.py``'s ``task.generate``), in the same place, so both
+    trainers share one generated file."""
+
+    name: str = MISSING
+    dataset_dir: str = "~/.ogbench/data"
+    download: bool = False
+    storage: str = "memory"
+    device: str | None = None
+    batch_size: int = 256
+    generate: bool = False
+    generate_episodes: int | None = None
+    generate_max_episode_steps: int | None = None
+    generate_seed: int = 0
+    generate_workers: int = 1
+    _target_: str = "torchrl_sorl.algorithms.configs.make_ogbench_dataset"
+
+    def __post_init__(self) -> None:
+        """Nothing to check before instantiation."""
+
+
+@dataclass
+class OGBenchEnvConfig(ConfigBase):
+    """The task's OGBench simulator (``make_ogbench_env``) with TorchRL's ``RewardSum`` (``episode_reward``);
+    ``max_episode_steps`` truncates episodes earlier than OGBench's own limit (``StepCounter``)."""
+
+    name: str = MISSING
+    num_envs: int = 1
+    seed: int | None = None
+    max_episode_steps: int | None = None
+    device: str | None = None
+    _target_: str = "torchrl_sorl.algorithms.configs.make_ogbench_training_env"
+
+    def __post_init__(self) -> None:
+        """Nothing to check before instantiation."""
+
+
+@dataclass
+class SORLTrainerConfig(TrainerConfig):
+    """Hydra configuration for :class:`~torchrl_sorl.algorithms.SORLTrainer` (see :func:`make_sorl_trainer`).
+
+    ``optimizer`` takes TorchRL's ``optimizer=adam`` partial (its ``lr``/``betas``/``eps``; note TorchRL's
+    ``AdamConfig`` defaults to ``eps=1e-4``, the reference uses 1e-8). ``total_frames > 0`` fine-tunes online
+    after ``offline_steps`` with ``collector`` (a partial of TorchRL's ``collector=sync``; the policy is the
+    loss's actor), sampling ``offline_fraction`` of each batch from the dataset (``null``: uniformly from
+    dataset and online data together). ``eval_env`` evaluates every ``eval_interval`` updates and at the end,
+    at each ``eval_num_steps``."""
+
+    loss_module: Any = MISSING
+    replay_buffer: Any = MISSING
+    offline_steps: int = 1_000_000
+    optimizer: Any = None
+    optimizer_mode: str = "separate"
+    lr: float = 1e-4
+    grad_clip_norm: float | None = 1.0
+    tau: float = 0.005
+    compile: bool = False
+    stop_on_nonfinite: bool = True
+    collector: Any = None
+    total_frames: int = 0
+    offline_fraction: float | None = 0.5
+    optim_steps_per_batch: int = 1
+    eval_env: Any = None
+    eval_interval: int = 0
+    eval_num_steps: list[int] = field(default_factory=lambda: [1, 2, 4, 8])
+    eval_num_episodes: int = 50
+    eval_num_samples: int = 1
+    eval_final: bool = True
+    device: str | None = None
+    batch_size: int | None = None
+    logger: Any = None
+    progress_bar: bool = False
+    seed: int | None = None
+    save_trainer_interval: int = 10000
+    log_interval: int = 10000
+    save_trainer_file: Any = None
+    checkpoint: Any = None
+    checkpoint_rotation: Any = None
+    checkpoint_metadata: Any = None
+    enable_logging: bool = True
+    log_timings: bool = False
+    auto_log_optim_steps: bool = True
+    hooks: list[Any] | None = None
+    _target_: str = "torchrl_sorl.algorithms.configs.make_sorl_trainer"
+
+
+def make_shortcut_actor(
+    *, obs_dim: int | None, action_dim: int | None, hidden_sizes: list[int], layer_norm: bool = False,
+    num_steps: int = 8, deterministic: str = "zero_noise",
+) -> ShortcutActor:
+    """A shortcut actor with actions in OGBench's [-1, 1].
+
+    >>> make_shortcut_actor(obs_dim=3, action_dim=2, hidden_sizes=[8]).num_steps
+    8
+    """
+    if obs_dim is None or action_dim is None:
+        raise ValueError(
+            f"the SORL actor needs obs_dim and action_dim, got obs_dim={obs_dim}, action_dim={action_dim}: set "
+            "them in the model config or let make_sorl_trainer read them from the replay buffer."
+        )
+    return ShortcutActor(
+        ShortcutNet(obs_dim, action_dim, hidden_sizes=tuple(hidden_sizes), layer_norm=layer_norm),
+        spec=Bounded(-1.0, 1.0, shape=(action_dim,)), num_steps=num_steps, deterministic=deterministic,
+    )
+
+
+def _sized(network: Any, obs_dim: int | None, action_dim: int | None) -> Any:
+    """``network`` as is when built; a partial called with the dims its config left unset."""
+    if isinstance(network, (nn.Module, list, tuple)):
+        return network
+    keywords = getattr(network, "keywords", {})
+    dims = {"obs_dim": obs_dim, "action_dim": action_dim}
+    return network(**{k: v for k, v in dims.items() if keywords.get(k) is None})
+
+
+def make_sorl_loss(
+    *, actor_network: Any, qvalue_network: Any, gamma: float = 0.99, obs_dim: int | None = None,
+    action_dim: int | None = None, **kwargs: Any,
+) -> SORLLoss:
+    """Build :class:`~torchrl_sorl.SORLLoss` (networks sized by ``obs_dim``/``action_dim`` where unset) with
+    a TD(0) value estimator at ``gamma``.
+
+    >>> loss = make_sorl_loss(actor_network=functools.partial(make_shortcut_actor, hidden_sizes=[8]),
+    ...                       qvalue_network=functools.partial(make_sorl_critic, hidden_sizes=[8]), obs_dim=3, action_dim=2)
+    >>> loss.k_values
+    [1, 2, 4, 8]
+    """
+    loss = SORLLoss(_sized(actor_network, obs_dim, action_dim), _sized(qvalue_network, obs_dim, action_dim), **kwargs)
+    loss.make_value_estimator(gamma=gamma)
+    return loss
+
+
+def make_ogbench_dataset(
+    *, name: str, dataset_dir: str, download: bool = False, storage: str = "memory", device: str | None = None,
+    batch_size: int = 256, generate: bool = False, generate_episodes: int | None = None,
+    generate_max_episode_steps: int | None = None, generate_seed: int = 0, generate_workers: int = 1,
+) -> ReplayBuffer:
+    """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate`` and missing.
+
+    >>> make_ogbench_dataset(name="pointmaze-medium-navigate-singletask-task3-v0", dataset_dir="data_cache/generated",
+    ...                      generate=True, generate_episodes=300)  # doctest: +SKIP
+    """
+    task = {
+        "name": name, "dataset_dir": dataset_dir, "download": download,
+        "generate": {"enabled": generate, "num_episodes": generate_episodes,
+                     "max_episode_steps": generate_max_episode_steps, "seed": generate_seed,
+                     "num_workers": generate_workers},
+    }
+    return load_task_dataset(task, batch_size=batch_size, storage=storage,
+                             device=device if storage == "device" else None)
+
+
+def make_ogbench_training_env(
+    *, name: str, num_envs: int = 1, seed: int | None = None, max_episode_steps: int | None = None,
+    device: str | None = None,
+) -> EnvBase:
+    """``make_ogbench_env`` plus ``RewardSum`` (and ``StepCounter`` when ``max_episode_steps`` is set).
+
+    >>> env = make_ogbench_training_env(name="pointmaze-medium-navigate-singletask-task3-v0", max_episode_steps=5)
+    >>> env.rollout(10)["next", "truncated"].sum().item()
+    1
+    """
+    transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
+    if max_episode_steps is not None:
+        transforms.append(StepCounter(max_steps=max_episode_steps))
+    env = make_ogbench_env(name, num_envs=num_envs, seed=seed, device=device)
+    if not isinstance(env, TransformedEnv):  # a SerialEnv of copies
+        return TransformedEnv(env, Compose(*transforms))
+    for transform in transforms:
+        env.append_transform(transform)
+    return env
+
+
+def _collector_factory(collector: Any, policy: nn.Module, total_frames: int) -> Any:
+    """A collector partial completed with the trainer's policy and frame budget (created after the offline phase)."""
+    if collector is None or isinstance(collector, BaseCollector):
+        return collector
+    keywords = getattr(collector, "keywords", {})
+    extra: dict[str, Any] = {}
+    if keywords.get("policy") is None and keywords.get("policy_factory") is None:
+        extra["policy"] = policy
+    if keywords.get("total_frames", -1) in (-1, None):
+        extra["total_frames"] = total_frames
+    if keywords.get("auto_register_policy_transforms") is None:
+        extra["auto_register_policy_transforms"] = False
+    return functools.partial(collector, **extra)
+
+
+def make_sorl_trainer(
+    *, loss_module: Any, replay_buffer: ReplayBuffer, collector: Any = None, total_frames: int = 0,
+    offline_fraction: float | None = 0.5, eval_env: EnvBase | None = None, eval_interval: int = 0,
+    eval_num_steps: list[int] = (1, 2, 4, 8), eval_num_episodes: int = 50, eval_num_samples: int = 1,
+    eval_final: bool = True, seed: int | None = None, batch_size: int | None = None,
+    hooks: list[Any] | None = None, **kwargs: Any,
+) -> SORLTrainer:
+    """Connect the SORL loss partial, dataset, collector and evaluation env into a :class:`SORLTrainer`.
+
+    The torch RNG is seeded with ``seed`` before the networks are built; a loss partial gets its networks' dims
+    from the dataset; with ``total_frames > 0`` the replay becomes :func:`online_replay_buffer` and episode
+    outcomes are logged (:class:`OnlineEpisodeLogger`); ``eval_env`` adds :class:`SORLEvaluationHook`.
+
+    >>> # trainer = make_sorl_trainer(loss_module=cfg_loss_partial, replay_buffer=dataset, offline_steps=1000)
+    """
+    if seed is not None:
+        torch.manual_seed(seed)
+    if not isinstance(loss_module, LossModule):
+        probe = replay_buffer[0]
+        loss_module = loss_module(obs_dim=probe["observation"].shape[-1], action_dim=probe["action"].shape[-1])
+    batch_size = batch_size or getattr(replay_buffer, "batch_size", None) or 256
+    if total_frames > 0:
+        replay_buffer = online_replay_buffer(
+            replay_buffer, online_frames=total_frames, offline_fraction=offline_fraction, batch_size=batch_size
+        )
+    trainer = SORLTrainer(
+        loss_module=loss_module, replay_buffer=replay_buffer, total_frames=total_frames, seed=seed,
+        batch_size=batch_size, collector=_collector_factory(collector, loss_module.actor_network, total_frames),
+        **kwargs,
+    )
+    if eval_env is not None:
+        SORLEvaluationHook(
+            eval_env, interval=eval_interval, num_steps=eval_num_steps, num_episodes=eval_num_episodes,
+            num_samples=eval_num_samples, final=eval_final, seed=0 if seed is None else seed,
+        ).register(trainer)
+    if total_frames > 0:
+        OnlineEpisodeLogger().register(trainer)
+    _register_trainer_hooks(trainer, hooks)
+    return trainer
+
+
+def _register_configs() -> None:
+    cs = ConfigStore.instance()
+    cs.store(group="model", name="sorl_actor", node=ShortcutActorConfig)
+    cs.store(group="model", name="sorl_critic", node=SORLCriticConfig)
+    cs.store(group="loss", name="sorl", node=SORLLossConfig)
+    cs.store(group="replay_buffer", name="ogbench", node=OGBenchDatasetConfig)
+    cs.store(group="env", name="ogbench", node=OGBenchEnvConfig)
+    cs.store(group="trainer", name="sorl", node=SORLTrainerConfig)
+
+
+_register_configs()
