@@ -198,7 +198,7 @@ class SORLTrainerConfig(TrainerConfig):
     checkpoint: Any = None
     checkpoint_rotation: Any = None
     checkpoint_metadata: Any = None
-    enable_logging: bool = True
+    enable_logging: bool = False
     log_timings: bool = False
     auto_log_optim_steps: bool = True
     hooks: list[Any] | None = None

@@ -66,6 +66,10 @@ def apply_adam_settings(updater: SORLUpdater, optimizer: Callable[..., torch.opt
             group.update(settings)
 
 
+def _drop_dataset_only_keys(batch: TensorDictBase) -> TensorDictBase:
+    return batch.exclude("episode", "index")
+
+
 def online_replay_buffer(
     dataset: ReplayBuffer, *, online_frames: int, offline_fraction: float | None = 0.5, batch_size: int = 256
 ) -> ReplayBuffer | OfflineToOnlineReplayBuffer:
@@ -85,8 +89,11 @@ def online_replay_buffer(
         8
     """
     if offline_fraction is not None:
+        # the same storage, without a batch size of its own (the mixed buffer asks for part-batches) and without
+        # the entries collected transitions lack (the two halves are concatenated)
+        offline = ReplayBuffer(storage=dataset.storage, sampler=RandomSampler(), transform=_drop_dataset_only_keys)
         return OfflineToOnlineReplayBuffer(
-            dataset, online_capacity=max(online_frames, 1), offline_fraction=offline_fraction, batch_size=batch_size
+            offline, online_capacity=max(online_frames, 1), offline_fraction=offline_fraction, batch_size=batch_size
         )
     union = TensorDictReplayBuffer(
         storage=LazyTensorStorage(len(dataset) + max(online_frames, 1)), sampler=RandomSampler(), batch_size=batch_size
@@ -157,7 +164,10 @@ class SORLTrainer(OfflineToOnlineTrainer):
         optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
             ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, lr: see ``SORLUpdater``.
         stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
-        enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase).
+        enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase). Off by
+            default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
+            ``OfflineToOnlineReplayBuffer`` (no ``write_count``); episode outcomes are logged by
+            :class:`~torchrl_sorl.algorithms.OnlineEpisodeLogger` instead.
         See :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer` for the rest.
 
     .. note:: Builds on TorchRL's prototype offline-to-online trainer; its API may change.
@@ -206,7 +216,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
         checkpoint: Checkpoint | None = None,
         checkpoint_rotation: CheckpointRotation | None = None,
         checkpoint_metadata: Callable[[Trainer], Mapping[str, Any]] | None = None,
-        enable_logging: bool = True,
+        enable_logging: bool = False,
         log_timings: bool = False,
         auto_log_optim_steps: bool = True,
     ) -> None:
@@ -248,6 +258,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 enable_logging=enable_logging,
                 log_timings=log_timings,
                 auto_log_optim_steps=auto_log_optim_steps,
+                episode_reward_key="episode_reward",  # TorchRL's RewardSum default, as env=ogbench writes it
             )
         # SORLUpdater performs both target updates inside the step (see SORLOptimizationStepper)
         self._post_optim_ops = [
