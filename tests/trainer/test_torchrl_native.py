@@ -1,0 +1,155 @@
+"""SORL through TorchRL's trainer and config system: the stepper's update, Hydra composition, exact resume of the
+ten-line script and online fine-tuning in the real pointmaze simulator (all at tiny scale)."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+from torchrl.checkpoint import Checkpoint, CheckpointError
+from torchrl.trainers.algorithms.configs import instantiate_trainer
+
+import torchrl_sorl.algorithms.configs  # noqa: F401  (registers the configs)
+from tests.trainer.configs import ROOT, SCRIPT_ENV
+from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+from torchrl_sorl.algorithms import SORLTrainer
+from torchrl_sorl.data.arrays import buffer_from_tensordict
+from torchrl_sorl.trainer.update import SORLUpdater
+
+SCRIPT = ROOT / "examples/torchrl_native/train_sorl.py"
+CONFIG_DIR = ROOT / "examples/torchrl_native/config"
+
+
+def _transitions(n: int = 64) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    nxt = TensorDict(
+        observation=torch.randn(n, 3, generator=g), reward=-torch.rand(n, 1, generator=g),
+        done=torch.zeros(n, 1, dtype=torch.bool), terminated=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n],
+    )
+    return TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
+                      next=nxt, batch_size=[n])
+
+
+def _loss() -> SORLLoss:
+    torch.manual_seed(0)
+    loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)),
+                    detach_next_action=False)
+    loss.make_value_estimator(gamma=0.99)
+    return loss
+
+
+@pytest.mark.parametrize("mode", ["separate", "reference"])
+def test_trainer_update_equals_sorl_updater_loop(mode):
+    """Offline SORLTrainer steps == our own loop's ``buffer.sample(); updater.step(batch)`` (targets once)."""
+    data, steps = _transitions(), 5
+    by_hand, in_trainer = _loss(), _loss()
+    torch.manual_seed(1)
+    buffer, updater = buffer_from_tensordict(data, batch_size=16), SORLUpdater(by_hand, lr=1e-2, optimizer=mode)
+    for _ in range(steps):
+        updater.step(buffer.sample())
+    torch.manual_seed(1)
+    trainer = SORLTrainer(loss_module=in_trainer, replay_buffer=buffer_from_tensordict(data, batch_size=16),
+                          offline_steps=steps, optimizer_mode=mode, lr=1e-2)
+    trainer.train()
+    expected, found = by_hand.state_dict(), in_trainer.state_dict()
+    assert expected.keys() == found.keys()
+    for key in expected:
+        torch.testing.assert_close(found[key], expected[key], rtol=0, atol=0, msg=key)
+
+
+def test_trainer_refuses_other_optimisers_and_losses():
+    import functools
+
+    buffer = buffer_from_tensordict(_transitions(), batch_size=16)
+    with pytest.raises(ValueError, match="optimizer=<class 'torch.optim.sgd.SGD'>"):
+        SORLTrainer(loss_module=_loss(), replay_buffer=buffer, offline_steps=1,
+                    optimizer=functools.partial(torch.optim.SGD, lr=0.1))
+    with pytest.raises(ValueError, match="optimizer.weight_decay=0.1"):
+        SORLTrainer(loss_module=_loss(), replay_buffer=buffer, offline_steps=1,
+                    optimizer=functools.partial(torch.optim.Adam, weight_decay=0.1))
+    with pytest.raises(TypeError, match="SORLLoss, got Linear"):
+        SORLTrainer(loss_module=torch.nn.Linear(1, 1), replay_buffer=buffer, offline_steps=1)
+
+
+def _tiny(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
+    return [
+        f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate_episodes=2",
+        "dataset.generate_max_episode_steps=60", "dataset.generate_workers=1", "dataset.batch_size=32",
+        "loss.actor_network.hidden_sizes=[16]", "loss.qvalue_network.hidden_sizes=[16]",
+        f"trainer.offline_steps={offline_steps}", "trainer.eval_interval=0", "trainer.eval_num_episodes=1",
+        "trainer.eval_num_steps=[1,2]", "trainer.save_trainer_interval=4", "trainer.log_interval=2",
+        "env.max_episode_steps=20",
+    ]
+
+
+def _compose(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def test_sorl_configs_compose_with_torchrl_groups(tmp_path):
+    cfg = _compose([*_tiny(tmp_path, tmp_path / "run", 3), "optimizer=adamw", "logger=tensorboard"])
+    assert cfg.trainer._target_ == "torchrl_sorl.algorithms.configs.make_sorl_trainer"
+    assert cfg.loss._target_ == "torchrl_sorl.algorithms.configs.make_sorl_loss"
+    assert cfg.optimizer._target_ == "torch.optim.AdamW" and "TensorboardLogger" in cfg.logger._target_
+    cfg = _compose(_tiny(tmp_path, tmp_path / "run", 3))
+    assert cfg.checkpoint._target_ == "torchrl.checkpoint.Checkpoint" and cfg.collector._target_.endswith("Collector")
+
+
+def _loss_params(checkpoint: Path) -> dict:
+    return Checkpoint.read_component(checkpoint, "loss_module")
+
+
+def test_script_trains_and_its_run_resumes_exactly(tmp_path):
+    """The ten-line script runs 4 updates; resuming its checkpoints to 8 == 8 updates straight (bit-identical)."""
+    data, resumed, straight = tmp_path / "data", tmp_path / "resumed", tmp_path / "straight"
+    done = subprocess.run([sys.executable, str(SCRIPT), *_tiny(data, resumed, 4)],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (resumed / "logs/sorl/scalars/critic/loss.csv").is_file()
+    assert (resumed / "logs/sorl/scalars/eval/M2/success_rate.csv").is_file()
+    instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
+    cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
+    trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])
+    assert trainer.completed_steps == 4
+    trainer.train()
+    expected = _loss_params(straight / "checkpoints/checkpoint-000000000008")
+    found = _loss_params(resumed / "checkpoints/checkpoint-000000000008")
+    assert expected.keys() == found.keys()
+    for key in expected:
+        assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+
+
+def test_resume_on_another_dataset_is_refused(tmp_path):
+    cfg = _compose(_tiny(tmp_path / "data", tmp_path / "run", 4))
+    instantiate_trainer(cfg).train()
+    other = _compose([*_tiny(tmp_path / "data", tmp_path / "run", 6), "dataset.generate_episodes=3",
+                      f"resume={tmp_path / 'run' / 'checkpoints'}"])
+    with pytest.raises(CheckpointError, match="another dataset"):
+        instantiate_trainer(other, overrides=["dataset.generate_episodes=3"])
+
+
+@pytest.mark.parametrize("offline_fraction", [0.5, None])
+def test_online_finetuning_acts_in_pointmaze_and_logs_success(tmp_path, offline_fraction):
+    """Offline updates, then 40 online frames from a real ``Collector`` in the real simulator, one update each."""
+    fraction = "null" if offline_fraction is None else offline_fraction
+    cfg = _compose([*_tiny(tmp_path / "data", tmp_path / "run", 6), "trainer.total_frames=40",
+                    f"trainer.offline_fraction={fraction}"])
+    trainer = instantiate_trainer(cfg)
+    before = copy.deepcopy(trainer.loss_module.actor_network.state_dict())
+    trainer.train()
+    assert trainer.completed_steps == 6 + 40 and trainer.collected_frames == 40
+    online = trainer._modules["online_episodes"]
+    assert online.episodes == 2 and set(online.last) >= {"online/success_rate", "online/return_mean"}
+    success_log = tmp_path / "run/logs/sorl/scalars/online/success_rate.csv"
+    assert [line.split(",")[0] for line in success_log.read_text().splitlines()] == ["20", "40"]
+    stored = trainer.replay_buffer.online_buffer if offline_fraction else trainer.replay_buffer
+    assert len(stored) == 40 + (0 if offline_fraction else 118)
+    after = trainer.loss_module.actor_network.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
