@@ -81,6 +81,7 @@ nav:
       - Offline data: data.md
       - Evaluation and checkpoints: evaluation.md
       - The Hydra trainer: trainer.md
+      - SORL in TorchRL's trainer: torchrl_trainer.md
       - Validation: validation.md
   - Results:
       - results/index.md
@@ -95,6 +96,7 @@ nav:
       - Losses: api/objectives.md
       - Data: api/data.md
       - Trainer: api/trainer.md
+      - TorchRL trainer: api/algorithms.md
       - Evaluation: api/evaluation.md
       - Scaling report: api/scaling.md
       - Checkpoints: api/checkpoint.md

@@ -27,7 +27,7 @@ class SORLEvaluationHook(TrainerHookBase):
 
     At every step count in ``num_steps`` (best-of-``num_samples`` when N > 1), ``num_episodes`` episodes with
     :func:`~torchrl_sorl.evaluation.evaluate_policy`; metrics ``eval/M<m>/success_rate``, ``return_mean``, ...
-    are logged at the update count and kept in :attr:`last`. ``interval=0`` evaluates only at the end
+    are logged at the update count and kept in ``last``. ``interval=0`` evaluates only at the end
     (``final=True``; skipped when the last periodic evaluation was at the final update). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
     and ``shutdown``.
 
@@ -96,8 +96,8 @@ class OnlineEpisodeLogger(TrainerHookBase):
     "success")`` at the last step, OGBench's metric), ``online/return_mean`` (``("next", return_key)``, as
     TorchRL's ``RewardSum`` writes it; skipped when absent) and the running ``online/episodes``, at the
     trainer's collected frames (logged here, not returned, so the trainer's frame-interval gating does not drop
-    them). The latest values are in :attr:`last`; totals over the phase in :attr:`episodes` and
-    :attr:`successes`, saved in checkpoints.
+    them). The latest values are in ``last``; totals over the phase in ``episodes`` and
+    ``successes``, saved in checkpoints.
 
     Examples:
         >>> import torch

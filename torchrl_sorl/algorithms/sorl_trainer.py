@@ -168,7 +168,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
             default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
             ``OfflineToOnlineReplayBuffer`` (no ``write_count``); episode outcomes are logged by
             :class:`~torchrl_sorl.algorithms.OnlineEpisodeLogger` instead.
-        See :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer` for the rest.
+        others: as for TorchRL's ``OfflineToOnlineTrainer``.
 
     .. note:: Builds on TorchRL's prototype offline-to-online trainer; its API may change.
 
