@@ -153,3 +153,22 @@ def test_online_finetuning_acts_in_pointmaze_and_logs_success(tmp_path, offline_
     assert len(stored) == 40 + (0 if offline_fraction else 118)
     after = trainer.loss_module.actor_network.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_non_finite_loss_stops_before_a_checkpoint_is_written(tmp_path):
+    from torchrl.checkpoint import CheckpointRotation
+
+    from torchrl_sorl.algorithms import SORLEvaluationHook
+    from torchrl_sorl.checkpoint import NonFiniteLossError
+    from torchrl_sorl.evaluation import make_ogbench_env
+
+    data = _transitions()
+    data["next", "reward"][:] = float("nan")
+    trainer = SORLTrainer(loss_module=_loss(), replay_buffer=buffer_from_tensordict(data, batch_size=64),
+                          offline_steps=3, save_trainer_interval=1, checkpoint=Checkpoint(),
+                          checkpoint_rotation=CheckpointRotation(tmp_path / "ckpt", keep_last=3))
+    hook = SORLEvaluationHook(make_ogbench_env("pointmaze-medium-navigate-singletask-task3-v0"), num_episodes=1)
+    hook.register(trainer)
+    with pytest.raises(NonFiniteLossError, match="non-finite loss at step 1: critic/loss=nan"):
+        trainer.train()
+    assert not list((tmp_path / "ckpt").glob("checkpoint-*")) and hook.last == {}

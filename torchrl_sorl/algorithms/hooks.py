@@ -7,6 +7,7 @@ step); the reference script's online fine-tuning logs the outcome of the episode
 from __future__ import annotations
 
 import logging
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,7 +29,8 @@ class SORLEvaluationHook(TrainerHookBase):
     At every step count in ``num_steps`` (best-of-``num_samples`` when N > 1), ``num_episodes`` episodes with
     :func:`~torchrl_sorl.evaluation.evaluate_policy`; metrics ``eval/M<m>/success_rate``, ``return_mean``, ...
     are logged at the update count and kept in ``last``. ``interval=0`` evaluates only at the end
-    (``final=True``; skipped when the last periodic evaluation was at the final update). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
+    (``final=True``; skipped when the last periodic evaluation was at the final update, and when training
+    raised; a stop requested by a signal saves the checkpoint first, then evaluates). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
     and ``shutdown``.
 
     Examples:
@@ -80,6 +82,9 @@ class SORLEvaluationHook(TrainerHookBase):
             self.evaluate(step)
 
     def at_end(self) -> None:
+        # not after a failure: the shutdown stage runs in the trainer's ``finally`` and the error must surface as is
+        if sys.exc_info()[0] is not None:
+            return
         if self.final and self._last_step != self._trainer.completed_steps:
             self.evaluate(self._trainer.completed_steps)
 
