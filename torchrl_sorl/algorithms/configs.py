@@ -199,7 +199,6 @@ class SORLTrainerConfig(TrainerConfig):
     checkpoint_metadata: Any = None
     enable_logging: bool = False
     log_timings: bool = False
-    auto_log_optim_steps: bool = True
     hooks: list[Any] | None = None
     _target_: str = "torchrl_sorl.algorithms.configs.make_sorl_trainer"
 

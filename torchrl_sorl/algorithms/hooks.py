@@ -28,10 +28,10 @@ class SORLEvaluationHook(TrainerHookBase):
 
     At every step count in ``num_steps`` (best-of-``num_samples`` when N > 1), ``num_episodes`` episodes with
     :func:`~torchrl_sorl.evaluation.evaluate_policy`; metrics ``eval/M<m>/success_rate``, ``return_mean``, ...
-    are logged at the update count and kept in ``last``. ``interval=0`` evaluates only at the end
-    (``final=True``; skipped when the last periodic evaluation was at the final update, and when training
-    raised; a stop requested by a signal saves the checkpoint first, then evaluates). Registered at ``post_optim_complete_log`` (both phases of an offline-to-online trainer)
-    and ``shutdown``.
+    are logged at the update count and kept in ``last``. ``interval=0`` evaluates only when the budget is
+    reached (``final=True``; skipped when the last periodic evaluation was at the final update, when training
+    raised, and when it stopped early, e.g. on a signal). Registered at ``post_optim_complete_log`` (both
+    phases of an offline-to-online trainer) and ``shutdown``.
 
     Examples:
         >>> from torchrl_sorl.evaluation import make_ogbench_env
@@ -82,10 +82,13 @@ class SORLEvaluationHook(TrainerHookBase):
             self.evaluate(step)
 
     def at_end(self) -> None:
-        # not after a failure: the shutdown stage runs in the trainer's ``finally`` and the error must surface as is
-        if sys.exc_info()[0] is not None:
+        # only when the budget is reached: not after a failure (the shutdown stage runs in the trainer's
+        # ``finally`` and the error must surface as is) nor after a stop requested by a signal
+        trainer = self._trainer
+        finished = trainer.completed_steps >= trainer.offline_steps and trainer.collected_frames >= trainer.total_frames
+        if sys.exc_info()[0] is not None or not finished:
             return
-        if self.final and self._last_step != self._trainer.completed_steps:
+        if self.final and self._last_step != trainer.completed_steps:
             self.evaluate(self._trainer.completed_steps)
 
     def register(self, trainer: Trainer, name: str = "sorl_evaluation") -> None:

@@ -160,6 +160,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
         replay_buffer (ReplayBuffer): the dataset, or a buffer mixing it with online data.
         offline_steps (int): gradient updates before online collection.
 
+    Losses and diagnostics (``critic/*``, ``actor/*``) are logged every ``log_interval`` updates at the update
+    count, in both phases.
+
     Keyword Args:
         optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
             ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, lr: see ``SORLUpdater``.
@@ -218,7 +221,6 @@ class SORLTrainer(OfflineToOnlineTrainer):
         checkpoint_metadata: Callable[[Trainer], Mapping[str, Any]] | None = None,
         enable_logging: bool = False,
         log_timings: bool = False,
-        auto_log_optim_steps: bool = True,
     ) -> None:
         if not isinstance(loss_module, SORLLoss):
             raise TypeError(f"loss_module must be a SORLLoss, got {type(loss_module).__name__}.")
@@ -257,7 +259,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 checkpoint_metadata=checkpoint_metadata,
                 enable_logging=enable_logging,
                 log_timings=log_timings,
-                auto_log_optim_steps=auto_log_optim_steps,
+                # TorchRL's per-update logging keeps every logged value in memory (about 50 KB per update here);
+                # record_update below logs every log_interval updates instead
+                auto_log_optim_steps=False,
                 episode_reward_key="episode_reward",  # TorchRL's RewardSum default, as env=ogbench writes it
             )
         # SORLUpdater performs both target updates inside the step (see SORLOptimizationStepper)
@@ -266,6 +270,14 @@ class SORLTrainer(OfflineToOnlineTrainer):
             if not isinstance(getattr(op, "__wrapped__", op), TargetNetUpdaterHook)
         ]
         self.updater = updater
+        self._last_update_log = 0
         self.optimization_stepper = SORLOptimizationStepper(updater, stop_on_nonfinite=stop_on_nonfinite)
         self.optimization_stepper.register(self)
 
+    def record_update(self, step: int, losses: TensorDictBase) -> None:
+        """Log the update metrics every ``log_interval`` updates, in both phases, at the update count."""
+        self.metrics = losses.detach()
+        if self.logger is not None and step - self._last_update_log >= max(self._log_interval, 1):
+            self._last_update_log = step
+            for key, value in self.metrics.items():
+                self.logger.log_scalar(key, value.item(), step=step)
