@@ -8,6 +8,7 @@ fine-tuning (``total_frames`` env steps acting with the current policy, one upda
 from __future__ import annotations
 
 import pathlib
+import time
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any, Literal
@@ -22,6 +23,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer
 from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
 from torchrl.trainers.trainers import TargetNetUpdaterHook
+from tqdm import tqdm
 
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
 from torchrl_sorl.checkpoint import CheckpointMismatchError, dataset_fingerprint
@@ -160,8 +162,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
         replay_buffer (ReplayBuffer): the dataset, or a buffer mixing it with online data.
         offline_steps (int): gradient updates before online collection.
 
-    Losses and diagnostics (``critic/*``, ``actor/*``) are logged every ``log_interval`` updates at the update
-    count, in both phases.
+    Losses and diagnostics (``critic/*``, ``actor/*``, ``time/updates_per_s``) are logged every ``log_interval``
+    updates at the update count, in both phases; ``progress_bar=True`` shows a tqdm bar over updates (its total
+    assumes one collected frame per batch online, as the reference's one env step per update).
 
     Keyword Args:
         optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
@@ -249,7 +252,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 batch_size=batch_size,
                 anneal_frames=0,  # the reference keeps its dataset/online split fixed
                 logger=logger,
-                progress_bar=progress_bar,
+                progress_bar=False,  # TorchRL's bar counts collected frames: still during the offline phase
                 seed=seed,
                 save_trainer_interval=save_trainer_interval,
                 log_interval=log_interval,
@@ -271,13 +274,33 @@ class SORLTrainer(OfflineToOnlineTrainer):
         ]
         self.updater = updater
         self._last_update_log = 0
+        self._log_clock = time.perf_counter()
+        self._updates_bar = None
+        if progress_bar:
+            self.register_op("post_optim_complete_log", self._advance_bar)
+            self.register_op("shutdown", self._close_bar)
         self.optimization_stepper = SORLOptimizationStepper(updater, stop_on_nonfinite=stop_on_nonfinite)
         self.optimization_stepper.register(self)
 
     def record_update(self, step: int, losses: TensorDictBase) -> None:
-        """Log the update metrics every ``log_interval`` updates, in both phases, at the update count."""
+        """Log the update metrics and ``time/updates_per_s`` every ``log_interval`` updates, at the update count."""
         self.metrics = losses.detach()
-        if self.logger is not None and step - self._last_update_log >= max(self._log_interval, 1):
-            self._last_update_log = step
+        if step - self._last_update_log < max(self._log_interval, 1):
+            return
+        now = time.perf_counter()
+        rate = (step - self._last_update_log) / max(now - self._log_clock, 1e-9)
+        self._last_update_log, self._log_clock = step, now
+        if self.logger is not None:
             for key, value in self.metrics.items():
                 self.logger.log_scalar(key, value.item(), step=step)
+            self.logger.log_scalar("time/updates_per_s", rate, step=step)
+
+    def _advance_bar(self, step: int, losses: TensorDictBase) -> None:
+        if self._updates_bar is None:  # created at the first update, so that a resumed run starts where it was
+            total = self.offline_steps + self.total_frames * self.optim_steps_per_batch
+            self._updates_bar = tqdm(total=total, initial=step - 1, desc="SORL updates")
+        self._updates_bar.update(step - self._updates_bar.n)
+
+    def _close_bar(self) -> None:
+        if self._updates_bar is not None:
+            self._updates_bar.close()

@@ -75,6 +75,7 @@ trainer:
   checkpoint_rotation: ${checkpoint_rotation}
   save_trainer_interval: 5000
   seed: 0
+  progress_bar: true
 
 hydra:
   run:
