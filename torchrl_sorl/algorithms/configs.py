@@ -164,7 +164,7 @@ class SORLTrainerConfig(TrainerConfig):
     after ``offline_steps`` with ``collector`` (a partial of TorchRL's ``collector=sync``; the policy is the
     loss's actor), sampling ``offline_fraction`` of each batch from the dataset (``null``: uniformly from
     dataset and online data together). ``eval_env`` evaluates every ``eval_interval`` updates and at the end,
-    at each ``eval_num_steps``."""
+    at each ``eval_num_steps``. ``lr`` applies only when ``optimizer`` is ``null``."""
 
     loss_module: Any = MISSING
     replay_buffer: Any = MISSING
