@@ -1,0 +1,306 @@
+"""``SORLTrainer``: SORL on TorchRL's :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer`.
+
+Espinosa-Dice et al., arXiv 2505.22866: ``offline_steps`` updates on the dataset, then optional online
+fine-tuning (``total_frames`` env steps acting with the current policy, one update per step, as the reference
+``main.py``), with SORL's own update order and optimiser modes (:class:`SORLOptimizationStepper`).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
+from torchrl.collectors import BaseCollector
+from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.offline_to_online import OfflineToOnlineReplayBuffer
+from torchrl.record.loggers import Logger
+from torchrl.trainers import Trainer
+from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
+from torchrl.trainers.trainers import TargetNetUpdaterHook
+from tqdm import tqdm
+
+from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
+from torchrl_sorl.checkpoint import CheckpointMismatchError, dataset_fingerprint
+from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.trainer.update import SORLUpdater
+
+__all__ = ["DatasetIdentity", "SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
+
+_ADAM_DEFAULTS = {"weight_decay": 0.0, "amsgrad": False, "maximize": False, "decoupled_weight_decay": False}
+
+
+def apply_adam_settings(updater: SORLUpdater, optimizer: Callable[..., torch.optim.Optimizer] | None) -> None:
+    """Copy ``lr``, ``betas`` and ``eps`` of an Adam partial (TorchRL's ``optimizer=adam`` group) into the
+    updater's Adam(s); ``None`` keeps the updater's own (the reference: lr 1e-4, betas (0.9, 0.999), eps 1e-8).
+
+    Both optimiser modes are Adam by definition (the reference mode reproduces optax's), so another optimiser,
+    or an Adam option that would change the update (weight decay, amsgrad, ...), is refused.
+
+    Examples:
+        >>> import functools, torch
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> updater = SORLUpdater(loss)
+        >>> apply_adam_settings(updater, functools.partial(torch.optim.Adam, lr=3e-4, eps=1e-8))
+        >>> updater.optimizers["actor_optimizer"].param_groups[0]["lr"]
+        0.0003
+    """
+    if optimizer is None:
+        return
+    func = getattr(optimizer, "func", optimizer)
+    if func is not torch.optim.Adam:
+        raise ValueError(f"SORL's update steps Adam (both optimiser modes); got optimizer={func!r}.")
+    keywords = dict(getattr(optimizer, "keywords", {}))
+    for name, default in _ADAM_DEFAULTS.items():
+        if keywords.get(name, default) != default:
+            raise ValueError(f"optimizer.{name}={keywords[name]!r} is not supported by SORL's update (use {default!r}).")
+    settings = {k: keywords[k] for k in ("lr", "betas", "eps") if keywords.get(k) is not None}
+    if "betas" in settings:
+        settings["betas"] = tuple(settings["betas"])
+    for opt in updater.optimizers.values():
+        for group in opt.param_groups:
+            group.update(settings)
+
+
+def _drop_dataset_only_keys(batch: TensorDictBase) -> TensorDictBase:
+    return batch.exclude("episode", "index")
+
+
+def online_replay_buffer(
+    dataset: ReplayBuffer, *, online_frames: int, offline_fraction: float | None = 0.5, batch_size: int = 256
+) -> ReplayBuffer | OfflineToOnlineReplayBuffer:
+    """The replay an offline-to-online run samples from, as the reference ``main.py`` builds it.
+
+    ``offline_fraction`` in (0, 1): TorchRL's :class:`~torchrl.data.OfflineToOnlineReplayBuffer`, each batch
+    that fraction from ``dataset`` and the rest from the online transitions (the reference's
+    ``balanced_sampling`` is 0.5). ``None``: one buffer holding a copy of the dataset plus room for
+    ``online_frames`` transitions, sampled uniformly (the reference's default).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sorl.data.arrays import buffer_from_tensordict
+        >>> data = buffer_from_tensordict(TensorDict(observation=torch.zeros(8, 3), batch_size=[8]), batch_size=4)
+        >>> len(online_replay_buffer(data, online_frames=10, offline_fraction=None))
+        8
+    """
+    if offline_fraction is not None:
+        # the same storage, without a batch size of its own (the mixed buffer asks for part-batches) and without
+        # the entries collected transitions lack (the two halves are concatenated)
+        offline = ReplayBuffer(storage=dataset.storage, sampler=RandomSampler(), transform=_drop_dataset_only_keys)
+        return OfflineToOnlineReplayBuffer(
+            offline, online_capacity=max(online_frames, 1), offline_fraction=offline_fraction, batch_size=batch_size
+        )
+    union = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(len(dataset) + max(online_frames, 1)), sampler=RandomSampler(), batch_size=batch_size
+    )
+    union.extend(dataset[:].exclude("index"))
+    return union
+
+
+class DatasetIdentity:
+    """A checkpoint component that records which dataset a run trains on and refuses to resume on another.
+
+    Saved instead of the dataset itself (which TorchRL's trainer would otherwise copy into every checkpoint):
+    its size and :func:`~torchrl_sorl.checkpoint.dataset_fingerprint` (of ``sample_rows`` evenly spaced rows,
+    every row by default), computed once.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ident = DatasetIdentity(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))
+        >>> ident.load_state_dict(ident.state_dict())
+        >>> other = DatasetIdentity(TensorDict(observation=torch.ones(4, 2), batch_size=[4]))
+        >>> other.load_state_dict(ident.state_dict())
+        Traceback (most recent call last):
+        ...
+        torchrl_sorl.checkpoint.CheckpointMismatchError: the checkpoint was trained on another dataset: ...
+    """
+
+    def __init__(self, data: TensorDictBase, *, sample_rows: int | None = None) -> None:
+        self.identity = {"num_transitions": int(data.shape[0]),
+                         "fingerprint": dataset_fingerprint(data.exclude("index"), sample_rows=sample_rows)}
+
+    def state_dict(self) -> dict[str, Any]:
+        return dict(self.identity)
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        saved = {k: state_dict[k] for k in self.identity}
+        saved["num_transitions"] = int(saved["num_transitions"])
+        if saved != self.identity:
+            raise CheckpointMismatchError(
+                f"the checkpoint was trained on another dataset: saved {saved}, this run's dataset {self.identity}"
+            )
+
+
+class SORLTrainer(OfflineToOnlineTrainer):
+    """Train SORL offline, then optionally fine-tune online, with TorchRL's trainer lifecycle and hooks.
+
+    Like :class:`~torchrl.trainers.algorithms.FQLTrainer` on
+    :class:`~torchrl.trainers.algorithms.offline_to_online.OfflineToOnlineTrainer`, but the optimisation step
+    is SORL's (:class:`SORLOptimizationStepper` over :class:`~torchrl_sorl.trainer.SORLUpdater`): critic step,
+    actor step, then both target updates, with ``optimizer_mode`` ``"separate"`` (one Adam per network) or
+    ``"reference"`` (the authors' joint Adam; exact with ``SORLLoss(detach_next_action=False)``). The updater
+    owns the target updates, so the target hook of TorchRL's base trainer is not registered.
+
+    ``collector`` (a :class:`~torchrl.collectors.BaseCollector` or a factory, created after the offline phase)
+    acts with ``loss_module.actor_network`` for ``total_frames`` online frames; ``replay_buffer`` then should
+    have room for them (:func:`online_replay_buffer`). Checkpoints (``checkpoint`` + ``checkpoint_rotation``,
+    :mod:`torchrl.checkpoint`) hold the loss, the optimiser state, the counters, the online replay and the
+    global RNG, and the dataset's identity (:class:`DatasetIdentity`: a run does not resume on another dataset;
+    an offline-only run does not copy the dataset into its checkpoints);
+    :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` resumes from them.
+
+    Args:
+        loss_module (SORLLoss): actor, critic ensemble and their targets.
+        replay_buffer (ReplayBuffer): the dataset, or a buffer mixing it with online data.
+        offline_steps (int): gradient updates before online collection.
+
+    Losses and diagnostics (``critic/*``, ``actor/*``, ``time/updates_per_s``) are logged every ``log_interval``
+    updates at the update count, in both phases; ``progress_bar=True`` shows a tqdm bar over updates (its total
+    assumes one collected frame per batch online, as the reference's one env step per update).
+
+    Keyword Args:
+        optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
+            ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, lr: see ``SORLUpdater``.
+        stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
+        enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase). Off by
+            default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
+            ``OfflineToOnlineReplayBuffer`` (no ``write_count``); episode outcomes are logged by
+            :class:`~torchrl_sorl.algorithms.OnlineEpisodeLogger` instead.
+        others: as for TorchRL's ``OfflineToOnlineTrainer``.
+
+    .. note:: Builds on TorchRL's prototype offline-to-online trainer; its API may change.
+
+    Examples:
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+        >>> from torchrl_sorl.data.arrays import buffer_from_tensordict
+        >>> from tensordict import TensorDict
+        >>> import torch
+        >>> td = TensorDict(observation=torch.randn(16, 3), action=torch.rand(16, 2) * 2 - 1,
+        ...                 next=TensorDict(observation=torch.randn(16, 3), reward=torch.zeros(16, 1),
+        ...                                 done=torch.zeros(16, 1, dtype=torch.bool),
+        ...                                 terminated=torch.zeros(16, 1, dtype=torch.bool), batch_size=[16]),
+        ...                 batch_size=[16])
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(td, batch_size=4),
+        ...                       offline_steps=3, optimizer_mode="reference")
+        >>> trainer.train(); trainer.completed_steps
+        3
+    """
+
+    def __init__(
+        self,
+        *,
+        loss_module: SORLLoss,
+        replay_buffer: ReplayBuffer | OfflineToOnlineReplayBuffer,
+        offline_steps: int,
+        optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+        optimizer_mode: Literal["separate", "reference"] = "separate",
+        lr: float = 1e-4,
+        grad_clip_norm: float | None = 1.0,
+        tau: float = 0.005,
+        compile: bool = False,
+        stop_on_nonfinite: bool = True,
+        collector: BaseCollector | Callable[[], BaseCollector] | None = None,
+        total_frames: int = 0,
+        optim_steps_per_batch: int = 1,
+        device: torch.device | str | None = None,
+        batch_size: int | None = None,
+        logger: Logger | None = None,
+        progress_bar: bool = False,
+        seed: int | None = None,
+        save_trainer_interval: int = 10000,
+        log_interval: int = 10000,
+        save_trainer_file: str | pathlib.Path | None = None,
+        checkpoint: Checkpoint | None = None,
+        checkpoint_rotation: CheckpointRotation | None = None,
+        checkpoint_metadata: Callable[[Trainer], Mapping[str, Any]] | None = None,
+        enable_logging: bool = False,
+        log_timings: bool = False,
+    ) -> None:
+        if not isinstance(loss_module, SORLLoss):
+            raise TypeError(f"loss_module must be a SORLLoss, got {type(loss_module).__name__}.")
+        updater = SORLUpdater(
+            loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
+        )
+        apply_adam_settings(updater, optimizer)
+        if checkpoint is not None:
+            # pre-registered names win over the trainer's defaults: an offline-only run saves the dataset's
+            # identity instead of a copy of it; an online run's replay (its online part) is saved as usual
+            offline_only = total_frames == 0 and not isinstance(replay_buffer, OfflineToOnlineReplayBuffer)
+            offline = getattr(replay_buffer, "offline_buffer", replay_buffer)
+            checkpoint.register("replay_buffer" if offline_only else "dataset", DatasetIdentity(offline[:]))
+        with warnings.catch_warnings():
+            # the base class is TorchRL's SACTrainer, whose prototype notice names SAC; this class's note says it
+            warnings.filterwarnings("ignore", message="SACTrainer is an experimental", category=UserWarning)
+            super().__init__(
+                loss_module=loss_module,
+                replay_buffer=replay_buffer,
+                offline_steps=offline_steps,
+                target_net_updater=updater.target_updater,
+                collector=collector,
+                total_frames=total_frames,
+                optim_steps_per_batch=optim_steps_per_batch,
+                device=device,
+                batch_size=batch_size,
+                anneal_frames=0,  # the reference keeps its dataset/online split fixed
+                logger=logger,
+                progress_bar=False,  # TorchRL's bar counts collected frames: still during the offline phase
+                seed=seed,
+                save_trainer_interval=save_trainer_interval,
+                log_interval=log_interval,
+                save_trainer_file=save_trainer_file,
+                checkpoint=checkpoint,
+                checkpoint_rotation=checkpoint_rotation,
+                checkpoint_metadata=checkpoint_metadata,
+                enable_logging=enable_logging,
+                log_timings=log_timings,
+                # TorchRL's per-update logging keeps every logged value in memory (about 50 KB per update here);
+                # record_update below logs every log_interval updates instead
+                auto_log_optim_steps=False,
+                episode_reward_key="episode_reward",  # TorchRL's RewardSum default, as env=ogbench writes it
+            )
+        # SORLUpdater performs both target updates inside the step (see SORLOptimizationStepper)
+        self._post_optim_ops = [
+            (op, kwargs) for op, kwargs in self._post_optim_ops
+            if not isinstance(getattr(op, "__wrapped__", op), TargetNetUpdaterHook)
+        ]
+        self.updater = updater
+        self._last_update_log = 0
+        self._log_clock = time.perf_counter()
+        self._updates_bar = None
+        if progress_bar:
+            self.register_op("post_optim_complete_log", self._advance_bar)
+            self.register_op("shutdown", self._close_bar)
+        self.optimization_stepper = SORLOptimizationStepper(updater, stop_on_nonfinite=stop_on_nonfinite)
+        self.optimization_stepper.register(self)
+
+    def record_update(self, step: int, losses: TensorDictBase) -> None:
+        """Log the update metrics and ``time/updates_per_s`` every ``log_interval`` updates, at the update count."""
+        self.metrics = losses.detach()
+        if step - self._last_update_log < max(self._log_interval, 1):
+            return
+        now = time.perf_counter()
+        rate = (step - self._last_update_log) / max(now - self._log_clock, 1e-9)
+        self._last_update_log, self._log_clock = step, now
+        if self.logger is not None:
+            for key, value in self.metrics.items():
+                self.logger.log_scalar(key, value.item(), step=step)
+            self.logger.log_scalar("time/updates_per_s", rate, step=step)
+
+    def _advance_bar(self, step: int, losses: TensorDictBase) -> None:
+        if self._updates_bar is None:  # created at the first update, so that a resumed run starts where it was
+            total = self.offline_steps + self.total_frames * self.optim_steps_per_batch
+            self._updates_bar = tqdm(total=total, initial=step - 1, desc="SORL updates")
+        self._updates_bar.update(step - self._updates_bar.n)
+
+    def _close_bar(self) -> None:
+        if self._updates_bar is not None:
+            self._updates_bar.close()
