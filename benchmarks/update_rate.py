@@ -1,11 +1,14 @@
-"""Benchmark: SORL updates per second (eager vs torch.compile) and action latency of the actors.
+"""Benchmark: SORL updates per second, our update paths beside a plain-PyTorch yardstick timed in the same run.
 
-Reference sizes (actor and critic 4 x 512, ensemble of 2, batch 256). Run on demand:
+Reference sizes by default (obs 28, action 5 as cube-single; actor and critic 4 x 512, ensemble of 2, batch
+256). Every configuration is built and warmed up first, then timed in interleaved rounds (the median round
+counts), so that a slow spell of a shared machine hits all of them alike. Ratios to the yardstick (a minimal
+plain eager port of the detached math, ``benchmarks/yardstick.py``) are the figures that carry across machines;
+the authors' JAX SORL ran at 0.62x that yardstick on the 2026-12-15 CPU (``issues show 8``).
 
-    python benchmarks/update_rate.py --device cpu --updates 30 --markdown benchmarks/RESULTS.md
-
-Ratios between modes measured in the same run are the meaningful figures on a shared CPU; absolute times are
-only meaningful on a dedicated GPU.
+    python benchmarks/update_rate.py                                    # reference sizes, CPU
+    python benchmarks/update_rate.py --hidden 128 --layers 3 --obs-dim 2 --action-dim 2  # embedded default
+    python benchmarks/update_rate.py --device cuda --cudagraph          # GPU, with the CUDA-graph rows
 """
 
 from __future__ import annotations
@@ -13,33 +16,40 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
+import statistics
+import sys
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
-from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from yardstick import YardstickUpdate, random_tensors  # noqa: E402  (benchmarks/ is not a package)
+
+JAX_PER_YARDSTICK = 0.62  # authors' JAX SORL / yardstick, measured once on one CPU (issue 8); an estimate elsewhere
 
 
 def random_batch(n: int, obs_dim: int, action_dim: int, device: torch.device) -> TensorDict:
+    obs, action, next_obs, reward, _ = random_tensors(n, obs_dim, action_dim, device)
     return TensorDict(
         {
-            "observation": torch.randn(n, obs_dim), "action": torch.rand(n, action_dim) * 2 - 1,
-            ("next", "observation"): torch.randn(n, obs_dim), ("next", "reward"): -torch.rand(n, 1),
-            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            "observation": obs, "action": action, ("next", "observation"): next_obs,
+            ("next", "reward"): reward.unsqueeze(-1), ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
             ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
         },
         batch_size=[n],
-    ).to(device)
+        device=device,
+    )
 
 
-# (optimizer mode, detach_next_action): the trainer's two studied settings and the reference optimiser detached
-MODES = (("reference", False), ("separate", True), ("reference", True))
-
-
-def build(obs_dim: int, action_dim: int, device: torch.device, hidden: int, detach: bool = True) -> SORLLoss:
-    sizes = (hidden,) * 4
+def build(obs_dim: int, action_dim: int, device: torch.device, hidden: int, detach: bool = True,
+          layers: int = 4) -> SORLLoss:
+    sizes = (hidden,) * layers
     actor = ShortcutActor(ShortcutNet(obs_dim, action_dim, hidden_sizes=sizes))
     critic = make_sorl_critic(obs_dim, action_dim, hidden_sizes=sizes)
     loss = SORLLoss(actor, critic, detach_next_action=detach).to(device)
@@ -52,81 +62,110 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def updates_per_second(args, device: torch.device, optimizer: str, detach: bool, compile: bool) -> float:
+def configurations(args) -> list[tuple[str, dict]]:
+    """(row label, SORLUpdater options) of our paths; ``optimizer``/``detach`` pick the math."""
+    rows = []
+    for optimizer, detach, math in (("separate", True, "default (separate, detached)"),
+                                    ("reference", False, "reference math (reference, leaked TD gradient)")):
+        base = {"optimizer": optimizer, "detach": detach}
+        variants = [("plain", {}), ("fused", {"fused": True}), ("fused bf16", {"fused": True, "precision": "bf16"})]
+        if not args.skip_compile:
+            variants += [("plain compile", {"compile": True}), ("fused compile", {"fused": True, "compile": True}),
+                         ("fused bf16 compile", {"fused": True, "compile": True, "precision": "bf16"})]
+        if args.cudagraph:
+            variants += [("fused cudagraph", {"fused": True, "cudagraph": True}),
+                         ("fused bf16 cudagraph", {"fused": True, "cudagraph": True, "precision": "bf16"})]
+        rows += [(f"{math}: {name}", {**base, **options}) for name, options in variants]
+    return rows
+
+
+def make_runner(args, device: torch.device, options: dict) -> Callable[[], None]:
     torch.manual_seed(0)
-    loss = build(args.obs_dim, args.action_dim, device, args.hidden, detach)
-    updater = SORLUpdater(loss, optimizer=optimizer, compile=compile)
+    options = dict(options)
+    loss = build(args.obs_dim, args.action_dim, device, args.hidden, options.pop("detach"), args.layers)
+    updater = SORLUpdater(loss, **options)
     batch = random_batch(args.batch, args.obs_dim, args.action_dim, device)
-    # warm-up: enough updates that every k of both draws has been seen (compiled graphs are built per k)
-    for _ in range(args.warmup):
-        updater.step(batch)
+    return lambda: updater.step(batch)
+
+
+def make_yardstick(args, device: torch.device, bf16: bool) -> Callable[[], None]:
+    torch.manual_seed(0)
+    update = YardstickUpdate(args.obs_dim, args.action_dim, args.hidden, args.layers, bf16=bf16, device=device)
+    batch = random_tensors(args.batch, args.obs_dim, args.action_dim, device)
+    return lambda: update.step(*batch)
+
+
+def timed(run: Callable[[], None], n: int, device: torch.device, seed: int) -> float:
+    torch.manual_seed(seed)  # the same step counts k for every configuration in a round
     synchronize(device)
     start = time.perf_counter()
-    for _ in range(args.updates):
-        updater.step(batch)
+    for _ in range(n):
+        run()
     synchronize(device)
-    return args.updates / (time.perf_counter() - start)
+    return n / (time.perf_counter() - start)
 
 
-def latency_ms(policy, observation: torch.Tensor, repeats: int, device: torch.device) -> float:
-    td = TensorDict(observation=observation, batch_size=observation.shape[:-1])
-    with torch.no_grad():
-        for _ in range(3):
-            policy(td.clone())
-        synchronize(device)
-        start = time.perf_counter()
-        for _ in range(repeats):
-            policy(td.clone())
-        synchronize(device)
-    return (time.perf_counter() - start) / repeats * 1e3
+def machine(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--obs-dim", type=int, default=28)  # cube-single
+    parser.add_argument("--obs-dim", type=int, default=28)
     parser.add_argument("--action-dim", type=int, default=5)
     parser.add_argument("--hidden", type=int, default=512)
+    parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--updates", type=int, default=30)
-    parser.add_argument("--warmup", type=int, default=40)
-    parser.add_argument("--latency-repeats", type=int, default=50)
+    parser.add_argument("--updates", type=int, default=10, help="updates per timed round")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median counts")
+    parser.add_argument("--warmup", type=int, default=40, help="updates before timing (every k pair, compiled)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--skip-compile", action="store_true")
+    parser.add_argument("--cudagraph", action="store_true", help="add the CUDA-graph rows (needs --device cuda)")
+    parser.add_argument("--only", default=None, help="run only the rows whose label contains this text")
     parser.add_argument("--markdown", default=None, help="append the result table to this file")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    machine = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+    if args.cudagraph and device.type != "cuda":
+        parser.error("--cudagraph needs --device cuda")
+
+    runners = {"yardstick (plain PyTorch eager, fp32)": make_yardstick(args, device, False),
+               "yardstick under bf16 autocast": make_yardstick(args, device, True)}
+    for label, options in configurations(args):
+        if args.only is None or args.only in label:
+            runners[label] = make_runner(args, device, options)
+    for label, run in runners.items():
+        start = time.perf_counter()
+        for _ in range(args.warmup):
+            run()
+        print(f"warm: {label} ({time.perf_counter() - start:.0f} s)", flush=True)
+    rates: dict[str, list[float]] = {label: [] for label in runners}
+    for round_ in range(args.rounds):
+        for label, run in runners.items():
+            rates[label].append(timed(run, args.updates, device, seed=round_))
+    median = {label: statistics.median(r) for label, r in rates.items()}
+    yardstick = median["yardstick (plain PyTorch eager, fp32)"]
 
     lines = [
-        f"### {datetime.date.today()} on {machine} (torch {torch.__version__})",
+        f"### {datetime.date.today()} on {machine(device)} (torch {torch.__version__})",
         "",
-        f"Full SORL update (critic + actor Adam steps + both target updates), batch {args.batch}, "
-        f"obs {args.obs_dim}, action {args.action_dim}, MLPs 4 x {args.hidden}:",
+        f"Full SORL update (critic + actor Adam steps + both target updates), batch {args.batch}, obs "
+        f"{args.obs_dim}, action {args.action_dim}, MLPs {args.layers} x {args.hidden}; median of {args.rounds} "
+        f"interleaved rounds of {args.updates} updates (min-max in brackets). `x JAX` = ratio x "
+        f"{JAX_PER_YARDSTICK}, an estimate from one CPU measurement of the authors' code.",
         "",
-        "| optimizer | detach_next_action | compile | updates/s | ratio to the first row |",
-        "|---|---|---|---|---|",
+        "| update | updates/s | ratio to yardstick | x JAX (est.) |",
+        "|---|---|---|---|",
     ]
-    first = None
-    for optimizer, detach in MODES:
-        for compile in (False,) if args.skip_compile else (False, True):
-            rate = updates_per_second(args, device, optimizer, detach, compile)
-            first = first or rate
-            lines.append(f"| {optimizer} | {detach} | {compile} | {rate:.2f} | {rate / first:.2f} |")
-
-    torch.manual_seed(0)
-    loss = build(args.obs_dim, args.action_dim, device, args.hidden)
-    actor = loss.actor_network
-    lines += ["", "Action latency (ms per call, no grad):", "", "| policy | batch 1 | batch 256 |", "|---|---|---|"]
-    observations = {b: torch.randn(b, args.obs_dim, device=device) for b in (1, 256)}
-    for steps in (1, 2, 4, 8):
-        actor.num_steps = steps
-        cells = [f"{latency_ms(actor, observations[b], args.latency_repeats, device):.3f}" for b in (1, 256)]
-        lines.append(f"| ShortcutActor M={steps} | {' | '.join(cells)} |")
-    actor.num_steps = 4
-    for n in (1, 8, 32):
-        best = BestOfNActor.from_loss(loss, num_samples=n)
-        cells = [f"{latency_ms(best, observations[b], args.latency_repeats, device):.3f}" for b in (1, 256)]
-        lines.append(f"| BestOfNActor N={n}, M=4 | {' | '.join(cells)} |")
+    for label, rate in median.items():
+        spread = f"{min(rates[label]):.2f}-{max(rates[label]):.2f}"
+        ratio = rate / yardstick
+        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio * JAX_PER_YARDSTICK:.2f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.markdown:

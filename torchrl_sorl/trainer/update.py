@@ -13,6 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import SoftUpdate
 
 from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.trainer.fast_update import PRECISIONS, FusedUpdate, adam_options
 
 __all__ = ["OPTIMIZER_MODES", "SORLUpdater", "clip_global_norm_"]
 
@@ -64,6 +65,13 @@ class SORLUpdater:
     ``compile=True`` compiles the two loss-and-backward computations; the step counts ``k`` are drawn outside
     and passed as Python ints, so each ``k`` gets its own graph and nothing syncs with the device.
 
+    ``fused=True`` runs the same update (same modes, order, random draws and arithmetic, tested to 1e-5 in
+    fp32) on plain tensors: the Q ensemble as stacked weights, fused Adam, ``_foreach_lerp_`` target updates
+    (:class:`~torchrl_sorl.trainer.fast_update.FusedUpdate`; it needs a ``ShortcutNet`` actor, critics from
+    ``make_sorl_critic`` and ``reduction="mean"``). On that path ``precision="bf16"`` runs the networks under
+    bf16 autocast with fp32 weights, Adam state and losses, and ``cudagraph=True`` (CUDA only) captures the
+    whole update in one CUDA graph per pair of step counts (see ``docs/fast_path.md``).
+
     Examples:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,)))
@@ -82,9 +90,13 @@ class SORLUpdater:
         tau: float = 0.005,
         optimizer: Literal["reference", "separate"] = "separate",
         compile: bool = False,
+        fused: bool = False,
+        precision: Literal["fp32", "bf16"] = "fp32",
+        cudagraph: bool = False,
     ) -> None:
         if optimizer not in OPTIMIZER_MODES:
             raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
+        _check_fast_options(loss, fused, precision, cudagraph)
         if grad_clip_norm is not None and not grad_clip_norm > 0:
             raise ValueError(f"grad_clip_norm must be > 0, or None for no clipping; got {grad_clip_norm!r}.")
         self.loss = loss
@@ -93,12 +105,13 @@ class SORLUpdater:
         self.actor_params = _trainable(loss.actor_network_params)
         self.critic_params = _trainable(loss.qvalue_network_params)
         self.joint_params = self.actor_params + self.critic_params
+        self._adam_options = adam_options(fused, cudagraph)
         if optimizer == "reference":
-            self.optimizers = {"optimizer": torch.optim.Adam(self.joint_params, lr=lr, betas=betas)}
+            self.optimizers = {"optimizer": self._adam(self.joint_params, lr, betas)}
         else:
             self.optimizers = {
-                "actor_optimizer": torch.optim.Adam(self.actor_params, lr=lr, betas=betas),
-                "critic_optimizer": torch.optim.Adam(self.critic_params, lr=lr, betas=betas),
+                "actor_optimizer": self._adam(self.actor_params, lr, betas),
+                "critic_optimizer": self._adam(self.critic_params, lr, betas),
             }
         # registered in both modes (TorchRL warns about a loss with targets and no updater); stepped only by the
         # separate mode, the reference mode averages towards its pre-step snapshot itself
@@ -106,10 +119,14 @@ class SORLUpdater:
         self.grad_clip_norm = grad_clip_norm
         self._critic_backward = self._critic_loss_backward
         self._actor_backward = self._actor_loss_backward
-        if compile:
+        self._fused = FusedUpdate(self, compile=compile, precision=precision, cudagraph=cudagraph) if fused else None
+        if compile and not fused:
             torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 32)
             self._critic_backward = torch.compile(self._critic_loss_backward)
             self._actor_backward = torch.compile(self._actor_loss_backward)
+
+    def _adam(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
+        return torch.optim.Adam(params, lr=lr, betas=betas, **self._adam_options)
 
     def _critic_loss_backward(self, batch: TensorDictBase, num_steps: int) -> tuple[torch.Tensor, dict]:
         value, info = self.loss.qvalue_loss(batch, num_steps=num_steps)
@@ -127,7 +144,8 @@ class SORLUpdater:
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``)."""
         critic_k, actor_k = self.loss.draw_num_steps(), self.loss.draw_num_steps()
-        step = self._reference_step if self.mode == "reference" else self._separate_step
+        owner = self if self._fused is None else self._fused
+        step = owner._reference_step if self.mode == "reference" else owner._separate_step
         critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm = step(batch, critic_k, actor_k)
         metrics = {"critic/loss": critic_loss, "critic/grad_norm": critic_norm.detach()}
         metrics.update({f"critic/{k}": v for k, v in critic_info.items()})
@@ -203,4 +221,18 @@ class SORLUpdater:
                 f"{sorted(self.optimizers)}: it was saved with the other optimizer mode."
             )
         for name, opt in self.optimizers.items():
-            opt.load_state_dict(state[name])
+            saved = dict(state[name])  # keep this updater's Adam implementation (fused or not) whatever saved it
+            saved["param_groups"] = [{**group, **self._adam_options} for group in saved["param_groups"]]
+            opt.load_state_dict(saved)
+
+
+def _check_fast_options(loss: SORLLoss, fused: bool, precision: str, cudagraph: bool) -> None:
+    """Refuse fast-path options that do not go together, naming the fix."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
+    if not fused and (precision != "fp32" or cudagraph):
+        raise ValueError("precision='bf16' and cudagraph=True need the fused path: pass fused=True.")
+    if cudagraph:
+        device = next(loss.parameters()).device
+        if device.type != "cuda":
+            raise ValueError(f"cudagraph=True captures CUDA graphs: the loss's parameters are on {device}.")

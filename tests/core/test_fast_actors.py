@@ -1,0 +1,72 @@
+"""FastPolicy gives the plain actors' actions for the same noise, eager and compiled."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from tests.core.helpers import ACTION_DIM, OBS_DIM
+from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_critic
+from torchrl_sorl.modules.fast import FastPolicy
+from torchrl_sorl.modules.stacked import FunctionalShortcut
+
+
+def make_actor(num_steps: int = 4) -> ShortcutActor:
+    torch.manual_seed(0)
+    return ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(16, 16)), num_steps=num_steps)
+
+
+def outputs(policy, batch_shape, seed: int = 3) -> TensorDict:
+    td = TensorDict(observation=torch.randn(*batch_shape, OBS_DIM, generator=torch.Generator().manual_seed(1)),
+                    batch_size=batch_shape)
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        return policy(td)
+
+
+def assert_same(plain: TensorDict, fast: TensorDict) -> None:
+    assert plain.keys() == fast.keys()
+    for key in plain.keys():
+        torch.testing.assert_close(fast[key], plain[key], atol=1e-5, rtol=1e-5, msg=key)
+
+
+@pytest.mark.parametrize("num_steps", [1, 4])
+@pytest.mark.parametrize("batch_shape", [(), (5,), (2, 3)])
+def test_fast_shortcut_actor_matches_the_plain_one(num_steps, batch_shape):
+    actor = make_actor(num_steps)
+    assert_same(outputs(actor, batch_shape), outputs(FastPolicy(actor, compile=False), batch_shape))
+
+
+@pytest.mark.parametrize("q_agg", ["mean", "min"])
+@pytest.mark.parametrize("batch_shape", [(), (3,), (2, 2)])
+def test_fast_best_of_n_matches_the_plain_one(q_agg, batch_shape):
+    actor = make_actor(2)
+    policy = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(16,)), num_samples=6,
+                          q_agg=q_agg, return_all_values=True)
+    assert_same(outputs(policy, batch_shape), outputs(FastPolicy(policy, compile=False), batch_shape))
+
+
+def test_compiled_best_of_n_matches_and_follows_training_and_settings():
+    actor = make_actor(2)
+    policy = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(16,)), num_samples=4)
+    fast = FastPolicy(policy)
+    assert_same(outputs(policy, (3,)), outputs(fast, (3,)))
+    with torch.no_grad():  # weights changed in place (as an optimiser does) are seen
+        next(actor.parameters()).add_(0.5)
+    policy.num_steps = 4
+    assert_same(outputs(policy, (3,)), outputs(fast, (3,)))
+
+
+def test_deterministic_exploration_starts_from_zero_noise_as_the_actor():
+    actor = make_actor()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert_same(outputs(actor, (4,), seed=1), outputs(FastPolicy(actor, compile=False), (4,), seed=2))
+
+
+def test_unsupported_policies_and_networks_are_refused():
+    with pytest.raises(TypeError, match="ShortcutActor or a BestOfNActor"):
+        FastPolicy(torch.nn.Linear(2, 2))
+    with pytest.raises(TypeError, match="ShortcutNet"):
+        FunctionalShortcut(torch.nn.Linear(2, 2))

@@ -1,0 +1,117 @@
+"""Low-latency inference for SORL's actors: a plain-tensor sampler, compiled once per (M, N, batch shape).
+
+Espinosa-Dice et al., arXiv 2505.22866: sampling is ``M`` Euler steps of the shortcut model, best-of-N scores
+``N`` candidates per state with the Q ensemble. :class:`FastPolicy` wraps a :class:`ShortcutActor` or
+:class:`BestOfNActor` and computes the same actions for the same noise (the noise is drawn by the wrapped
+policy's own ``initial_noise``, so exploration types behave as there) without building TensorDicts or
+vmapping over a functional call inside the sampler. The weights are read from the wrapped policy's modules
+(the same tensors, so training in place is seen); with ``compile=True`` the sampler is ``torch.compile``-d and
+each ``(M, N, batch shape)`` gets its own graph with a fixed loop count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor
+from torchrl_sorl.modules.ensemble import aggregate_members
+from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
+from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
+
+__all__ = ["FastPolicy"]
+
+
+class FastPolicy(TensorDictModuleBase):
+    """A ``ShortcutActor`` or ``BestOfNActor`` with a fast sampler; same keys, spec and outputs as the policy.
+
+    Args:
+        policy: the actor to speed up (its network a ``ShortcutNet``; a best-of-N critic from
+            ``make_sorl_critic``). ``num_steps``, ``num_samples`` and ``q_agg`` are read from it at every call.
+
+    Keyword Args:
+        compile: ``torch.compile`` the sampler (default True); ``False`` runs the plain-tensor sampler eagerly.
+        mode: ``torch.compile``'s mode (e.g. ``"reduce-overhead"`` for CUDA graphs on a GPU).
+
+    Examples:
+        >>> from torchrl_sorl.modules import ShortcutNet
+        >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,)), num_steps=4)
+        >>> fast = FastPolicy(actor, compile=False)
+        >>> td = TensorDict(observation=torch.zeros(5, 3), batch_size=[5])
+        >>> _ = torch.manual_seed(0)
+        >>> a = actor(td.clone())["action"]
+        >>> _ = torch.manual_seed(0)
+        >>> b = fast(td.clone())["action"]
+        >>> torch.allclose(a, b, atol=1e-6)
+        True
+    """
+
+    def __init__(self, policy: ShortcutActor | BestOfNActor, *, compile: bool = True, mode: str | None = None) -> None:
+        super().__init__()
+        if not isinstance(policy, (ShortcutActor, BestOfNActor)):
+            raise TypeError(f"FastPolicy wraps a ShortcutActor or a BestOfNActor, got {type(policy).__name__}.")
+        self.policy = policy
+        self.actor = policy.actor if isinstance(policy, BestOfNActor) else policy
+        self.velocity = FunctionalShortcut(self.actor.network)
+        self._actor_params = TensorDict.from_module(self.actor.network)
+        self.critic = None
+        if isinstance(policy, BestOfNActor):
+            if policy._state_keys != [self.actor.in_keys[0]]:
+                raise ValueError(f"FastPolicy scores candidates at the observation only, the critic reads "
+                                 f"{policy._state_keys}.")
+            self.critic = FunctionalCritic(policy.qvalue_network)
+            params = policy.qvalue_params
+            self._critic_params = TensorDict.from_module(policy.qvalue_network) if params is None else params
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
+        self.spec = policy.spec
+        self._sample = self._plain_sample
+        if compile:
+            self._sample = torch.compile(self._plain_sample, dynamic=False, mode=mode)
+
+    def _plain_sample(self, actor_w: list, critic_w: list | None, observation: torch.Tensor, noise: torch.Tensor,
+                      num_steps: int, q_agg: str) -> tuple[torch.Tensor, ...]:
+        """``ShortcutActor.sample`` (and best-of-N's scoring and argmax) on flattened plain tensors."""
+        shape = noise.shape[:-1]
+        obs = observation.expand(*shape, observation.shape[-1]).reshape(-1, observation.shape[-1])
+        x = noise.reshape(-1, noise.shape[-1])
+        step = 1.0 / num_steps
+        log2_steps = x.new_full((x.shape[0], 1), float(math.log2(num_steps)))
+        for i in range(num_steps):
+            x = x + step * self.velocity(actor_w, obs, x, torch.full_like(log2_steps, i * step), log2_steps)
+        action = self.actor.from_model_space(x.clamp(-1.0, 1.0))
+        if critic_w is None:
+            return (action.reshape(noise.shape),)
+        policy = self.policy
+        inputs = {self.actor.in_keys[0]: obs, policy.action_key: action,
+                  policy.num_steps_key: x.new_full((x.shape[0], 1), float(num_steps))}
+        values = aggregate_members(self.critic(critic_w, inputs), q_agg).reshape(shape)
+        best = values.argmax(0)
+        candidates = action.reshape(noise.shape)
+        index = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
+        chosen = values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1)
+        return candidates.gather(0, index).squeeze(0), chosen, values.movedim(0, -1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        require_keys(tensordict, self.in_keys, caller="FastPolicy")
+        key = self.actor.in_keys[0]
+        observation = tensordict.get(key)
+        if self.actor.check_observations:
+            check_finite_observation(observation, key)
+        actor_w = self.velocity.weights(self._actor_params)
+        if self.critic is None:
+            noise = self.actor.initial_noise(observation)
+            (action,) = self._sample(actor_w, None, observation, noise, self.actor.num_steps, "mean")
+            tensordict.set(self.out_keys[0], action)
+            return tensordict
+        policy = self.policy
+        critic_w = self.critic.weights(self._critic_params)
+        noise = self.actor.initial_noise(observation, policy.num_samples)
+        action, chosen, values = self._sample(actor_w, critic_w, observation, noise, policy.num_steps, policy.q_agg)
+        tensordict.set(policy.action_key, action)
+        tensordict.set(policy.chosen_action_value_key, chosen)
+        if policy.return_all_values:
+            tensordict.set(policy.action_value_key, values)
+        return tensordict
