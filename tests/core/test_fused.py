@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from tests.core.helpers import ACTION_DIM, OBS_DIM, make_batch
+from tests.core.test_learning import STEPS, bimodal_dataset, make_loss, mode_stats
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
 
@@ -62,3 +63,79 @@ def test_compiled_fused_update_equals_the_plain_update(optimizer, detach_next_ac
         for key in m_plain.keys():
             torch.testing.assert_close(m_fused[key], m_plain[key], atol=1e-4, rtol=1e-5, msg=key)
     assert_same_state(plain, fused)
+
+
+@pytest.mark.parametrize("optimizer", ["reference", "separate"])
+def test_bf16_update_runs_and_stays_close_to_fp32(optimizer):
+    fp32 = make_updater(optimizer, fused=True)
+    bf16 = make_updater(optimizer, fused=True, precision="bf16")
+    for m32, m16 in zip(run(fp32), run(bf16), strict=True):
+        for key in ("critic/loss", "actor/loss_flow", "actor/loss_consistency", "actor/q_policy_mean"):
+            torch.testing.assert_close(m16[key], m32[key], atol=0.05, rtol=0.05, msg=key)
+    for key, value in fp32.loss.state_dict().items():  # fp32 master weights, moved alike
+        assert bf16.loss.state_dict()[key].dtype == torch.float32
+        torch.testing.assert_close(bf16.loss.state_dict()[key], value, atol=5e-3, rtol=0.05, msg=key)
+
+
+def test_bf16_fused_update_learns_both_modes():
+    """test_learning's behaviour-cloning check, trained by the whole fused bf16 update (critic included)."""
+    torch.manual_seed(0)
+    loss = make_loss(q_loss_coef=0.0)
+    loss.make_value_estimator(gamma=0.99)
+    updater = SORLUpdater(loss, lr=3e-3, tau=0.05, grad_clip_norm=None, fused=True, precision="bf16")
+    data, g = bimodal_dataset(), torch.Generator().manual_seed(1)
+    for _ in range(STEPS):
+        updater.step(data[torch.randint(data.shape[0], (256,), generator=g)])
+    noise = torch.randn(2000, 2, generator=torch.Generator().manual_seed(5))
+    for num_steps in (1, 2, 4, 8):
+        stats = mode_stats(loss.actor_network, num_steps, noise)
+        assert stats["near"] > 0.8, (num_steps, stats)
+        assert stats["positive"] > 0.25 and stats["negative"] > 0.25, (num_steps, stats)
+
+
+def test_fast_path_options_are_checked():
+    with pytest.raises(ValueError, match="need the fused path"):
+        make_updater("separate", precision="bf16")
+    with pytest.raises(ValueError, match="need the fused path"):
+        make_updater("separate", cudagraph=True)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        make_updater("separate", fused=True, precision="fp16")
+    with pytest.raises(ValueError, match="captures CUDA graphs"):
+        make_updater("separate", fused=True, cudagraph=True)  # the parameters are on the CPU
+
+
+def test_fused_path_refuses_what_it_does_not_compute():
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    loss = SORLLoss(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)), reduction="sum")
+    loss.make_value_estimator(gamma=0.99)
+    with pytest.raises(ValueError, match="reduction='mean' only"):
+        SORLUpdater(loss, fused=True)
+
+
+@pytest.mark.parametrize("optimizer", ["reference", "separate"])
+def test_optimiser_state_moves_between_the_plain_and_the_fused_path(optimizer):
+    plain, fused = make_updater(optimizer), make_updater(optimizer, fused=True)
+    run(plain, 2)
+    fused.load_state_dict(plain.state_dict())
+    assert all(group["fused"] for opt in fused.optimizers.values() for group in opt.param_groups)
+    plain.load_state_dict(fused.state_dict())
+    assert not any(group.get("fused") for opt in plain.optimizers.values() for group in opt.param_groups)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+@pytest.mark.parametrize("optimizer, detach_next_action", [("separate", True), ("reference", False)])
+def test_cudagraph_update_equals_the_plain_update_on_cuda(optimizer, detach_next_action):
+    plain = make_updater(optimizer, detach_next_action)
+    graphed = make_updater(optimizer, detach_next_action, fused=True)
+    plain.loss.cuda()
+    graphed.loss.cuda()
+    plain = SORLUpdater(plain.loss, lr=LR, tau=TAU, optimizer=optimizer)
+    graphed = SORLUpdater(graphed.loss, lr=LR, tau=TAU, optimizer=optimizer, fused=True, cudagraph=True)
+    for step in range(8):  # past CudaGraphModule's warm-up for the k pairs drawn
+        batch = make_batch(n=12, seed=step).cuda()
+        torch.manual_seed(100 + step)
+        m_plain = plain.step(batch)
+        torch.manual_seed(100 + step)
+        m_graphed = graphed.step(batch)
+        torch.testing.assert_close(m_graphed["critic/loss"].cpu(), m_plain["critic/loss"].cpu(), atol=1e-4, rtol=1e-4)
+    assert_same_state(plain, graphed, atol=1e-4)

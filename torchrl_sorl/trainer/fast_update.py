@@ -32,15 +32,15 @@ _NOISE_FIELDS = tuple(SORLNoise.__dataclass_fields__)
 
 
 def adam_options(fused: bool, cudagraph: bool) -> dict:
-    """Extra ``torch.optim.Adam`` arguments of the fused path (none for the plain one).
+    """The ``torch.optim.Adam`` implementation flags of a path (the plain one: torch's defaults).
+
+    Also applied to a loaded optimiser state, so that a checkpoint moves between the paths.
 
     Examples:
         >>> adam_options(True, False)
-        {'fused': True}
+        {'fused': True, 'foreach': None, 'capturable': False}
     """
-    if not fused:
-        return {}
-    return {"fused": True, "capturable": True} if cudagraph else {"fused": True}
+    return {"fused": True if fused else None, "foreach": None, "capturable": cudagraph}
 
 
 def _leaves(params: TensorDictBase) -> list[torch.Tensor]:
