@@ -82,6 +82,7 @@ nav:
       - Evaluation and checkpoints: evaluation.md
       - The Hydra trainer: trainer.md
       - Validation: validation.md
+      - Fast paths (fused update, bf16, CUDA graphs, fast actors): fast_path.md
   - Results:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
