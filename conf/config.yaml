@@ -59,6 +59,9 @@ checkpoint:
 
 compile:
   enabled: false
+  fused: false        # the fused update: same math, plain tensors, fused Adam (docs/fast_path.md)
+  precision: fp32     # fp32 | bf16 (bf16 autocast with fp32 weights; needs fused)
+  cudagraph: false    # capture the update in CUDA graphs (CUDA only; needs fused)
 
 logger:
   backend: csv        # csv | tensorboard | wandb | mlflow | "" (none)

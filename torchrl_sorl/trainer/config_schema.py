@@ -151,6 +151,9 @@ TRAIN = {
     "checkpoint.keep_last": POSITIVE,
     "checkpoint.fingerprint_rows": nullable(POSITIVE),
     "compile.enabled": BOOLEAN,
+    "compile.fused": optional(BOOLEAN),
+    "compile.precision": optional(choice("fp32", "bf16")),
+    "compile.cudagraph": optional(BOOLEAN),
     "logger.backend": nullable(choice("", "csv", "tensorboard", "wandb", "mlflow")),
     "logger.project_name": STRING,
     "logger.exp_name": nullable(STRING),
@@ -306,6 +309,11 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
     if cfg["eval"]["video"] and importlib.util.find_spec("PIL") is None:
         problems.append("eval.video=True: needs Pillow (pip install pillow), which is not installed")
     subdirs = ["checkpoints", "scaling"] + (["logs"] if backend else []) + (["videos"] if cfg["eval"]["video"] else [])
+    fast = cfg["compile"]
+    if not fast.get("fused", False) and (fast.get("precision", "fp32") != "fp32" or fast.get("cudagraph", False)):
+        problems.append("compile.precision=bf16 and compile.cudagraph=true: allowed only with compile.fused=true")
+    if fast.get("cudagraph", False) and not str(cfg["device"]).startswith("cuda"):
+        problems.append(f"compile.cudagraph=true: allowed only on a CUDA device, device={cfg['device']!r}")
     problems += _output_problems("output_dir", Path(cfg["output_dir"]), subdirs)
     problems += _task_problems(cfg["task"])
     _raise(problems, "training")

@@ -162,6 +162,8 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     updater = SORLUpdater(
         loss, lr=float(optim["lr"]), grad_clip_norm=optim["grad_clip_norm"], tau=float(optim["tau"]),
         optimizer=optim["optimizer"], compile=bool(cfg["compile"]["enabled"]),
+        fused=bool(cfg["compile"].get("fused", False)), precision=cfg["compile"].get("precision", "fp32"),
+        cudagraph=bool(cfg["compile"].get("cudagraph", False)),
     )
     identity = run_identity(cfg, loss, fingerprint)
     start_step, resumes = resume_run(ckpt_dir, cfg, loss, updater, identity) if cfg["resume"] else (0, [])
