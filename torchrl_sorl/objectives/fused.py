@@ -45,9 +45,12 @@ class FusedSORLTerms:
     ``reduction="mean"``; anything else raises ``ValueError``/``TypeError`` naming it.
 
     Examples:
+        >>> from tensordict import TensorDict
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
         >>> loss.make_value_estimator(gamma=0.99)
+        >>> from torchrl.objectives import SoftUpdate
+        >>> _ = SoftUpdate(loss, tau=0.005)
         >>> terms = FusedSORLTerms(loss)
         >>> batch = terms.batch_tensors(TensorDict({"observation": torch.zeros(4, 3), "action": torch.zeros(4, 2),
         ...     ("next", "observation"): torch.zeros(4, 3), ("next", "reward"): torch.zeros(4, 1),
