@@ -48,6 +48,7 @@ def test_fast_best_of_n_matches_the_plain_one(q_agg, batch_shape):
     assert_same(outputs(policy, batch_shape), outputs(FastPolicy(policy, compile=False), batch_shape))
 
 
+@pytest.mark.slow  # torch.compile: a minute or more on a CPU
 def test_compiled_best_of_n_matches_and_follows_training_and_settings():
     actor = make_actor(2)
     policy = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(16,)), num_samples=4)
