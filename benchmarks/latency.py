@@ -1,7 +1,8 @@
 """Benchmark: action latency (ms per call, no grad) of the plain actors and of FastPolicy, eager and compiled.
 
 Reference sizes (obs 28, action 5, actor and critic 4 x 512). Rows: ShortcutActor M=1, M=8 and BestOfNActor
-M=8 with best-of-32; columns: batch 1 and batch 256 for each path. Paths are timed interleaved (the median of
+M=8 with best-of-32; columns: batch 1 and batch 256 for each path (plain, FastPolicy eager, compiled, compiled
+with bf16 weights). Paths are timed interleaved (the median of
 ``--rounds`` rounds counts); ratios to the plain path in the same run are the portable figures.
 
     python benchmarks/latency.py
@@ -35,7 +36,8 @@ def policies(args, device: torch.device, num_steps: int, num_samples: int | None
         critic = [c.to(device) for c in make_sorl_critic(args.obs_dim, args.action_dim, hidden_sizes=sizes)]
         plain = BestOfNActor(actor, critic, num_samples=num_samples)
     return {"plain": plain, "fast": FastPolicy(plain, compile=False),
-            "compiled": FastPolicy(plain, compile=True, mode=args.mode)}
+            "compiled": FastPolicy(plain, compile=True, mode=args.mode),
+            "compiled bf16": FastPolicy(plain, compile=True, mode=args.mode, precision="bf16")}
 
 
 def latency_ms(policy, td: TensorDict, repeats: int, device: torch.device) -> float:
@@ -66,7 +68,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    paths = ("plain", "fast", "compiled")
+    paths = ("plain", "fast", "compiled", "compiled bf16")
     header = " | ".join(f"{p} b{b}" for b in (1, 256) for p in paths)
     lines = [
         f"### {datetime.date.today()} on "
@@ -75,7 +77,8 @@ def main() -> None:
         "",
         f"Action latency, ms per call, no grad, MLPs {args.layers} x {args.hidden}, observation checks "
         f"{'on' if args.check_observations else 'off'}; `fast` = FastPolicy(compile=False), `compiled` = "
-        f"FastPolicy(compile=True); ratio = plain / compiled. Median of {args.rounds} interleaved rounds.",
+        f"FastPolicy(compile=True), `compiled bf16` with precision='bf16'; ratio = plain / the faster compiled "
+        f"path. Median of {args.rounds} interleaved rounds.",
         "",
         f"| policy | {header} | ratio b1 | ratio b256 |",
         "|" + "---|" * (3 + 2 * len(paths)),
@@ -97,7 +100,8 @@ def main() -> None:
                         times.setdefault((name, b), []).append(latency_ms(policy, td, repeats, device))
         median = {key: statistics.median(v) for key, v in times.items()}
         cells = " | ".join(f"{median[(p, b)]:.3f}" for b in (1, 256) for p in paths)
-        ratios = " | ".join(f"{median[('plain', b)] / median[('compiled', b)]:.2f}" for b in (1, 256))
+        best = {b: min(median[("compiled", b)], median[("compiled bf16", b)]) for b in (1, 256)}
+        ratios = " | ".join(f"{median[('plain', b)] / best[b]:.2f}" for b in (1, 256))
         lines.append(f"| {label} | {cells} | {ratios} |")
         print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"

@@ -71,3 +71,18 @@ def test_unsupported_policies_and_networks_are_refused():
         FastPolicy(torch.nn.Linear(2, 2))
     with pytest.raises(TypeError, match="ShortcutNet"):
         FunctionalShortcut(torch.nn.Linear(2, 2))
+
+
+def test_bf16_fast_actor_stays_close_and_follows_training():
+    actor = make_actor(4)
+    fast = FastPolicy(actor, compile=False, precision="bf16")
+    torch.testing.assert_close(outputs(fast, (8,))["action"], outputs(actor, (8,))["action"], atol=0.05, rtol=0)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.mul_(1.5)
+    torch.testing.assert_close(outputs(fast, (8,))["action"], outputs(actor, (8,))["action"], atol=0.05, rtol=0)
+    policy = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(16,)), num_samples=4)
+    out = outputs(FastPolicy(policy, compile=False, precision="bf16"), (3,))
+    assert out["action"].dtype == torch.float32 and out["chosen_action_value"].shape == (3, 1)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        FastPolicy(actor, precision="fp16")

@@ -24,6 +24,23 @@ from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 
 __all__ = ["FastPolicy"]
 
+_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+class _CastWeights:
+    """Copies of weight tensors in ``dtype``, remade only when a tensor was replaced or written in place."""
+
+    def __init__(self, dtype: torch.dtype) -> None:
+        self.dtype, self.key, self.value = dtype, None, None
+
+    def __call__(self, weights: list[torch.Tensor]) -> list[torch.Tensor]:
+        if self.dtype == torch.float32:
+            return weights
+        key = tuple((id(w), w._version) for w in weights)
+        if key != self.key:
+            self.key, self.value = key, [w.detach().to(self.dtype) for w in weights]
+        return self.value
+
 
 class FastPolicy(TensorDictModuleBase):
     """A ``ShortcutActor`` or ``BestOfNActor`` with a fast sampler; same keys, spec and outputs as the policy.
@@ -35,6 +52,10 @@ class FastPolicy(TensorDictModuleBase):
     Keyword Args:
         compile: ``torch.compile`` the sampler (default True); ``False`` runs the plain-tensor sampler eagerly.
         mode: ``torch.compile``'s mode (e.g. ``"reduce-overhead"`` for CUDA graphs on a GPU).
+        precision: ``"fp32"`` (default: the plain actor's actions) or ``"bf16"``: the networks run on bf16
+            copies of the weights (remade when training changes them), inputs and outputs stay fp32. Faster
+            for many rows (best-of-N, large batches) on bf16 matrix units, close but not equal to fp32, so
+            best-of-N may pick another candidate where two score alike.
 
     Examples:
         >>> from torchrl_sorl.modules import ShortcutNet
@@ -49,10 +70,14 @@ class FastPolicy(TensorDictModuleBase):
         True
     """
 
-    def __init__(self, policy: ShortcutActor | BestOfNActor, *, compile: bool = True, mode: str | None = None) -> None:
+    def __init__(self, policy: ShortcutActor | BestOfNActor, *, compile: bool = True, mode: str | None = None,
+                 precision: str = "fp32") -> None:
         super().__init__()
         if not isinstance(policy, (ShortcutActor, BestOfNActor)):
             raise TypeError(f"FastPolicy wraps a ShortcutActor or a BestOfNActor, got {type(policy).__name__}.")
+        if precision not in _DTYPES:
+            raise ValueError(f"precision must be one of {tuple(_DTYPES)}, got {precision!r}.")
+        self._actor_cast, self._critic_cast = _CastWeights(_DTYPES[precision]), _CastWeights(_DTYPES[precision])
         self.policy = policy
         self.actor = policy.actor if isinstance(policy, BestOfNActor) else policy
         self.velocity = FunctionalShortcut(self.actor.network)
@@ -100,14 +125,14 @@ class FastPolicy(TensorDictModuleBase):
         observation = tensordict.get(key)
         if self.actor.check_observations:
             check_finite_observation(observation, key)
-        actor_w = self.velocity.weights(self._actor_params)
+        actor_w = self._actor_cast(self.velocity.weights(self._actor_params))
         if self.critic is None:
             noise = self.actor.initial_noise(observation)
             (action,) = self._sample(actor_w, None, observation, noise, self.actor.num_steps, "mean")
             tensordict.set(self.out_keys[0], action)
             return tensordict
         policy = self.policy
-        critic_w = self.critic.weights(self._critic_params)
+        critic_w = self._critic_cast(self.critic.weights(self._critic_params))
         noise = self.actor.initial_noise(observation, policy.num_samples)
         action, chosen, values = self._sample(actor_w, critic_w, observation, noise, policy.num_steps, policy.q_agg)
         tensordict.set(policy.action_key, action)

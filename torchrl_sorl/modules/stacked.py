@@ -29,8 +29,8 @@ class FunctionalMLP:
     ``weights(params)`` reads the layer tensors (in call order) from ``params`` under ``prefix``;
     ``__call__(weights, x)`` runs the layers. With stacked weights (a leading ensemble dim ``E``, as
     ``convert_to_functional(..., expand_dim=E)`` stores them) ``x`` of shape ``[N, in]`` or ``[E, N, in]``
-    gives ``[E, N, out]`` through one ``baddbmm`` per layer. The output has ``x``'s dtype (under autocast the
-    layers run in the autocast dtype and only the result is cast back).
+    gives ``[E, N, out]`` through one ``baddbmm`` per layer. The layers run in the weights' dtype (or the
+    autocast dtype) and the output has ``x``'s dtype.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -71,6 +71,7 @@ class FunctionalMLP:
 
     def __call__(self, weights: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
         dtype = x.dtype
+        x = x.to(weights[0].dtype)
         stacked = weights[0].dim() == 3
         if stacked and x.dim() == 2:
             x = x.expand(weights[0].shape[0], *x.shape)
