@@ -156,7 +156,7 @@ def main() -> None:
         "",
         f"Full SORL update (critic + actor Adam steps + both target updates), batch {args.batch}, obs "
         f"{args.obs_dim}, action {args.action_dim}, MLPs {args.layers} x {args.hidden}; median of {args.rounds} "
-        f"interleaved rounds of {args.updates} updates (min-max in brackets). `x JAX` = ratio x "
+        f"interleaved rounds of {args.updates} updates (min-max in brackets). `x JAX` = ratio / "
         f"{JAX_PER_YARDSTICK}, an estimate from one CPU measurement of the authors' code.",
         "",
         "| update | updates/s | ratio to yardstick | x JAX (est.) |",
@@ -165,7 +165,7 @@ def main() -> None:
     for label, rate in median.items():
         spread = f"{min(rates[label]):.2f}-{max(rates[label]):.2f}"
         ratio = rate / yardstick
-        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio * JAX_PER_YARDSTICK:.2f} |")
+        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / JAX_PER_YARDSTICK:.2f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.markdown:
