@@ -83,6 +83,7 @@ nav:
       - The Hydra trainer: trainer.md
       - SORL in TorchRL's trainer: torchrl_trainer.md
       - Validation: validation.md
+      - Fast paths (fused update, bf16, CUDA graphs, fast actors): fast_path.md
   - Results:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
