@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from tests.core.helpers import ACTION_DIM, OBS_DIM, make_batch
 from tests.core.test_learning import STEPS, bimodal_dataset, make_loss, mode_stats
@@ -77,7 +78,7 @@ def test_bf16_update_runs_and_stays_close_to_fp32(optimizer):
         torch.testing.assert_close(bf16.loss.state_dict()[key], value, atol=5e-3, rtol=0.05, msg=key)
 
 
-def test_bf16_fused_update_learns_both_modes():
+def test_bf16_fused_update_learns():
     """test_learning's behaviour-cloning check, trained by the whole fused bf16 update (critic included)."""
     torch.manual_seed(0)
     loss = make_loss(q_loss_coef=0.0)
@@ -110,6 +111,24 @@ def test_fused_path_refuses_what_it_does_not_compute():
     loss.make_value_estimator(gamma=0.99)
     with pytest.raises(ValueError, match="reduction='mean' only"):
         SORLUpdater(loss, fused=True)
+    encoder = TensorDictModule(torch.nn.Linear(OBS_DIM, OBS_DIM), in_keys=["raw"], out_keys=["observation"])
+    loss = SORLLoss(TensorDictSequential(encoder, actor), make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    loss.make_value_estimator(gamma=0.99)
+    with pytest.raises(ValueError, match="plain ShortcutActor"):
+        SORLUpdater(loss, fused=True)
+
+
+@pytest.mark.parametrize("key, match", [("priority_weight", "prioritized-replay weights"),
+                                        ("shifted_valid", "loss masks")])
+def test_fused_path_refuses_weighted_or_masked_batches(key, match):
+    """SORLLoss would weight or mask such a batch; the fused path's plain mean must not silently ignore it."""
+    updater = make_updater("separate", fused=True)
+    batch = make_batch(n=12, seed=0)
+    batch.set(key, torch.ones(12) if key == "priority_weight" else torch.ones(12, 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match=match):
+        updater.step(batch)
+    updater.loss.use_prioritized_weights, updater.loss.loss_mask_key = False, None  # the documented opt-outs
+    updater.step(batch)
 
 
 @pytest.mark.parametrize("optimizer", ["reference", "separate"])

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_sorl.modules.actors import ShortcutActor
 from torchrl_sorl.modules.ensemble import aggregate_members
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 
@@ -71,11 +72,14 @@ class FusedSORLTerms:
             raise ValueError(f"the fused update supports the TD(0) value estimator, got {type(estimator).__name__}.")
         self.loss = loss
         actor = loss.actor_network
+        if not isinstance(actor, ShortcutActor):
+            raise ValueError(f"the fused update needs a plain ShortcutActor as the actor (no encoder before it), "
+                             f"got {type(actor).__name__}: use fused=False.")
         self.actor = actor
         self.velocity = FunctionalShortcut(actor.network, ("network",))
         self.critic = FunctionalCritic(loss.qvalue_network)
         keys = loss.tensor_keys
-        self.observation_key = loss._observation_key
+        self.observation_key = actor.in_keys[0]
         self.action_key, self.num_steps_key = keys.action, keys.num_steps
         self.state_keys = loss._q_state_keys
         unknown = [k for k in self.state_keys if k != self.observation_key]

@@ -143,6 +143,8 @@ class SORLUpdater:
 
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``)."""
+        if self._fused is not None:
+            _refuse_weighted_batch(self.loss, batch)
         critic_k, actor_k = self.loss.draw_num_steps(), self.loss.draw_num_steps()
         owner = self if self._fused is None else self._fused
         step = owner._reference_step if self.mode == "reference" else owner._separate_step
@@ -224,6 +226,19 @@ class SORLUpdater:
             saved = dict(state[name])  # keep this updater's Adam implementation (fused or not) whatever saved it
             saved["param_groups"] = [{**group, **self._adam_options} for group in saved["param_groups"]]
             opt.load_state_dict(saved)
+
+
+def _refuse_weighted_batch(loss: SORLLoss, batch: TensorDictBase) -> None:
+    """The fused path reduces by a plain mean: refuse a batch that SORLLoss would weight or mask instead."""
+    keys = set(batch.keys(True))
+    if loss.use_prioritized_weights and loss.tensor_keys.priority_weight in keys:
+        raise ValueError(f"fused=True does not apply prioritized-replay weights, but the batch holds "
+                         f"{loss.tensor_keys.priority_weight!r}: use fused=False, or "
+                         f"SORLLoss(use_prioritized_weights=False) to ignore them.")
+    masks = [key for key in loss._loss_mask_keys() if key in keys]
+    if masks:
+        raise ValueError(f"fused=True does not apply loss masks, but the batch holds {masks}: use fused=False, "
+                         f"or set loss.loss_mask_key = None to ignore them.")
 
 
 def _check_fast_options(loss: SORLLoss, fused: bool, precision: str, cudagraph: bool) -> None:
