@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from torchrl_sorl.trainer.task_override import expand_task_overrides
@@ -48,5 +51,22 @@ def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
     ``task=<name>`` overrides are expanded as the script does (``ogbench=<environment> task_id=<N>``).
     """
     overrides = expand_task_overrides(overrides)
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+    plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
+    with _store_groups_hidden(plain_keys), initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
+
+
+@contextlib.contextmanager
+def _store_groups_hidden(names: set[str]) -> Iterator[None]:
+    """Hide Hydra ConfigStore groups named like plain config keys while composing.
+
+    Once a test imported ``torchrl_sorl.algorithms.configs``, TorchRL's groups (``checkpoint``, ``env``, ...) are
+    in this process's ConfigStore and ``checkpoint=<path>`` (``conf/evaluate.yaml``'s key) would be read as a
+    group choice. The scripts run in their own processes, where that cannot happen.
+    """
+    repo = ConfigStore.instance().repo
+    hidden = {name: repo.pop(name) for name in names if name in repo}
+    try:
+        yield
+    finally:
+        repo.update(hidden)

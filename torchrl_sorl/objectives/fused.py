@@ -49,7 +49,7 @@ class FusedSORLTerms:
         >>> from tensordict import TensorDict
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
-        >>> loss.make_value_estimator(gamma=0.99)
+        >>> _ = loss.make_value_estimator(gamma=0.99)  # returns the loss
         >>> from torchrl.objectives import SoftUpdate
         >>> _ = SoftUpdate(loss, tau=0.005)
         >>> terms = FusedSORLTerms(loss)

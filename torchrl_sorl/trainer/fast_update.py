@@ -59,7 +59,7 @@ class FusedUpdate:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> from torchrl_sorl.trainer import SORLUpdater
         >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
-        >>> loss.make_value_estimator(gamma=0.99)
+        >>> _ = loss.make_value_estimator(gamma=0.99)  # returns the loss
         >>> type(SORLUpdater(loss, fused=True)._fused).__name__
         'FusedUpdate'
     """
