@@ -13,15 +13,19 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
 from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.fast import FastPolicy
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import add_common_arguments, apply_threads, machine, report, synchronize  # noqa: E402  (not a package)
 
 CASES = (("ShortcutActor M=1", 1, None), ("ShortcutActor M=8", 8, None), ("BestOfNActor M=8, N=32", 8, 32))
 
@@ -41,39 +45,27 @@ def policies(args, device: torch.device, num_steps: int, num_samples: int | None
 
 
 def latency_ms(policy, td: TensorDict, repeats: int, device: torch.device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(repeats):
         policy(td)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    synchronize(device)
     return (time.perf_counter() - start) / repeats * 1e3
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--obs-dim", type=int, default=28)
-    parser.add_argument("--action-dim", type=int, default=5)
-    parser.add_argument("--hidden", type=int, default=512)
-    parser.add_argument("--layers", type=int, default=4)
+    add_common_arguments(parser)
     parser.add_argument("--repeats", type=int, default=50, help="calls per timed round (batch 256: a fifth)")
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--mode", default=None, help="torch.compile mode of the compiled path")
     parser.add_argument("--check-observations", action="store_true", help="keep the actors' NaN check (a sync)")
-    parser.add_argument("--markdown", default=None, help="append the table to this file")
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = apply_threads(args)
     paths = ("plain", "fast", "compiled", "compiled bf16")
     header = " | ".join(f"{p} b{b}" for b in (1, 256) for p in paths)
     lines = [
-        f"### {datetime.date.today()} on "
-        f"{torch.cuda.get_device_name(device) if device.type == 'cuda' else platform.processor() or platform.machine()}"
-        f" (torch {torch.__version__}, {torch.get_num_threads()} threads)",
+        f"### {datetime.date.today()} on {machine(device)} (torch {torch.__version__})",
         "",
         f"Action latency, ms per call, no grad, MLPs {args.layers} x {args.hidden}, observation checks "
         f"{'on' if args.check_observations else 'off'}; `fast` = FastPolicy(compile=False), `compiled` = "
@@ -104,11 +96,7 @@ def main() -> None:
         ratios = " | ".join(f"{median[('plain', b)] / best[b]:.2f}" for b in (1, 256))
         lines.append(f"| {label} | {cells} | {ratios} |")
         print(lines[-1], flush=True)
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "a") as f:
-            f.write("\n" + text)
+    report(lines, args.markdown)
 
 
 if __name__ == "__main__":

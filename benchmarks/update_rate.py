@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import platform
 import statistics
 import sys
 import time
@@ -29,6 +28,7 @@ from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import add_common_arguments, apply_threads, machine, report, synchronize  # noqa: E402
 from yardstick import YardstickUpdate, random_tensors  # noqa: E402  (benchmarks/ is not a package)
 
 JAX_PER_YARDSTICK = 0.62  # authors' JAX SORL / yardstick, measured once on one CPU (issue 8); an estimate elsewhere
@@ -55,11 +55,6 @@ def build(obs_dim: int, action_dim: int, device: torch.device, hidden: int, deta
     loss = SORLLoss(actor, critic, detach_next_action=detach).to(device)
     loss.make_value_estimator(gamma=0.99)
     return loss
-
-
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
 
 
 def configurations(args) -> list[tuple[str, dict]]:
@@ -105,32 +100,18 @@ def timed(run: Callable[[], None], n: int, device: torch.device, seed: int) -> f
     return n / (time.perf_counter() - start)
 
 
-def machine(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--obs-dim", type=int, default=28)
-    parser.add_argument("--action-dim", type=int, default=5)
-    parser.add_argument("--hidden", type=int, default=512)
-    parser.add_argument("--layers", type=int, default=4)
+    add_common_arguments(parser)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--updates", type=int, default=10, help="updates per timed round")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median counts")
     parser.add_argument("--warmup", type=int, default=40, help="updates before timing (every k pair, compiled)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--skip-compile", action="store_true")
     parser.add_argument("--cudagraph", action="store_true", help="add the CUDA-graph rows (needs --device cuda)")
     parser.add_argument("--only", default=None, help="run only the rows whose label contains this text")
-    parser.add_argument("--markdown", default=None, help="append the result table to this file")
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = apply_threads(args)
     if args.cudagraph and device.type != "cuda":
         parser.error("--cudagraph needs --device cuda")
 
@@ -166,11 +147,7 @@ def main() -> None:
         spread = f"{min(rates[label]):.2f}-{max(rates[label]):.2f}"
         ratio = rate / yardstick
         lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / JAX_PER_YARDSTICK:.2f} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.markdown:
-        with open(args.markdown, "a") as f:
-            f.write("\n" + text)
+    report(lines, args.markdown)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,50 @@
+"""What the benchmark scripts share: model-size and output arguments, device sync, machine name, the report.
+
+``benchmarks/`` is not a package; the scripts put this folder on ``sys.path`` and import from here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+
+import torch
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """Device, reference model sizes (obs 28, action 5, 4 x 512), torch threads and the markdown output."""
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--obs-dim", type=int, default=28)
+    parser.add_argument("--action-dim", type=int, default=5)
+    parser.add_argument("--hidden", type=int, default=512)
+    parser.add_argument("--layers", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--markdown", default=None, help="append the result table to this file")
+
+
+def apply_threads(args: argparse.Namespace) -> torch.device:
+    """Set ``--threads`` (when given) and return ``--device``."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    return torch.device(args.device)
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def machine(device: torch.device) -> str:
+    """The GPU's name, or the CPU's with the torch thread count."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+
+
+def report(lines: list[str], markdown: str | None) -> None:
+    """Print the table and append it to ``markdown`` when given."""
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if markdown:
+        with open(markdown, "a") as f:
+            f.write("\n" + text)
