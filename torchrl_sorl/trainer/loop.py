@@ -104,10 +104,8 @@ def evaluate_steps(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) 
     """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
 
     ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
-    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``.
-
-    Examples:
-        >>> # evaluate_steps(loss, env, {"num_steps": [1, 8], "num_samples": 1, "num_episodes": 50}, seed=0)
+    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``. Used by the training loop and by
+    :class:`~torchrl_sorl.algorithms.SORLEvaluationHook`.
     """
     start = time.perf_counter()
     metrics: dict[str, float] = {}
@@ -159,15 +157,12 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     device = torch.device(cfg["device"])
     optim = cfg["optim"]
 
-    buffer = load_task_dataset(
-        cfg["task"], batch_size=int(optim["batch_size"]), storage=cfg["replay_buffer"]["storage"],
-        device=device if cfg["replay_buffer"]["storage"] == "device" else None,
-    )
+    storage = cfg["replay_buffer"]["storage"]
+    buffer_options = {"batch_size": int(optim["batch_size"]), "storage": storage,
+                      "device": device if storage == "device" else None}
+    buffer = load_task_dataset(cfg["task"], **buffer_options)
     val_every = int(cfg["logger"]["validation_interval"])
-    val_buffer = None if val_every == 0 else load_validation_dataset(
-        cfg["task"], batch_size=int(optim["batch_size"]), storage=cfg["replay_buffer"]["storage"],
-        device=device if cfg["replay_buffer"]["storage"] == "device" else None,
-    )
+    val_buffer = None if val_every == 0 else load_validation_dataset(cfg["task"], **buffer_options)
     data = buffer[:]
     fingerprint = dataset_fingerprint(data, sample_rows=cfg["checkpoint"].get("fingerprint_rows"))
     env = make_ogbench_env(cfg["task"]["name"], num_envs=int(cfg["eval"]["num_envs"]), seed=seed)
