@@ -6,6 +6,8 @@
 defaults:
   - _self_           # first, so that an environment config's values override these defaults
   - network: small   # before ogbench, so that an environment may override it (paper environments select reference)
+  - loss: sorl       # SORL (conf/loss/sorl.yaml); loss=fql trains FQL instead (conf/loss/fql.yaml); before ogbench,
+                     # so that an environment's settings (discount, q_agg, ...) override the loss's defaults
   - ogbench: default
 
 seed: 0
@@ -13,19 +15,6 @@ device: cpu
 resume: false      # true: continue from the latest checkpoint in output_dir (changed settings are logged)
 overwrite: false   # true: delete the checkpoints of an earlier run in output_dir and start over
 output_dir: ${hydra:runtime.output_dir}
-
-loss:
-  discount: 0.99
-  q_agg: mean
-  q_loss_coef: 100.0
-  bc_flow_coef: 10.0
-  consistency_coef: 10.0
-  denoise_timesteps: 8
-  max_k_backprop: 8
-  normalize_q_loss: true
-  detach_next_action: true   # false: the reference's TD-target gradient into the actor (with optim.optimizer=reference,
-                             # exactly the authors' update; the 40 paper task configs set both); true detaches it
-  num_qvalue_nets: 2
 
 optim:
   optimizer: separate    # separate: one Adam per network, each clipped on its own (measured at least as good here,

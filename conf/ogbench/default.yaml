@@ -23,8 +23,7 @@ optim:
 eval:
   interval: 5000
   num_episodes: 10
-  sweep:
-    num_steps: [1, 2, 4, 8, 16]
+  sweep:                      # M = 1, 2, 4, 8, 16 as conf/config.yaml
     num_samples: [1, 8]
     num_episodes: 20
 

@@ -6,6 +6,9 @@
     # the fidelity report then shows it as the variant "authors"
     python examples/sorl/study.py authors --python /path/to/jaxvenv/bin/python --reference /path/to/SORL \
         --runs runs/authors --seeds 0 1 2 3 4
+    # SORL (the embedded default), shortcut BC and FQL (TorchRL's FQLLoss), seeds 0-2, 50 episodes per cell
+    python examples/sorl/study.py baselines --runs runs/baselines --out docs/results/baselines --num-samples 1 8 \
+        --jobs 2
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -35,16 +38,21 @@ ROOT = Path(__file__).resolve().parents[2]
 NUM_SAMPLES = [1, 4, 8, 16]
 
 
-def _grid(num_samples: list[int]) -> list[str]:
-    """Sweep overrides: M in {1, ..., 16} x the given N, 50 episodes, one batched env copy per episode."""
+def _grid(num_samples: list[int], num_steps: str = "1,2,4,8,16") -> list[str]:
+    """Sweep overrides: M in ``num_steps`` x the given N, 50 episodes, one batched env copy per episode."""
     samples = ",".join(map(str, num_samples))
-    return ["eval.sweep.num_steps=[1,2,4,8,16]", f"eval.sweep.num_samples=[{samples}]",
+    return [f"eval.sweep.num_steps=[{num_steps}]", f"eval.sweep.num_samples=[{samples}]",
             "eval.sweep.num_episodes=50", "eval.num_envs=50"]
 VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.yaml)
     "reference": ["optim.optimizer=reference", "loss.detach_next_action=false"],
     "separate": ["optim.optimizer=separate", "loss.detach_next_action=true"],
     "bc": ["optim.optimizer=reference", "loss.detach_next_action=true", "loss.q_loss_coef=0"],
+    # TorchRL's FQLLoss (conf/loss/fql.yaml: alpha 10, 10 flow steps, no clipping, the FQL authors' joint Adam) at
+    # the embedded default's lr 1e-3, tau 0.02, 15k updates and 3 x 128 networks; it acts in one step: M = 1 only
+    "fql": ["loss=fql"],
 }
+FIDELITY = ("reference", "separate", "bc")  # SORL's optimiser modes and shortcut BC
+BASELINES = ("separate", "bc", "fql")  # SORL (the embedded default), shortcut BC, FQL
 AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/authors_reference_run.py)
 
 
@@ -103,24 +111,41 @@ def authors(args: argparse.Namespace) -> None:
     _pool(jobs, args.jobs)
 
 
-def fidelity(args: argparse.Namespace) -> None:
+def _train_variants(args: argparse.Namespace, variants: list[str]) -> list[dict]:
+    """Train (or resume) every variant x seed that has no ``scaling.csv`` yet, then read the sweeps' rows.
+
+    Rows are kept for the requested best-of-N values only (a reused run may have swept more)."""
     jobs, rows = [], []
-    for variant in args.variants:
+    for variant in variants:
+        grid = _grid(args.num_samples, "1" if variant == "fql" else "1,2,4,8,16")
         for seed in args.seeds:
             run_dir = args.runs / variant / f"seed{seed}"
             if not (run_dir / "scaling" / "scaling.csv").is_file() and not args.report_only:
                 command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true", "eval.interval=0",
-                           "eval.final=false", "logger.progress=false", *_grid(args.num_samples), *VARIANTS[variant],
+                           "eval.final=false", "logger.progress=false", *grid, *VARIANTS[variant],
                            f"hydra.run.dir={run_dir.resolve()}"]
                 jobs.append((command, run_dir / "train.log"))
     _pool(jobs, args.jobs)
-    for variant in args.variants:
+    for variant in variants:
         for seed in args.seeds:
             path = args.runs / variant / f"seed{seed}" / "scaling" / "scaling.csv"
             if path.is_file():
-                rows += _read(path, variant=variant, seed=seed)
+                rows += [r for r in _read(path, variant=variant, seed=seed) if r["num_samples"] in args.num_samples]
             else:
                 print(f"missing: {path}")
+    return rows
+
+
+def _settings(variants: list[str]) -> str:
+    return "; ".join(f"`{v}`: {' '.join(VARIANTS[v])}" for v in variants)
+
+
+DEFAULT_SETTING = ("Embedded default (pointmaze-medium task 3, 300 generated episodes, 3 x 128, lr 1e-3, tau 0.02, "
+                   "15k updates)")
+
+
+def fidelity(args: argparse.Namespace) -> None:
+    rows = _train_variants(args, args.variants)
     authors_seeds = sorted(int(p.stem.removeprefix("seed")) for p in args.authors.glob("seed*.csv")
                            if _complete(p, 5 * len(args.num_samples)))
     for seed in authors_seeds:
@@ -128,9 +153,8 @@ def fidelity(args: argparse.Namespace) -> None:
                  if row["num_samples"] in args.num_samples]
     cells = aggregate_seeds(rows, ["variant", "num_samples", "num_steps"])
     notes = "\n\n".join([
-        f"Embedded default (pointmaze-medium task 3, 300 generated episodes, 3 x 128, lr 1e-3, tau 0.02, 15k "
-        f"updates), seeds {', '.join(map(str, args.seeds))}, 50 episodes per cell. Variants: "
-        + "; ".join(f"`{v}`: {' '.join(VARIANTS[v])}" for v in args.variants) + ".",
+        f"{DEFAULT_SETTING}, seeds {', '.join(map(str, args.seeds))}, 50 episodes per cell. Variants: "
+        + _settings(args.variants) + ".",
         f"`{AUTHORS}`: the authors' JAX code (github.com/nico-espinosadice/SORL) trained on the same data with "
         f"the same settings, seeds {', '.join(map(str, authors_seeds)) or 'none'}, evaluated on 50 episodes per "
         f"cell by `scripts/authors_reference_run.py` (`study.py authors`).",
@@ -140,6 +164,24 @@ def fidelity(args: argparse.Namespace) -> None:
     ])
     paths = write_seed_report(cells, args.out, series_keys=["variant", "num_samples"], prefix="fidelity",
                               title="SORL matched-budget study: optimiser modes and BC", notes=notes)
+    print(paths["markdown"].read_text())
+
+
+def baselines(args: argparse.Namespace) -> None:
+    """SORL (the embedded default), shortcut BC and FQL on the same data and budget over seeds."""
+    variants = list(BASELINES)
+    cells = aggregate_seeds(_train_variants(args, variants), ["variant", "num_samples", "num_steps"])
+    notes = "\n\n".join([
+        f"{DEFAULT_SETTING}, seeds {', '.join(map(str, args.seeds))}, 50 episodes per cell, the same data, "
+        f"networks and evaluation for all three. Variants: {_settings(variants)}. `separate` is SORL as the "
+        "embedded default trains it; `bc` is the same training without the Q term (shortcut-model behaviour "
+        "cloning); `fql` is TorchRL's `FQLLoss` acting with its one-step policy, so it has one row (M = 1); its "
+        "best-of-N scores N one-step candidates with FQL's own critic.",
+        f"Regenerate: `python examples/sorl/study.py baselines --runs {args.runs} --out {args.out} "
+        f"--num-samples {' '.join(map(str, args.num_samples))} --jobs 2`.",
+    ])
+    paths = write_seed_report(cells, args.out, series_keys=["variant", "num_samples"], prefix="baselines",
+                              title="SORL, FQL and BC at the embedded default's budget", notes=notes)
     print(paths["markdown"].read_text())
 
 
@@ -178,8 +220,12 @@ def main(argv: list[str] | None = None) -> None:
     fid.add_argument("--runs", type=Path, default=Path("runs/fidelity"))
     fid.add_argument("--out", type=Path, default=Path("docs/results/fidelity"))
     fid.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    fid.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
+    fid.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=list(FIDELITY))
     fid.add_argument("--authors", type=Path, default=Path("runs/authors"), help="the `authors` runs' CSVs")
+    ba = sub.add_parser("baselines", help="SORL, BC and FQL over seeds, on the same data and budget")
+    ba.add_argument("--runs", type=Path, default=Path("runs/baselines"))
+    ba.add_argument("--out", type=Path, default=Path("docs/results/baselines"))
+    ba.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     au = sub.add_parser("authors", help="the authors' JAX code over seeds, on the same data and budget")
     au.add_argument("--python", type=Path, required=True, help="an interpreter with JAX, Flax, optax, ogbench")
     au.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
@@ -189,12 +235,12 @@ def main(argv: list[str] | None = None) -> None:
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
-    for p in (fid, ck, au):
+    for p in (fid, ba, ck, au):
         p.add_argument("--jobs", type=int, default=1)
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     args = parser.parse_args(argv)
-    {"fidelity": fidelity, "checkpoints": checkpoints, "authors": authors}[args.study](args)
+    {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors}[args.study](args)
 
 
 if __name__ == "__main__":

@@ -52,17 +52,19 @@ def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
     """
     overrides = expand_task_overrides(overrides)
     plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
-    with _store_groups_hidden(plain_keys), initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+    groups = {path.name for path in CONF.iterdir() if path.is_dir()}
+    with _store_groups_hidden(plain_keys | groups), initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
 
 
 @contextlib.contextmanager
 def _store_groups_hidden(names: set[str]) -> Iterator[None]:
-    """Hide Hydra ConfigStore groups named like plain config keys while composing.
+    """Hide Hydra ConfigStore groups named like plain config keys or like ``conf/``'s own groups while composing.
 
-    Once a test imported ``torchrl_sorl.algorithms.configs``, TorchRL's groups (``checkpoint``, ``env``, ...) are
-    in this process's ConfigStore and ``checkpoint=<path>`` (``conf/evaluate.yaml``'s key) would be read as a
-    group choice. The scripts run in their own processes, where that cannot happen.
+    Once a test imported ``torchrl_sorl.algorithms.configs``, TorchRL's groups (``checkpoint``, ``env``, ``loss``,
+    ...) are in this process's ConfigStore: ``checkpoint=<path>`` (``conf/evaluate.yaml``'s key) would be read as
+    a group choice, and ``conf/loss/sorl.yaml`` would be merged with the stored ``loss/sorl`` dataclass as its
+    schema. The scripts run in their own processes, where that cannot happen (they never import those configs).
     """
     repo = ConfigStore.instance().repo
     hidden = {name: repo.pop(name) for name in names if name in repo}

@@ -28,7 +28,7 @@ from torchrl_sorl.modules.ensemble import (
 )
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 
-__all__ = ["ShortcutActor", "BestOfNActor", "validate_num_steps"]
+__all__ = ["ShortcutActor", "BestOfNActor", "select_best", "validate_num_steps"]
 
 _MODEL_LOW, _MODEL_HIGH = -1.0, 1.0
 _DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
@@ -49,6 +49,19 @@ def validate_num_steps(num_steps: int) -> int:
             f"for; got {num_steps}."
         )
     return num_steps
+
+
+def select_best(candidates: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The highest-valued of N candidates per state: ``[N, *B, A]``, ``[N, *B]`` -> ``[*B, A]``, ``[*B, 1]``.
+
+    Examples:
+        >>> action, value = select_best(torch.tensor([[[0.0]], [[1.0]]]), torch.tensor([[2.0], [5.0]]))
+        >>> action, value
+        (tensor([[1.]]), tensor([[5.]]))
+    """
+    best = values.argmax(0)
+    index = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
+    return candidates.gather(0, index).squeeze(0), values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1)
 
 
 def _leaf_action_spec(spec: TensorSpec | None, action_key: NestedKey) -> TensorSpec | None:
@@ -368,10 +381,9 @@ class BestOfNActor(TensorDictModuleBase):
         obs_n = observation.expand(self.num_samples, *observation.shape)
         candidates = self.actor.sample(obs_n, num_steps=num_steps, noise=noise)
         values = self.score(tensordict, candidates, num_steps)
-        best = values.argmax(0)
-        index = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
-        tensordict.set(self.action_key, candidates.gather(0, index).squeeze(0))
-        tensordict.set(self.chosen_action_value_key, values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1))
+        action, value = select_best(candidates, values)
+        tensordict.set(self.action_key, action)
+        tensordict.set(self.chosen_action_value_key, value)
         if self.return_all_values:
             tensordict.set(self.action_value_key, values.movedim(0, -1))
         return tensordict

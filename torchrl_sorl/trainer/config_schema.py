@@ -120,16 +120,7 @@ TRAIN = {
     "resume": BOOLEAN,
     "overwrite": BOOLEAN,
     "output_dir": STRING,
-    "loss.discount": number(0, 1),
-    "loss.q_agg": choice("mean", "min"),
-    "loss.q_loss_coef": number(0),
-    "loss.bc_flow_coef": number(0),
-    "loss.consistency_coef": number(0),
-    "loss.denoise_timesteps": power_of_two(2),
-    "loss.max_k_backprop": power_of_two(),
-    "loss.normalize_q_loss": BOOLEAN,
-    "loss.detach_next_action": BOOLEAN,
-    "loss.num_qvalue_nets": POSITIVE,
+    "loss.name": choice("sorl", "fql"),
     "optim.lr": number(0, low_open=True),
     "optim.grad_clip_norm": nullable(number(0, low_open=True)),
     "optim.tau": number(0, 1, low_open=True),
@@ -173,6 +164,30 @@ TRAIN = {
     "task.generate.max_episode_steps": optional(nullable(POSITIVE)),
     "task.generate.seed": optional(integer(0)),
     "task.generate.num_workers": optional(POSITIVE),
+}
+
+#: The ``loss`` block's keys, by ``loss.name`` (conf/loss/<name>.yaml).
+LOSSES = {
+    "sorl": {
+        "loss.discount": number(0, 1),
+        "loss.q_agg": choice("mean", "min"),
+        "loss.q_loss_coef": number(0),
+        "loss.bc_flow_coef": number(0),
+        "loss.consistency_coef": number(0),
+        "loss.denoise_timesteps": power_of_two(2),
+        "loss.max_k_backprop": power_of_two(),
+        "loss.normalize_q_loss": BOOLEAN,
+        "loss.detach_next_action": BOOLEAN,
+        "loss.num_qvalue_nets": POSITIVE,
+    },
+    "fql": {
+        "loss.discount": number(0, 1),
+        "loss.q_agg": choice("mean", "min"),
+        "loss.alpha": number(0),
+        "loss.flow_steps": POSITIVE,
+        "loss.normalize_q_loss": BOOLEAN,
+        "loss.num_qvalue_nets": POSITIVE,
+    },
 }
 
 EVALUATE = {
@@ -290,6 +305,21 @@ def _raise(problems: list[str], what: str) -> None:
         raise ConfigError(f"invalid {what} config ({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
 
 
+def _fql_problems(cfg: Mapping[str, Any]) -> list[str]:
+    """FQL acts in one step (M = 1 only) and has no compiled or fused update."""
+    problems = []
+    steps = {"eval.num_steps": cfg["eval"]["num_steps"], "eval.sweep.num_steps": cfg["eval"]["sweep"]["num_steps"]}
+    for key, value in steps.items():
+        if value not in (1, [1]):
+            problems.append(f"{key}={value!r}: loss=fql acts with its one-step policy, so M has no meaning; "
+                            "allowed: [1]")
+    fast = {f"compile.{k}": v for k, v in cfg["compile"].items() if k in ("enabled", "fused", "cudagraph") and v}
+    if cfg["compile"].get("precision", "fp32") != "fp32":
+        fast["compile.precision"] = cfg["compile"]["precision"]
+    problems += [f"{key}={value!r}: not available with loss=fql (allowed: false / fp32)" for key, value in fast.items()]
+    return problems
+
+
 def validate_train_config(cfg: Mapping[str, Any]) -> None:
     """Raise :class:`ConfigError` listing every problem of a composed training config (nothing is written).
 
@@ -298,10 +328,12 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
     ...
     torchrl_sorl.trainer.config_schema.ConfigError: invalid training config (...
     """
-    problems = _schema_problems(flatten(cfg), TRAIN)
+    name = (cfg.get("loss") or {}).get("name", "sorl")
+    problems = _schema_problems(flatten(cfg), {**TRAIN, **LOSSES.get(name, {})})
     if problems:  # the checks below read the values the schema has vetted
         _raise(problems, "training")
-    problems = [p for p in [_device_problem(cfg["device"])] if p]
+    problems = _fql_problems(cfg) if name == "fql" else []
+    problems += [p for p in [_device_problem(cfg["device"])] if p]
     if cfg["resume"] and cfg["overwrite"]:
         problems.append("resume=True and overwrite=True: allowed: at most one of them")
     backend = cfg["logger"]["backend"]

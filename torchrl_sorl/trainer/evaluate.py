@@ -1,4 +1,4 @@
-"""Standalone evaluation of a saved SORL checkpoint (``examples/sorl/evaluate.py``)."""
+"""Standalone evaluation of a saved SORL (or FQL) checkpoint (``examples/sorl/evaluate.py``)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from typing import Any
 
 from torchrl_sorl.checkpoint import load_checkpoint, parameter_shapes, verify_checkpoint
 from torchrl_sorl.evaluation import make_ogbench_env
-from torchrl_sorl.trainer.builders import build_loss
 from torchrl_sorl.trainer.config_schema import validate_evaluate_config
 from torchrl_sorl.trainer.loop import scaling_sweep
+from torchrl_sorl.trainer.methods import build_method_loss
 
 __all__ = ["evaluate_checkpoint"]
 
@@ -30,7 +30,7 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     train_cfg = state["config"]
     env = make_ogbench_env(train_cfg["task"]["name"], num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
-    loss = build_loss(obs_dim, env.action_spec_unbatched, train_cfg["network"], train_cfg["loss"])
+    loss = build_method_loss(obs_dim, env.action_spec_unbatched, train_cfg["network"], train_cfg["loss"])
     verify_checkpoint(state, {"parameter_shapes": parameter_shapes({"loss": loss})}, source=path)
     loss.load_state_dict(state["loss"])
     loss.to(cfg["device"])

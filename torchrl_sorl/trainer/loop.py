@@ -1,20 +1,19 @@
-"""The offline SORL training loop behind ``examples/sorl/train.py``.
+"""The offline training loop behind ``examples/sorl/train.py``: SORL, or FQL with ``loss=fql``.
 
-dataset -> replay buffer -> SORLLoss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation.
+dataset -> replay buffer -> loss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation. What depends on
+the method (loss, updater, acting policy) comes from :mod:`torchrl_sorl.trainer.methods`.
 Espinosa-Dice et al., arXiv 2505.22866.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModuleBase
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from tqdm import tqdm
 
@@ -30,19 +29,25 @@ from torchrl_sorl.checkpoint import (
     save_checkpoint,
 )
 from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_video
-from torchrl_sorl.modules import BestOfNActor
-from torchrl_sorl.objectives import SORLLoss
+from torchrl.objectives.common import LossModule
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import (
-    build_loss,
     check_dataset_matches_env,
     load_task_dataset,
     load_validation_dataset,
 )
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
+from torchrl_sorl.trainer.methods import (
+    acting_policy,
+    build_method_loss,
+    build_updater,
+    make_policy,
+    method_name,
+    policy_maker,
+    sweep_extra,
+)
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
-from torchrl_sorl.trainer.update import SORLUpdater
 from torchrl_sorl.trainer.validation import validation_losses
 
 __all__ = ["USER_ERRORS", "acting_policy", "evaluate_steps", "make_policy", "run_identity", "scaling_sweep", "train"]
@@ -54,29 +59,7 @@ log = logging.getLogger(__name__)
 USER_ERRORS = (ConfigError, CheckpointError, CheckpointMismatchError)
 
 
-def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
-    """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
-
-    This sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards.
-
-    Examples:
-        >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
-    """
-    actor = loss.actor_network
-    actor.num_steps = num_steps
-    if num_samples == 1:
-        return actor
-    return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
-
-
-@contextlib.contextmanager
-def acting_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> Iterator[TensorDictModuleBase]:
-    """:func:`make_policy` for the duration of a ``with`` block; the actor's training step count is restored."""
-    with loss.actor_network.steps(loss.actor_network.num_steps):
-        yield make_policy(loss, num_steps, num_samples)
-
-
-def run_identity(cfg: Mapping[str, Any], loss: SORLLoss, data_fingerprint: str) -> dict[str, Any]:
+def run_identity(cfg: Mapping[str, Any], loss: LossModule, data_fingerprint: str) -> dict[str, Any]:
     """What a checkpoint must match to be resumed or evaluated: task, dataset and parameter shapes."""
     return {
         "task": cfg["task"]["name"],
@@ -100,7 +83,7 @@ def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None
             logger.log_scalar(name, float(value), step=step)
 
 
-def evaluate_steps(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
+def evaluate_steps(loss: LossModule, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
     """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
 
     ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
@@ -121,7 +104,7 @@ def _as_list(value: Any) -> list:
     return list(value) if isinstance(value, (list, tuple)) else [value]
 
 
-def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, record: Mapping,
+def _save(path_dir: Path, step: int, loss: LossModule, updater: Any, cfg: Mapping, record: Mapping,
           keep_last: int) -> Path:
     path = save_checkpoint(
         checkpoint_path(path_dir, step),
@@ -171,13 +154,8 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
         log.warning("optim.batch_size=%d exceeds the dataset's %d transitions: batches repeat transitions",
                     int(optim["batch_size"]), len(buffer))
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
-    loss = build_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
-    updater = SORLUpdater(
-        loss, lr=float(optim["lr"]), grad_clip_norm=optim["grad_clip_norm"], tau=float(optim["tau"]),
-        optimizer=optim["optimizer"], compile=bool(cfg["compile"]["enabled"]),
-        fused=bool(cfg["compile"].get("fused", False)), precision=cfg["compile"].get("precision", "fp32"),
-        cudagraph=bool(cfg["compile"].get("cudagraph", False)),
-    )
+    loss = build_method_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
+    updater = build_updater(loss, optim, cfg["compile"])
     identity = run_identity(cfg, loss, fingerprint)
     start_step, resumes = resume_run(ckpt_dir, cfg, loss, updater, identity) if cfg["resume"] else (0, [])
     record = {**identity, "resumes": resumes}
@@ -190,7 +168,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     keep_last = int(cfg["checkpoint"]["keep_last"])
     eval_metrics: dict[str, float] = {}
     val_metrics: dict[str, float] = {}
-    progress = tqdm(range(start_step, total), initial=start_step, total=total, desc="SORL",
+    progress = tqdm(range(start_step, total), initial=start_step, total=total, desc=method_name(cfg["loss"]).upper(),
                     disable=not cfg["logger"].get("progress", True))
     window_start, window_steps = time.perf_counter(), 0
     for step in progress:
@@ -204,7 +182,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
             scalars = {k: float(v) for k, v in metrics.items()}
             scalars["time/updates_per_s"] = rate
             _log(logger, scalars, done)
-            progress.set_postfix(q=f"{scalars['critic/q_data_mean']:.2f}", ups=f"{rate:.1f}")
+            progress.set_postfix(critic=f"{scalars['critic/loss']:.3f}", ups=f"{rate:.1f}")
             window_start, window_steps = time.perf_counter(), 0
         if val_buffer is not None and done % val_every == 0:
             val_metrics = validation_losses(loss, val_buffer, seed=seed, step=done)
@@ -233,7 +211,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     return summary
 
 
-def _video(loss: SORLLoss, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
+def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
     """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
     render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
     num_steps = int(_as_list(cfg["eval"]["num_steps"])[-1])
@@ -243,16 +221,14 @@ def _video(loss: SORLLoss, cfg: Mapping[str, Any], path: Path, seed: int) -> Pat
     return written
 
 
-def scaling_sweep(loss: SORLLoss, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
+def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
                   cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
     """Steps x best-of-N sweep of the trained policy; CSV, markdown table and plots in ``out_dir``."""
-    with loss.actor_network.steps(loss.actor_network.num_steps):  # restored after the sweep
+    with policy_maker(loss) as make:
         rows = run_scaling_sweep(
-            lambda m, n: make_policy(loss, m, n), env,
+            make, env,
             num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
-            num_episodes=int(sweep["num_episodes"]), seed=seed,
-            extra={"max_k_backprop": int(cfg["loss"]["max_k_backprop"]),
-                   "q_loss_coef": float(cfg["loss"]["q_loss_coef"])},
+            num_episodes=int(sweep["num_episodes"]), seed=seed, extra=sweep_extra(cfg["loss"]),
         )
-    report = write_scaling_report(rows, out_dir, title=f"SORL on {cfg['task']['name']}")
+    report = write_scaling_report(rows, out_dir, title=f"{method_name(cfg['loss']).upper()} on {cfg['task']['name']}")
     return rows, report

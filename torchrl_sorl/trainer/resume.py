@@ -14,8 +14,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from torchrl.objectives.common import LossModule
+
 from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state
-from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
 
 __all__ = ["FIXED", "ResumeError", "config_changes", "resume_run", "with_learning_rate"]
@@ -23,7 +24,8 @@ __all__ = ["FIXED", "ResumeError", "config_changes", "resume_run", "with_learnin
 log = logging.getLogger(__name__)
 
 #: Settings (a key, or a group ending in ".") that cannot change on resume.
-FIXED = ("seed", "task.name", "network.", "loss.num_qvalue_nets", "loss.denoise_timesteps", "optim.optimizer")
+FIXED = ("seed", "task.name", "network.", "loss.name", "loss.num_qvalue_nets", "loss.denoise_timesteps",
+         "optim.optimizer")
 #: Where and how a run was started, not what it is.
 IGNORED = ("resume", "overwrite", "output_dir")
 #: Stands for a key that one of the two configs does not have.
@@ -89,12 +91,12 @@ def with_learning_rate(optimizer_state: Any, lr: float) -> Any:
     return out
 
 
-def _config_buffers(loss: SORLLoss) -> dict[str, Any]:
+def _config_buffers(loss: LossModule) -> dict[str, Any]:
     """The loss's buffers that hold settings rather than learned values (the value estimator's ``gamma``)."""
     return {key: value for key, value in loss.state_dict().items() if key.startswith("_value_estimator.")}
 
 
-def resume_run(ckpt_dir: Path, cfg: Mapping[str, Any], loss: SORLLoss, updater: Any,
+def resume_run(ckpt_dir: Path, cfg: Mapping[str, Any], loss: LossModule, updater: Any,
                identity: Mapping[str, Any]) -> tuple[int, list[dict]]:
     """Restore the latest checkpoint of ``ckpt_dir`` into ``loss``, ``updater`` and the global RNGs.
 
