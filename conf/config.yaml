@@ -9,6 +9,7 @@ defaults:
   - loss: sorl       # SORL (conf/loss/sorl.yaml); loss=fql trains FQL instead (conf/loss/fql.yaml); before ogbench,
                      # so that an environment's settings (discount, q_agg, ...) override the loss's defaults
   - ogbench: default
+  - optional loss_env@_global_: ${loss}/${ogbench}   # an environment's settings for one loss (conf/loss_env/)
 
 seed: 0
 device: cpu

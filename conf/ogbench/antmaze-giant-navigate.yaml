@@ -11,4 +11,3 @@ task:
 loss:
   discount: 0.995
   q_agg: min
-  q_loss_coef: 500.0

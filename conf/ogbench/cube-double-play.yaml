@@ -12,4 +12,3 @@ task:
 loss:
   discount: 0.99
   q_agg: mean
-  q_loss_coef: 50.0

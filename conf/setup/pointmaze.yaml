@@ -1,6 +1,7 @@
 # @package _global_
 # Shared by OGBench's 4 pointmaze environments (not in the SORL paper): data generated here with OGBench's
-# oracle-subgoal procedure, the reference networks, the reference defaults (discount 0.99, q_agg mean).
+# oracle-subgoal procedure, the reference networks, the reference defaults (discount 0.99, q_agg mean; SORL's
+# q_loss_coef 100, FQL's alpha 10: the losses' own defaults).
 defaults:
   - override /network: reference
 
@@ -17,4 +18,3 @@ task:
 loss:
   discount: 0.99
   q_agg: mean
-  q_loss_coef: 100.0
