@@ -19,8 +19,12 @@ CONF = ROOT / "conf"
 SCRIPT_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
-def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12) -> list[str]:
-    """A run of ``steps`` updates on 2 generated pointmaze episodes, with 16-unit networks and 1-episode evals."""
+def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12, loss: str = "sorl") -> list[str]:
+    """A run of ``steps`` updates on 2 generated pointmaze episodes, with 16-unit networks and 1-episode evals.
+
+    ``loss="fql"`` trains FQL, evaluated at M = 1 only (its one-step policy)."""
+    if loss == "fql":
+        return ["loss=fql", *tiny_overrides(data_dir, out_dir, steps), "eval.num_steps=[1]", "eval.sweep.num_steps=[1]"]
     return [
         f"output_dir={out_dir}",
         f"task.dataset_dir={data_dir}",

@@ -23,7 +23,8 @@ from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.evaluation import ogbench_env_id
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 
-__all__ = ["ConfigError", "flatten", "validate_evaluate_config", "validate_train_config", "writable_dir_problem"]
+__all__ = ["ConfigError", "flatten", "one_step_problem", "validate_evaluate_config", "validate_train_config",
+           "writable_dir_problem"]
 
 
 class ConfigError(ValueError):
@@ -305,14 +306,21 @@ def _raise(problems: list[str], what: str) -> None:
         raise ConfigError(f"invalid {what} config ({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
 
 
+def one_step_problem(key: str, value: Any) -> str | None:
+    """Why ``value`` is not a step count FQL accepts (only M = 1: it acts with its one-step policy), or ``None``.
+
+    >>> one_step_problem("eval.sweep.num_steps", [1]) is None, one_step_problem("eval.num_steps", [1, 2])
+    (True, "eval.num_steps=[1, 2]: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]")
+    """
+    if value in (1, [1]):
+        return None
+    return f"{key}={value!r}: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]"
+
+
 def _fql_problems(cfg: Mapping[str, Any]) -> list[str]:
     """FQL acts in one step (M = 1 only) and has no compiled or fused update."""
-    problems = []
     steps = {"eval.num_steps": cfg["eval"]["num_steps"], "eval.sweep.num_steps": cfg["eval"]["sweep"]["num_steps"]}
-    for key, value in steps.items():
-        if value not in (1, [1]):
-            problems.append(f"{key}={value!r}: loss=fql acts with its one-step policy, so M has no meaning; "
-                            "allowed: [1]")
+    problems = [p for p in (one_step_problem(key, value) for key, value in steps.items()) if p]
     fast = {f"compile.{k}": v for k, v in cfg["compile"].items() if k in ("enabled", "fused", "cudagraph") and v}
     if cfg["compile"].get("precision", "fp32") != "fp32":
         fast["compile.precision"] = cfg["compile"]["precision"]

@@ -8,9 +8,9 @@ from typing import Any
 
 from torchrl_sorl.checkpoint import load_checkpoint, parameter_shapes, verify_checkpoint
 from torchrl_sorl.evaluation import make_ogbench_env
-from torchrl_sorl.trainer.config_schema import validate_evaluate_config
+from torchrl_sorl.trainer.config_schema import ConfigError, one_step_problem, validate_evaluate_config
 from torchrl_sorl.trainer.loop import scaling_sweep
-from torchrl_sorl.trainer.methods import build_method_loss
+from torchrl_sorl.trainer.methods import build_method_loss, method_name
 
 __all__ = ["evaluate_checkpoint"]
 
@@ -28,6 +28,10 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     path = Path(cfg["checkpoint"])
     state = load_checkpoint(path)
     train_cfg = state["config"]
+    if method_name(train_cfg["loss"]) == "fql":
+        problem = one_step_problem("sweep.num_steps", cfg["sweep"]["num_steps"])
+        if problem:
+            raise ConfigError(f"invalid evaluation config (1 problem(s)):\n  {problem} (the checkpoint is FQL's)")
     env = make_ogbench_env(train_cfg["task"]["name"], num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
     loss = build_method_loss(obs_dim, env.action_spec_unbatched, train_cfg["network"], train_cfg["loss"])

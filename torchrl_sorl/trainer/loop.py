@@ -72,7 +72,7 @@ def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
     backend = cfg["logger"]["backend"]
     if not backend:
         return None
-    exp_name = cfg["logger"].get("exp_name") or generate_exp_name("SORL", cfg["task"]["name"])
+    exp_name = cfg["logger"].get("exp_name") or generate_exp_name(method_name(cfg["loss"]).upper(), cfg["task"]["name"])
     kwargs = {"project": cfg["logger"]["project_name"]} if backend == "wandb" else {}
     return get_logger(backend, logger_name=str(out_dir / "logs"), experiment_name=exp_name, **kwargs)
 
