@@ -1,11 +1,12 @@
 """Train SORL with TorchRL's trainer and configs (``loss=sorl trainer=sorl``); ``resume=<checkpoints dir>`` continues.
 
     python examples/torchrl_native/train_sorl.py trainer.offline_steps=20000 trainer.total_frames=10000
+    python examples/torchrl_native/train_sorl.py --config-name fql     # FQL: TorchRL's loss=fql trainer=fql
 """
 import hydra
 from torchrl.trainers.algorithms.configs import instantiate_trainer
 
-import torchrl_sorl.algorithms.configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench)
+import torchrl_sorl.algorithms.configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")

@@ -88,9 +88,9 @@ def _tiny(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
     ]
 
 
-def _compose(overrides: list[str]):
+def _compose(overrides: list[str], config_name: str = "config"):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name="config", overrides=overrides)
+        return compose(config_name=config_name, overrides=overrides)
 
 
 def test_sorl_configs_compose_with_torchrl_groups(tmp_path):
@@ -116,6 +116,59 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     assert (resumed / "logs/sorl/scalars/eval/M2/success_rate.csv").is_file()
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
     cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
+    trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])
+    assert trainer.completed_steps == 4
+    trainer.train()
+    expected = _loss_params(straight / "checkpoints/checkpoint-000000000008")
+    found = _loss_params(resumed / "checkpoints/checkpoint-000000000008")
+    assert expected.keys() == found.keys()
+    for key in expected:
+        assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+
+
+# TorchRL 0.15's own FQLTrainer warns at construction (its base class names SACTrainer as experimental, its
+# optimizer hook stage is deprecated) and when its replay buffer is checkpointed; SORLTrainer avoids all three.
+TORCHRL_FQL_WARNINGS = ("ignore:SACTrainer is an experimental/prototype feature:UserWarning",
+                        "ignore:The 'optimizer' hook stage will be replaced:FutureWarning",
+                        "ignore:last_cursor is None:UserWarning")
+
+
+def _torchrl_fql_warnings_ignored(test):
+    for rule in TORCHRL_FQL_WARNINGS:
+        test = pytest.mark.filterwarnings(rule)(test)
+    return test
+
+
+def _tiny_fql(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
+    return [
+        f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate_episodes=2",
+        "dataset.generate_max_episode_steps=60", "dataset.generate_workers=1", "dataset.batch_size=32",
+        "hidden_sizes=[16]", f"trainer.offline_steps={offline_steps}", "trainer.save_trainer_interval=4",
+        "trainer.log_interval=2", "trainer.hooks.0.interval=4", "trainer.hooks.0.num_episodes=1",
+        "env.max_episode_steps=20",
+    ]
+
+
+@_torchrl_fql_warnings_ignored
+def test_fql_configs_are_torchrl_s_own_loss_and_trainer(tmp_path):
+    cfg = _compose(_tiny_fql(tmp_path, tmp_path / "run", 3), config_name="fql")
+    assert cfg.loss._target_ == "torchrl.trainers.algorithms.configs.objectives.make_fql_loss"
+    assert cfg.trainer._target_ == "torchrl.trainers.algorithms.configs.trainers.make_fql_trainer"
+    assert (cfg.obs_dim, cfg.action_dim) == (2, 2)  # ${ogbench_dim:...} reads the task's env
+    trainer = instantiate_trainer(cfg)
+    assert type(trainer.loss_module).__name__ == "FQLLoss" and trainer.loss_module.alpha == 10.0
+
+
+@_torchrl_fql_warnings_ignored
+def test_fql_script_trains_evaluates_and_its_run_resumes_exactly(tmp_path):
+    """The same ten-line script with ``--config-name fql``: 4 updates, resumed to 8 == 8 straight (bit-identical)."""
+    data, resumed, straight = tmp_path / "data", tmp_path / "resumed", tmp_path / "straight"
+    done = subprocess.run([sys.executable, str(SCRIPT), "--config-name", "fql", *_tiny_fql(data, resumed, 4)],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (resumed / "logs/fql/scalars/eval/M1/success_rate.csv").is_file()
+    instantiate_trainer(_compose(_tiny_fql(data, straight, 8), config_name="fql")).train()
+    cfg = _compose([*_tiny_fql(data, resumed, 8), f"resume={resumed / 'checkpoints'}"], config_name="fql")
     trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])
     assert trainer.completed_steps == 4
     trainer.train()

@@ -5,8 +5,10 @@
 ``replay_buffer=ogbench`` (an OGBench dataset, generated locally once if allowed) and ``env=ogbench`` (the
 task's simulator, for evaluation and online collection). They compose with TorchRL's ``optimizer``,
 ``logger``, ``collector``, ``checkpoint`` and ``checkpoint_rotation`` groups, and
-:func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` builds (or resumes) the trainer, as for
-TorchRL's ``fql``. Espinosa-Dice et al., arXiv 2505.22866.
+:func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` builds (or resumes) the trainer. For FQL,
+TorchRL's own ``loss=fql`` and ``trainer=fql`` take ``model=fql_flow`` / ``model=fql_actor`` /
+``model=fql_critic`` (:class:`FQLNetworkConfig`, sized with the ``${ogbench_dim:<task>,<key>}`` resolver) and
+the same dataset and evaluation. Espinosa-Dice et al., arXiv 2505.22866.
 
 Examples:
     >>> from hydra.core.config_store import ConfigStore
@@ -22,7 +24,7 @@ from typing import Any
 
 import torch
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
 from torch import nn
 from torchrl.collectors import BaseCollector
 from torchrl.data import Bounded, ReplayBuffer
@@ -34,23 +36,27 @@ from torchrl.trainers.algorithms.configs.trainers import TrainerConfig, _registe
 
 from torchrl_sorl.algorithms.hooks import OnlineEpisodeLogger, SORLEvaluationHook
 from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
+from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flow
 from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import load_task_dataset
 
 __all__ = [
+    "FQLNetworkConfig",
     "OGBenchDatasetConfig",
     "OGBenchEnvConfig",
     "SORLCriticConfig",
     "SORLLossConfig",
     "SORLTrainerConfig",
     "ShortcutActorConfig",
+    "make_fql_network",
     "make_ogbench_dataset",
     "make_ogbench_training_env",
     "make_shortcut_actor",
     "make_sorl_loss",
     "make_sorl_trainer",
+    "ogbench_dim",
 ]
 
 _REFERENCE_HIDDEN = [512, 512, 512, 512]
@@ -346,6 +352,66 @@ def make_sorl_trainer(
     return trainer
 
 
+@dataclass
+class FQLNetworkConfig(ConfigBase):
+    """One of FQL's networks for TorchRL's ``loss=fql`` (``FQLLossConfig``): ``model=fql_flow`` (the BC flow),
+    ``model=fql_actor`` (the one-step policy) or ``model=fql_critic`` (the critic ensemble), as
+    :func:`make_fql_network` builds them. ``seed`` makes the initialisation repeatable (each part its own stream);
+    ``obs_dim``/``action_dim`` can come from the task with ``${ogbench_dim:<task>,observation|action}``."""
+
+    part: str = MISSING
+    obs_dim: int = MISSING
+    action_dim: int = MISSING
+    hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
+    layer_norm: bool = False
+    num_steps: int | None = None
+    num_qvalue_nets: int | None = None
+    seed: int | None = None
+    _target_: str = "torchrl_sorl.algorithms.configs.make_fql_network"
+
+    def __post_init__(self) -> None:
+        """Nothing to check before instantiation."""
+
+
+#: The builder of each FQL network part and the offset of its seed.
+_FQL_PARTS = {"flow": (make_fql_flow, 0), "actor": (make_fql_actor, 1), "critic": (make_fql_critic, 2)}
+
+
+def make_fql_network(*, part: str, seed: int | None = None, num_steps: int | None = None,
+                     num_qvalue_nets: int | None = None, **kwargs: Any) -> nn.Module | list[nn.Module]:
+    """``make_fql_flow`` / ``make_fql_actor`` / ``make_fql_critic`` by ``part``, initialised from ``seed`` (+0/1/2)
+    without moving the global torch RNG.
+
+    >>> make_fql_network(part="flow", obs_dim=3, action_dim=2, hidden_sizes=[8], num_steps=4, seed=0).module.num_steps
+    4
+    """
+    if part not in _FQL_PARTS:
+        raise ValueError(f"part must be one of {sorted(_FQL_PARTS)}, got {part!r}.")
+    builder, offset = _FQL_PARTS[part]
+    options = {"flow": {"num_steps": num_steps}, "critic": {"num_qvalue_nets": num_qvalue_nets}}.get(part, {})
+    extra = {key: value for key, value in options.items() if value is not None}  # else the builder's default
+    if seed is None:
+        return builder(**kwargs, **extra)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed + offset)
+        return builder(**kwargs, **extra)
+
+
+@functools.cache
+def ogbench_dim(task: str, key: str) -> int:
+    """The width of an OGBench task's ``observation`` or ``action`` (the ``${ogbench_dim:<task>,<key>}`` resolver).
+
+    >>> ogbench_dim("pointmaze-medium-navigate-singletask-task3-v0", "observation")
+    2
+    """
+    env = make_ogbench_env(task)
+    try:
+        spec = env.action_spec_unbatched if key == "action" else env.observation_spec_unbatched[key]
+        return int(spec.shape[-1])
+    finally:
+        env.close()
+
+
 def _register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(group="model", name="sorl_actor", node=ShortcutActorConfig)
@@ -354,6 +420,10 @@ def _register_configs() -> None:
     cs.store(group="replay_buffer", name="ogbench", node=OGBenchDatasetConfig)
     cs.store(group="env", name="ogbench", node=OGBenchEnvConfig)
     cs.store(group="trainer", name="sorl", node=SORLTrainerConfig)
+    for part in _FQL_PARTS:
+        cs.store(group="model", name=f"fql_{part}", node=FQLNetworkConfig(part=part, layer_norm=part == "critic"))
+    if not OmegaConf.has_resolver("ogbench_dim"):
+        OmegaConf.register_new_resolver("ogbench_dim", ogbench_dim)
 
 
 _register_configs()

@@ -8,12 +8,13 @@ a critic ensemble. This module builds the loss with the reference's networks, pe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
+from torchrl.modules import FlowMatchingPolicy, OneStepPolicy, ValueOperator
 from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_sorl.modules.actors import select_best
@@ -21,18 +22,54 @@ from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_va
 from torchrl_sorl.modules.networks import MLP, make_sorl_critic
 from torchrl_sorl.trainer.update import OPTIMIZER_MODES, _trainable, clip_global_norm_
 
-__all__ = ["FQLBestOfN", "FQLUpdater", "fql_loss_terms", "fql_policy", "make_fql_loss"]
+__all__ = ["FQLBestOfN", "FQLUpdater", "fql_loss_terms", "fql_policy", "make_fql_actor", "make_fql_critic",
+           "make_fql_flow", "make_fql_loss"]
+
+REFERENCE_HIDDEN = (512, 512, 512, 512)
 
 #: The three networks of an FQL loss, by the names of their parameter containers.
 NETWORKS = ("flow_policy", "actor_network", "qvalue_network")
+
+
+def make_fql_flow(obs_dim: int, action_dim: int, *, hidden_sizes: Sequence[int] = REFERENCE_HIDDEN,
+                  layer_norm: bool = False, num_steps: int = 10) -> FlowMatchingPolicy:
+    """The BC flow ``v(obs, x_t, t)``: an MLP (GELU, tanh form, as Flax's) integrated in ``num_steps`` Euler steps.
+
+    >>> make_fql_flow(3, 2, hidden_sizes=(8,)).module.num_steps
+    10
+    """
+    mlp = MLP(obs_dim + action_dim + 1, action_dim, hidden_sizes=tuple(hidden_sizes), layer_norm=layer_norm)
+    return FlowMatchingPolicy(mlp, action_dim, num_steps=num_steps)
+
+
+def make_fql_actor(obs_dim: int, action_dim: int, *, hidden_sizes: Sequence[int] = REFERENCE_HIDDEN,
+                   layer_norm: bool = False) -> OneStepPolicy:
+    """The one-step policy ``mu(obs, z)``, an MLP like the flow's; actions clipped to [-1, 1].
+
+    >>> make_fql_actor(3, 2, hidden_sizes=(8,)).in_keys
+    ['observation', 'noise']
+    """
+    mlp = MLP(obs_dim + action_dim, action_dim, hidden_sizes=tuple(hidden_sizes), layer_norm=layer_norm)
+    return OneStepPolicy(mlp, action_dim)
+
+
+def make_fql_critic(obs_dim: int, action_dim: int, *, num_qvalue_nets: int = 2,
+                    hidden_sizes: Sequence[int] = REFERENCE_HIDDEN, layer_norm: bool = True) -> list[ValueOperator]:
+    """``num_qvalue_nets`` critics on ``[obs, action]``, LayerNorm after each GELU: SORL's critic without ``k``.
+
+    >>> len(make_fql_critic(3, 2, hidden_sizes=(8,)))
+    2
+    """
+    return make_sorl_critic(obs_dim, action_dim, num_qvalue_nets=num_qvalue_nets, hidden_sizes=tuple(hidden_sizes),
+                            layer_norm=layer_norm, step_conditioned=False)
 
 
 def make_fql_loss(
     obs_dim: int,
     action_dim: int,
     *,
-    actor_hidden: tuple[int, ...] = (512, 512, 512, 512),
-    critic_hidden: tuple[int, ...] = (512, 512, 512, 512),
+    actor_hidden: Sequence[int] = REFERENCE_HIDDEN,
+    critic_hidden: Sequence[int] = REFERENCE_HIDDEN,
     actor_layer_norm: bool = False,
     critic_layer_norm: bool = True,
     num_qvalue_nets: int = 2,
@@ -44,24 +81,20 @@ def make_fql_loss(
 ) -> FQLLoss:
     """TorchRL's ``FQLLoss`` with the reference's networks and defaults, and a TD(0) estimator at ``discount``.
 
-    Flow BC policy ``v(obs, x_t, t)`` and one-step policy ``mu(obs, z)``: MLPs (GELU, tanh form, as Flax's), no
-    LayerNorm; critics: ``num_qvalue_nets`` MLPs on ``[obs, action]`` with LayerNorm after each GELU (the same
-    :class:`~torchrl_sorl.modules.MLP` as SORL's, Glorot-uniform init). Actions in [-1, 1].
+    The flow (:func:`make_fql_flow`) and the one-step policy (:func:`make_fql_actor`) are ``actor_hidden`` MLPs,
+    the critics (:func:`make_fql_critic`) ``critic_hidden`` ones; the same :class:`~torchrl_sorl.modules.MLP` as
+    SORL's (Glorot-uniform init, zero biases). Actions in [-1, 1].
 
     Examples:
         >>> loss = make_fql_loss(3, 2, actor_hidden=(8,), critic_hidden=(8,), alpha=300.0)
         >>> loss.alpha, loss.flow_policy.module.num_steps, loss.qvalue_network.in_keys
         (300.0, 10, ['observation', 'action'])
     """
-    flow = FlowMatchingPolicy(
-        MLP(obs_dim + action_dim + 1, action_dim, hidden_sizes=actor_hidden, layer_norm=actor_layer_norm),
-        action_dim, num_steps=flow_steps,
-    )
-    actor = OneStepPolicy(
-        MLP(obs_dim + action_dim, action_dim, hidden_sizes=actor_hidden, layer_norm=actor_layer_norm), action_dim
-    )
-    critics = make_sorl_critic(obs_dim, action_dim, num_qvalue_nets=num_qvalue_nets, hidden_sizes=critic_hidden,
-                               layer_norm=critic_layer_norm, step_conditioned=False)
+    flow = make_fql_flow(obs_dim, action_dim, hidden_sizes=actor_hidden, layer_norm=actor_layer_norm,
+                         num_steps=flow_steps)
+    actor = make_fql_actor(obs_dim, action_dim, hidden_sizes=actor_hidden, layer_norm=actor_layer_norm)
+    critics = make_fql_critic(obs_dim, action_dim, num_qvalue_nets=num_qvalue_nets, hidden_sizes=critic_hidden,
+                              layer_norm=critic_layer_norm)
     loss = FQLLoss(flow, actor, critics, num_qvalue_nets=num_qvalue_nets, alpha=alpha, q_aggregation=q_agg,
                    normalize_q_loss=normalize_q_loss)
     return loss.make_value_estimator(gamma=discount)

@@ -8,7 +8,11 @@ from typing import Any
 
 from torchrl_sorl.checkpoint import load_checkpoint, parameter_shapes, verify_checkpoint
 from torchrl_sorl.evaluation import make_ogbench_env
-from torchrl_sorl.trainer.config_schema import ConfigError, one_step_problem, validate_evaluate_config
+from torchrl_sorl.trainer.config_schema import (
+    ConfigError,
+    one_step_problem,
+    validate_evaluate_config,
+)
 from torchrl_sorl.trainer.loop import scaling_sweep
 from torchrl_sorl.trainer.methods import build_method_loss, method_name
 

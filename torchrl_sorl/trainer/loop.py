@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.objectives.common import LossModule
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from tqdm import tqdm
 
@@ -29,7 +30,6 @@ from torchrl_sorl.checkpoint import (
     save_checkpoint,
 )
 from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_video
-from torchrl.objectives.common import LossModule
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
