@@ -88,6 +88,7 @@ nav:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
       - "Matched-budget study: optimiser modes, BC, authors": results/fidelity/fidelity.md
+      - "SORL, FQL and BC at the default's budget": results/baselines/baselines.md
       - Success vs M along a long run: results/long_run/long_run.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md
       - Benchmarks: results/benchmarks.md
@@ -95,6 +96,7 @@ nav:
       - api/index.md
       - Modules and actors: api/modules.md
       - Losses: api/objectives.md
+      - Baselines (FQL): api/baselines.md
       - Data: api/data.md
       - Trainer: api/trainer.md
       - TorchRL trainer: api/algorithms.md

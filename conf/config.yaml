@@ -1,4 +1,4 @@
-# SORL offline training (examples/sorl/train.py). Reference defaults from SORL.md; the embedded default task
+# SORL offline training (examples/sorl/train.py; loss=fql trains FQL). Reference defaults from SORL.md; the embedded default task
 # (ogbench=default) is sized to learn on a 2-core CPU in about 15 minutes.
 # Pick a task with ogbench=<environment> task_id=<N> (conf/ogbench/: the paper's 8 environments, 4 pointmazes;
 # each sets its per-environment settings), or task=<environment>-singletask-task<N> (examples/sorl/train.py

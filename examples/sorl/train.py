@@ -1,10 +1,11 @@
-"""Train SORL offline on an OGBench task, evaluate it, and write the test-time scaling report.
+"""Train SORL (or FQL, ``loss=fql``) offline on an OGBench task, evaluate it, and write the test-time scaling report.
 
     python examples/sorl/train.py                                   # embedded default (CPU, ~15 min)
     python examples/sorl/train.py ogbench=cube-single-play task_id=2 seed=3
     python examples/sorl/train.py task=cube-single-play-singletask-task2 seed=3     # the same run
     python examples/sorl/train.py -m seed=0,1,2                     # multirun, local launcher
     python examples/sorl/train.py resume=true                       # continue from the last checkpoint
+    python examples/sorl/train.py loss=fql                          # FQL (TorchRL's FQLLoss), the same way
 
 Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut Models", arXiv 2505.22866.
 """
