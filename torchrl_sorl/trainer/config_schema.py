@@ -309,8 +309,10 @@ def _raise(problems: list[str], what: str) -> None:
 def one_step_problem(key: str, value: Any) -> str | None:
     """Why ``value`` is not a step count FQL accepts (only M = 1: it acts with its one-step policy), or ``None``.
 
-    >>> one_step_problem("eval.sweep.num_steps", [1]) is None, one_step_problem("eval.num_steps", [1, 2])
-    (True, "eval.num_steps=[1, 2]: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]")
+    >>> one_step_problem("eval.sweep.num_steps", [1]) is None
+    True
+    >>> one_step_problem("eval.num_steps", [1, 2])
+    'eval.num_steps=[1, 2]: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]'
     """
     if value in (1, [1]):
         return None
