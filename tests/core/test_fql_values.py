@@ -64,12 +64,17 @@ def _nets(loss: FQLLoss):
     return velocity, one_step, q
 
 
+def _term(name: str, seed: int, **loss_kwargs):
+    """``loss.<name>(batch)``'s value on a fresh tiny loss, the torch RNG then reset so the test redraws the same."""
+    loss, batch = _loss(**loss_kwargs), make_batch(n=7, seed=seed)
+    torch.manual_seed(seed)
+    value = getattr(loss, name)(batch)
+    torch.manual_seed(seed)
+    return value[0] if isinstance(value, tuple) else value, batch, _nets(loss), loss
+
+
 def test_flow_loss_is_continuous_time_flow_matching():
-    loss, batch = _loss(), make_batch(n=7)
-    velocity, _, _ = _nets(loss)
-    torch.manual_seed(0)
-    value = loss.flow_loss(batch)
-    torch.manual_seed(0)
+    value, batch, (velocity, _, _), _ = _term("flow_loss", 0)
     a, o = batch["action"], batch["observation"]
     x0 = torch.randn_like(a)
     t = torch.rand(7, 1)
@@ -79,11 +84,7 @@ def test_flow_loss_is_continuous_time_flow_matching():
 
 @pytest.mark.parametrize("normalize", [False, True])
 def test_actor_loss_is_distillation_to_ten_euler_steps_minus_mean_q(normalize):
-    loss, batch = _loss(normalize_q_loss=normalize), make_batch(n=7, seed=1)
-    velocity, one_step, q = _nets(loss)
-    torch.manual_seed(1)
-    value, _ = loss.actor_loss(batch)
-    torch.manual_seed(1)
+    value, batch, (velocity, one_step, q), _ = _term("actor_loss", 1, normalize_q_loss=normalize)
     o = batch["observation"]
     z = torch.randn(7, ACT)
     x = z
@@ -98,11 +99,7 @@ def test_actor_loss_is_distillation_to_ten_euler_steps_minus_mean_q(normalize):
 
 @pytest.mark.parametrize("q_agg", ["mean", "min"])
 def test_critic_loss_bootstraps_from_the_target_critics_at_the_one_step_action(q_agg):
-    loss, batch = _loss(q_aggregation=q_agg), make_batch(n=7, seed=2)
-    _, one_step, q = _nets(loss)
-    torch.manual_seed(2)
-    value, _ = loss.qvalue_loss(batch)
-    torch.manual_seed(2)
+    value, batch, (_, one_step, q), loss = _term("qvalue_loss", 2, q_aggregation=q_agg)
     o, a, o2 = batch["observation"], batch["action"], batch["next", "observation"]
     a2 = one_step(o2, torch.randn(7, ACT)).clamp(-1, 1)
     target = loss.target_qvalue_network_params.detach()

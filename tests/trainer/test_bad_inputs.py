@@ -72,11 +72,27 @@ BAD_TRAIN = [
 ]
 
 
-@pytest.mark.parametrize(("overrides", "match"), BAD_TRAIN, ids=[" ".join(o) for o, _ in BAD_TRAIN])
-def test_bad_config_fails_before_any_data_or_checkpoint(overrides, match, tmp_path):
+BAD_FQL = [  # with loss=fql (tiny_overrides(..., loss="fql"))
+    (["loss.alpha=-1"], r"loss.alpha=-1: allowed: a number >= 0"),
+    (["loss.flow_steps=0"], r"loss.flow_steps=0: allowed: an integer >= 1"),
+    (["loss.q_agg=max"], r"loss.q_agg='max': allowed: one of 'mean', 'min'"),
+    (["+loss.q_loss_coef=100"], r"loss.q_loss_coef: unknown key \(allowed here: .*loss.alpha"),
+    (["eval.sweep.num_steps=[1,2]"], r"eval.sweep.num_steps=\[1, 2\]: loss=fql acts with its one-step policy"),
+    (["eval.num_steps=4"], r"eval.num_steps=4: loss=fql acts with its one-step policy"),
+    (["compile.enabled=true"], r"compile.enabled=True: not available with loss=fql"),
+    (["compile.fused=true"], r"compile.fused=True: not available with loss=fql"),
+    (["optim.optimizer=joint"], r"optim.optimizer='joint': allowed: one of 'reference', 'separate'"),
+    (["loss.name=iql"], r"loss.name='iql': allowed: one of 'sorl', 'fql'"),
+]
+
+CASES = [("sorl", o, m) for o, m in BAD_TRAIN] + [("fql", o, m) for o, m in BAD_FQL]
+
+
+@pytest.mark.parametrize(("loss", "overrides", "match"), CASES, ids=[f"{name} {' '.join(o)}" for name, o, _ in CASES])
+def test_bad_config_fails_before_any_data_or_checkpoint(loss, overrides, match, tmp_path):
     data, out = tmp_path / "data", tmp_path / "run"
     with pytest.raises(ConfigError, match=match):
-        train(compose_cfg(tiny_overrides(data, out) + overrides))
+        train(compose_cfg(tiny_overrides(data, out, loss=loss) + overrides))
     assert not data.exists()
     assert not (out / "checkpoints").exists()
 

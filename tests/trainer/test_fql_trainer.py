@@ -103,26 +103,3 @@ def test_fql_checkpoint_is_evaluated_by_the_script_and_m_other_than_1_is_refused
                          cwd=ROOT, env=SCRIPT_ENV)
     assert run.returncode == 0, run.stderr[-3000:]
     assert (tmp_path / "eval" / "scaling.csv").is_file()
-
-
-BAD_FQL = [
-    (["loss.alpha=-1"], r"loss.alpha=-1: allowed: a number >= 0"),
-    (["loss.flow_steps=0"], r"loss.flow_steps=0: allowed: an integer >= 1"),
-    (["loss.q_agg=max"], r"loss.q_agg='max': allowed: one of 'mean', 'min'"),
-    (["+loss.q_loss_coef=100"], r"loss.q_loss_coef: unknown key \(allowed here: .*loss.alpha"),
-    (["eval.sweep.num_steps=[1,2]"], r"eval.sweep.num_steps=\[1, 2\]: loss=fql acts with its one-step policy"),
-    (["eval.num_steps=4"], r"eval.num_steps=4: loss=fql acts with its one-step policy"),
-    (["compile.enabled=true"], r"compile.enabled=True: not available with loss=fql"),
-    (["compile.fused=true"], r"compile.fused=True: not available with loss=fql"),
-    (["optim.optimizer=joint"], r"optim.optimizer='joint': allowed: one of 'reference', 'separate'"),
-    (["loss.name=iql"], r"loss.name='iql': allowed: one of 'sorl', 'fql'"),
-]
-
-
-@pytest.mark.parametrize(("overrides", "match"), BAD_FQL, ids=[" ".join(o) for o, _ in BAD_FQL])
-def test_bad_fql_config_fails_before_any_data_or_checkpoint(overrides, match, tmp_path):
-    data, out = tmp_path / "data", tmp_path / "run"
-    with pytest.raises(ConfigError, match=match):
-        train(compose_cfg(tiny_overrides(data, out, loss="fql") + overrides))
-    assert not data.exists()
-    assert not (out / "checkpoints").exists()

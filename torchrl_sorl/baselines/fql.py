@@ -20,7 +20,12 @@ from torchrl.objectives import FQLLoss, SoftUpdate
 from torchrl_sorl.modules.actors import select_best
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 from torchrl_sorl.modules.networks import MLP, make_sorl_critic
-from torchrl_sorl.trainer.update import OPTIMIZER_MODES, _trainable, clip_global_norm_
+from torchrl_sorl.trainer.update import (
+    OPTIMIZER_MODES,
+    OptimizerStates,
+    _trainable,
+    clip_global_norm_,
+)
 
 __all__ = ["FQLBestOfN", "FQLUpdater", "fql_loss_terms", "fql_policy", "make_fql_actor", "make_fql_critic",
            "make_fql_flow", "make_fql_loss"]
@@ -118,7 +123,7 @@ def fql_loss_terms(loss: FQLLoss, batch: TensorDictBase) -> dict[str, torch.Tens
     }
 
 
-class FQLUpdater:
+class FQLUpdater(OptimizerStates):
     """Owns the Adam optimiser(s) and the critic's target update of an ``FQLLoss``; ``step(batch)`` updates once.
 
     The gradient of ``flow + actor + critic`` (:func:`fql_loss_terms`) is taken at the pre-step parameters; each
@@ -193,20 +198,6 @@ class FQLUpdater:
         if self.grad_clip_norm is None:
             return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).detach()
         return clip_global_norm_(grads, self.grad_clip_norm).detach()
-
-    def state_dict(self) -> dict:
-        """Optimiser states by name (the loss's own ``state_dict`` holds networks and the target critic)."""
-        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore optimiser states; refuses a state saved by the other optimiser mode."""
-        if set(state) != set(self.optimizers):
-            raise ValueError(
-                f"optimiser state holds {sorted(state)} but this updater (optimizer={self.mode!r}) has "
-                f"{sorted(self.optimizers)}: it was saved with the other optimizer mode."
-            )
-        for name, opt in self.optimizers.items():
-            opt.load_state_dict(state[name])
 
 
 class FQLBestOfN(TensorDictModuleBase):

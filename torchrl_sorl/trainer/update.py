@@ -15,7 +15,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.fast_update import PRECISIONS, FusedUpdate, adam_options
 
-__all__ = ["OPTIMIZER_MODES", "SORLUpdater", "clip_global_norm_"]
+__all__ = ["OPTIMIZER_MODES", "OptimizerStates", "SORLUpdater", "clip_global_norm_"]
 
 OPTIMIZER_MODES = ("reference", "separate")
 
@@ -42,7 +42,35 @@ def _trainable(params: TensorDictBase) -> list[torch.Tensor]:
     return [p for p in params.values(True, True) if p.requires_grad]
 
 
-class SORLUpdater:
+class OptimizerStates:
+    """Checkpointing of an updater's ``optimizers`` (a dict by name), refusing a state of another ``mode``.
+
+    Shared by :class:`SORLUpdater` and :class:`~torchrl_sorl.baselines.FQLUpdater`; ``_restorable`` adapts a
+    saved optimiser state before it is loaded.
+    """
+
+    optimizers: dict[str, torch.optim.Optimizer]
+    mode: str
+
+    def state_dict(self) -> dict:
+        """Optimiser states by name (the loss's own ``state_dict`` holds networks and targets)."""
+        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore optimiser states; refuses a state saved by the other optimiser mode."""
+        if set(state) != set(self.optimizers):
+            raise ValueError(
+                f"optimiser state holds {sorted(state)} but this updater (optimizer={self.mode!r}) has "
+                f"{sorted(self.optimizers)}: it was saved with the other optimizer mode."
+            )
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(self._restorable(dict(state[name])))
+
+    def _restorable(self, saved: dict) -> dict:
+        return saved
+
+
+class SORLUpdater(OptimizerStates):
     """Owns the optimiser(s) and target updates of a :class:`~torchrl_sorl.SORLLoss` and performs updates.
 
     ``step(batch)`` runs the reference order: critic loss -> clip -> Adam step -> actor loss -> clip -> Adam
@@ -211,21 +239,9 @@ class SORLUpdater:
         return critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm
 
     # -- checkpoints --------------------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        """Optimiser states by name (the loss's own ``state_dict`` holds networks and targets)."""
-        return {name: opt.state_dict() for name, opt in self.optimizers.items()}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore optimiser states; refuses a state saved by the other optimiser mode."""
-        if set(state) != set(self.optimizers):
-            raise ValueError(
-                f"optimiser state holds {sorted(state)} but this updater (optimizer={self.mode!r}) has "
-                f"{sorted(self.optimizers)}: it was saved with the other optimizer mode."
-            )
-        for name, opt in self.optimizers.items():
-            saved = dict(state[name])  # keep this updater's Adam implementation (fused or not) whatever saved it
-            saved["param_groups"] = [{**group, **self._adam_options} for group in saved["param_groups"]]
-            opt.load_state_dict(saved)
+    def _restorable(self, saved: dict) -> dict:
+        # keep this updater's Adam implementation (fused or not) whatever saved it
+        return {**saved, "param_groups": [{**group, **self._adam_options} for group in saved["param_groups"]]}
 
 
 def _refuse_weighted_batch(loss: SORLLoss, batch: TensorDictBase) -> None:
