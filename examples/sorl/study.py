@@ -50,9 +50,11 @@ VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.y
     # TorchRL's FQLLoss (conf/loss/fql.yaml: alpha 10, 10 flow steps, no clipping, the FQL authors' joint Adam) at
     # the embedded default's lr 1e-3, tau 0.02, 15k updates and 3 x 128 networks; it acts in one step: M = 1 only
     "fql": ["loss=fql"],
+    # the same with FQL's own optimiser settings (the FQL authors' lr 3e-4 and tau 0.005) at the same budget
+    "fql_own_lr": ["loss=fql", "optim.lr=3e-4", "optim.tau=0.005"],
 }
 FIDELITY = ("reference", "separate", "bc")  # SORL's optimiser modes and shortcut BC
-BASELINES = ("separate", "bc", "fql")  # SORL (the embedded default), shortcut BC, FQL
+BASELINES = ("separate", "bc", "fql", "fql_own_lr")  # SORL (the embedded default), shortcut BC, FQL (two lr/tau)
 AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/authors_reference_run.py)
 
 
@@ -117,7 +119,7 @@ def _train_variants(args: argparse.Namespace, variants: list[str]) -> list[dict]
     Rows are kept for the requested best-of-N values only (a reused run may have swept more)."""
     jobs, rows = [], []
     for variant in variants:
-        grid = _grid(args.num_samples, "1" if variant == "fql" else "1,2,4,8,16")
+        grid = _grid(args.num_samples, "1" if variant.startswith("fql") else "1,2,4,8,16")
         for seed in args.seeds:
             run_dir = args.runs / variant / f"seed{seed}"
             if not (run_dir / "scaling" / "scaling.csv").is_file() and not args.report_only:
@@ -176,7 +178,8 @@ def baselines(args: argparse.Namespace) -> None:
         f"networks and evaluation for all three. Variants: {_settings(variants)}. `separate` is SORL as the "
         "embedded default trains it; `bc` is the same training without the Q term (shortcut-model behaviour "
         "cloning); `fql` is TorchRL's `FQLLoss` acting with its one-step policy, so it has one row (M = 1); its "
-        "best-of-N scores N one-step candidates with FQL's own critic.",
+        "best-of-N scores N one-step candidates with FQL's own critic; `fql_own_lr` is FQL with its authors' lr "
+        "3e-4 and tau 0.005 instead of the embedded default's lr 1e-3 and tau 0.02, at the same 15k updates.",
         f"Regenerate: `python examples/sorl/study.py baselines --runs {args.runs} --out {args.out} "
         f"--num-samples {' '.join(map(str, args.num_samples))} --jobs 2`.",
     ])
