@@ -63,6 +63,23 @@ def test_trainer_update_equals_sorl_updater_loop(mode):
         torch.testing.assert_close(found[key], expected[key], rtol=0, atol=0, msg=key)
 
 
+def test_trainer_steps_a_prebuilt_updater_as_is_and_refuses_settings_beside_it():
+    """``updater=`` (how examples/sorl/train.py passes its fused / bf16 / compiled updater): that updater steps."""
+    data = _transitions()
+    loss = _loss()
+    updater = SORLUpdater(loss, lr=1e-2, optimizer="reference", fused=True)
+    trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(data, batch_size=16),
+                          offline_steps=3, updater=updater)
+    trainer.train()
+    assert trainer.updater is updater and trainer.completed_steps == 3
+    assert updater.optimizers["optimizer"].state_dict()["state"][0]["step"] == 6  # two steps per update
+    buffer = buffer_from_tensordict(data, batch_size=16)
+    with pytest.raises(ValueError, match="lr, tau set together with a pre-built updater"):
+        SORLTrainer(loss_module=loss, replay_buffer=buffer, offline_steps=1, updater=updater, lr=1e-3, tau=0.1)
+    with pytest.raises(ValueError, match="updater must update loss_module"):
+        SORLTrainer(loss_module=_loss(), replay_buffer=buffer, offline_steps=1, updater=updater)
+
+
 def test_trainer_refuses_other_optimisers_and_losses():
     import functools
 

@@ -10,8 +10,19 @@ Examples:
 
 from __future__ import annotations
 
-from torchrl_sorl.algorithms.hooks import OnlineEpisodeLogger, SORLEvaluationHook
+from torchrl_sorl.algorithms.hooks import (
+    OnlineEpisodeLogger,
+    SORLEvaluationHook,
+    SORLValidationHook,
+)
 from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
 
-__all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook", "SORLOptimizationStepper", "SORLTrainer", "online_replay_buffer"]
+__all__ = [
+    "OnlineEpisodeLogger",
+    "SORLEvaluationHook",
+    "SORLOptimizationStepper",
+    "SORLTrainer",
+    "SORLValidationHook",
+    "online_replay_buffer",
+]

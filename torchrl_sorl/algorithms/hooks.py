@@ -1,7 +1,8 @@
-"""TorchRL trainer hooks for SORL: evaluation at every step count M, and the online phase's episode outcomes.
+"""TorchRL trainer hooks for SORL: evaluation at every step count M, validation losses, and the online phase's
+episode outcomes.
 
 Espinosa-Dice et al., arXiv 2505.22866 evaluate every k in {1, 2, 4, 8} (OGBench success at an episode's last
-step); the reference script's online fine-tuning logs the outcome of the episodes it collects.
+step); the reference script logs validation losses and, when fine-tuning online, the episodes it collects.
 """
 
 from __future__ import annotations
@@ -13,12 +14,14 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
-from torchrl_sorl.trainer.loop import evaluate_steps
+from torchrl_sorl.trainer.acting import evaluate_steps
+from torchrl_sorl.trainer.validation import validation_losses
 
-__all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook"]
+__all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook", "SORLValidationHook"]
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +81,11 @@ class SORLEvaluationHook(TrainerHookBase):
         return self.last
 
     def __call__(self, step: int, losses: TensorDictBase | None = None) -> None:
-        if self.interval and step % self.interval == 0:
+        trainer = self._trainer
+        # with ``final``, the last update of an offline-only run is evaluated by at_end, once that update's other
+        # hooks (a final checkpoint) have run
+        at_budget = self.final and trainer.total_frames == 0 and step == trainer.offline_steps
+        if self.interval and step % self.interval == 0 and not at_budget:
             self.evaluate(step)
 
     def at_end(self) -> None:
@@ -95,6 +102,45 @@ class SORLEvaluationHook(TrainerHookBase):
         self._trainer = trainer
         trainer.register_op("post_optim_complete_log", self)
         trainer.register_op("shutdown", self.at_end)
+
+
+class SORLValidationHook(TrainerHookBase):
+    """Log SORL's loss terms on a batch of the held-out ``-val`` split every ``interval`` updates, as the reference.
+
+    :func:`~torchrl_sorl.trainer.validation.validation_losses` (``validation/critic/*``, ``validation/actor/*``,
+    no update, the training run's random stream untouched) at the update count; the latest values are in
+    ``last``. Registered at ``post_optim_complete_log``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchrl_sorl.data import replay_buffer_from_arrays
+        >>> val = replay_buffer_from_arrays(np.zeros((8, 3)), np.zeros((8, 2)), np.zeros(8), np.zeros((8, 3)),
+        ...                                 np.zeros(8), batch_size=4)
+        >>> SORLValidationHook(val, interval=5000).interval
+        5000
+    """
+
+    def __init__(self, buffer: ReplayBuffer, *, interval: int, seed: int = 0) -> None:
+        if interval <= 0:
+            raise ValueError(f"interval must be > 0 updates, got {interval}.")
+        self.buffer = buffer
+        self.interval = interval
+        self.seed = seed
+        self.last: dict[str, float] = {}
+        self._trainer: Trainer | None = None
+
+    def __call__(self, step: int, losses: TensorDictBase | None = None) -> None:
+        if step % self.interval:
+            return
+        self.last = validation_losses(self._trainer.loss_module, self.buffer, seed=self.seed, step=step)
+        logger = self._trainer.logger
+        if logger is not None:
+            for name, value in self.last.items():
+                logger.log_scalar(name, value, step=step)
+
+    def register(self, trainer: Trainer, name: str = "sorl_validation") -> None:
+        self._trainer = trainer
+        trainer.register_op("post_optim_complete_log", self)
 
 
 class OnlineEpisodeLogger(TrainerHookBase):

@@ -139,6 +139,19 @@ class DatasetIdentity:
             )
 
 
+_UPDATER_ARGUMENTS = {"optimizer": None, "optimizer_mode": "separate", "lr": 1e-4, "grad_clip_norm": 1.0,
+                      "tau": 0.005, "compile": False}
+
+
+def _check_prebuilt_updater(updater: SORLUpdater, loss_module: SORLLoss, **arguments: Any) -> None:
+    if updater.loss is not loss_module:
+        raise ValueError("updater must update loss_module (SORLUpdater(loss_module, ...)), not another loss.")
+    changed = [name for name, default in _UPDATER_ARGUMENTS.items() if arguments[name] != default]
+    if changed:
+        raise ValueError(f"{', '.join(changed)} set together with a pre-built updater, which has its own: "
+                         "set them on the SORLUpdater instead.")
+
+
 class SORLTrainer(OfflineToOnlineTrainer):
     """Train SORL offline, then optionally fine-tune online, with TorchRL's trainer lifecycle and hooks.
 
@@ -169,6 +182,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
     Keyword Args:
         optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
             ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, lr: see ``SORLUpdater``.
+        updater (SORLUpdater): an updater built beforehand (for example fused or bf16, or restored from a
+            checkpoint) over ``loss_module``, used as is; then ``optimizer``, ``optimizer_mode``, ``lr``,
+            ``grad_clip_norm``, ``tau`` and ``compile`` must keep their defaults (they would be ignored).
         stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
         enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase). Off by
             default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
@@ -207,6 +223,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
         grad_clip_norm: float | None = 1.0,
         tau: float = 0.005,
         compile: bool = False,
+        updater: SORLUpdater | None = None,
         stop_on_nonfinite: bool = True,
         collector: BaseCollector | Callable[[], BaseCollector] | None = None,
         total_frames: int = 0,
@@ -227,10 +244,14 @@ class SORLTrainer(OfflineToOnlineTrainer):
     ) -> None:
         if not isinstance(loss_module, SORLLoss):
             raise TypeError(f"loss_module must be a SORLLoss, got {type(loss_module).__name__}.")
-        updater = SORLUpdater(
-            loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
-        )
-        apply_adam_settings(updater, optimizer)
+        if updater is None:
+            updater = SORLUpdater(
+                loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
+            )
+            apply_adam_settings(updater, optimizer)
+        else:
+            _check_prebuilt_updater(updater, loss_module, optimizer=optimizer, optimizer_mode=optimizer_mode, lr=lr,
+                                    grad_clip_norm=grad_clip_norm, tau=tau, compile=compile)
         if checkpoint is not None:
             # pre-registered names win over the trainer's defaults: an offline-only run saves the dataset's
             # identity instead of a copy of it; an online run's replay (its online part) is saved as usual
@@ -273,7 +294,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
             if not isinstance(getattr(op, "__wrapped__", op), TargetNetUpdaterHook)
         ]
         self.updater = updater
-        self._last_update_log = 0
+        self._last_update_log: int | None = None  # the update count at the last log (set at the first update)
         self._log_clock = time.perf_counter()
         self._updates_bar = None
         if progress_bar:
@@ -283,9 +304,12 @@ class SORLTrainer(OfflineToOnlineTrainer):
         self.optimization_stepper.register(self)
 
     def record_update(self, step: int, losses: TensorDictBase) -> None:
-        """Log the update metrics and ``time/updates_per_s`` every ``log_interval`` updates, at the update count."""
+        """Log the update metrics and ``time/updates_per_s`` at every multiple of ``log_interval`` updates and at
+        the last offline update, at the update count (``time/updates_per_s`` over the updates since the last log)."""
         self.metrics = losses.detach()
-        if step - self._last_update_log < max(self._log_interval, 1):
+        if self._last_update_log is None:  # the first update of this process (a resumed run starts past 0)
+            self._last_update_log = step - 1
+        if step % max(self._log_interval, 1) != 0 and step != self.offline_steps:
             return
         now = time.perf_counter()
         rate = (step - self._last_update_log) / max(now - self._log_clock, 1e-9)

@@ -1,38 +1,37 @@
-"""The offline SORL training loop behind ``examples/sorl/train.py``.
+"""The offline SORL run behind ``examples/sorl/train.py``, on TorchRL's trainer.
 
-dataset -> replay buffer -> SORLLoss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation.
-Espinosa-Dice et al., arXiv 2505.22866.
+dataset -> replay buffer -> SORLLoss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation. The updates
+run in :class:`~torchrl_sorl.algorithms.SORLTrainer` (TorchRL's offline-to-online trainer) with SORL's hooks
+(validation losses, evaluation at every M) and this module's own around it: whole-config validation, the run
+directory, checkpoints with identity checks and exact resume, the M x N sweep. Espinosa-Dice et al., arXiv 2505.22866.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModuleBase
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
-from tqdm import tqdm
+from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
+from torchrl_sorl.algorithms import SORLEvaluationHook, SORLTrainer, SORLValidationHook
 from torchrl_sorl.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
     capture_rng_state,
-    check_finite,
     checkpoint_path,
     dataset_fingerprint,
     parameter_shapes,
     rotate_checkpoints,
     save_checkpoint,
 )
-from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_video
-from torchrl_sorl.modules import BestOfNActor
+from torchrl_sorl.evaluation import make_ogbench_env, record_video
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
+from torchrl_sorl.trainer.acting import acting_policy, as_list, make_policy
 from torchrl_sorl.trainer.builders import (
     build_loss,
     check_dataset_matches_env,
@@ -43,37 +42,14 @@ from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_confi
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 from torchrl_sorl.trainer.update import SORLUpdater
-from torchrl_sorl.trainer.validation import validation_losses
 
-__all__ = ["USER_ERRORS", "acting_policy", "evaluate_steps", "make_policy", "run_identity", "scaling_sweep", "train"]
+__all__ = ["USER_ERRORS", "run_identity", "scaling_sweep", "train"]
 
 log = logging.getLogger(__name__)
 
 #: Errors caused by the config, the output directory, or a checkpoint file (another run's, or damaged): the
 #: scripts print their message and exit with status 2 instead of a traceback.
 USER_ERRORS = (ConfigError, CheckpointError, CheckpointMismatchError)
-
-
-def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
-    """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
-
-    This sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards.
-
-    Examples:
-        >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
-    """
-    actor = loss.actor_network
-    actor.num_steps = num_steps
-    if num_samples == 1:
-        return actor
-    return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
-
-
-@contextlib.contextmanager
-def acting_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> Iterator[TensorDictModuleBase]:
-    """:func:`make_policy` for the duration of a ``with`` block; the actor's training step count is restored."""
-    with loss.actor_network.steps(loss.actor_network.num_steps):
-        yield make_policy(loss, num_steps, num_samples)
 
 
 def run_identity(cfg: Mapping[str, Any], loss: SORLLoss, data_fingerprint: str) -> dict[str, Any]:
@@ -94,48 +70,31 @@ def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
     return get_logger(backend, logger_name=str(out_dir / "logs"), experiment_name=exp_name, **kwargs)
 
 
-def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None:
-    if logger is not None:
-        for name, value in metrics.items():
-            logger.log_scalar(name, float(value), step=step)
+def _state(step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, record: Mapping) -> dict[str, Any]:
+    return {"step": step, "loss": loss.state_dict(), "optimizers": updater.state_dict(), "rng": capture_rng_state(),
+            "config": dict(cfg), **record}
 
 
-def evaluate_steps(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
-    """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
+class _CheckpointHook(TrainerHookBase):
+    """Save ``state(step)`` atomically every ``interval`` updates and at ``final_step``, keeping ``keep_last``."""
 
-    ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
-    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``. Used by the training loop and by
-    :class:`~torchrl_sorl.algorithms.SORLEvaluationHook`.
-    """
-    start = time.perf_counter()
-    metrics: dict[str, float] = {}
-    for num_steps in _as_list(cfg_eval["num_steps"]):
-        with acting_policy(loss, int(num_steps), int(cfg_eval["num_samples"])) as policy:
-            result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
-        metrics.update({f"eval/M{num_steps}/{k}": float(v) for k, v in result.items()})
-    metrics["time/eval_s"] = time.perf_counter() - start
-    return metrics
+    def __init__(self, directory: Path, state: Callable[[int], dict[str, Any]], *, interval: int, keep_last: int,
+                 final_step: int) -> None:
+        self.directory, self.state = directory, state
+        self.interval, self.keep_last, self.final_step = interval, keep_last, final_step
 
+    def __call__(self, step: int, losses: Any = None) -> None:
+        if step == self.final_step or (self.interval > 0 and step % self.interval == 0):
+            save_checkpoint(checkpoint_path(self.directory, step), self.state(step))
+            rotate_checkpoints(self.directory, self.keep_last)
 
-def _as_list(value: Any) -> list:
-    return list(value) if isinstance(value, (list, tuple)) else [value]
+    def register(self, trainer: Trainer, name: str = "run_checkpoint") -> None:
+        trainer.register_op("post_optim_complete_log", self)
 
 
-def _save(path_dir: Path, step: int, loss: SORLLoss, updater: SORLUpdater, cfg: Mapping, record: Mapping,
-          keep_last: int) -> Path:
-    path = save_checkpoint(
-        checkpoint_path(path_dir, step),
-        {
-            "step": step,
-            "loss": loss.state_dict(),
-            "optimizers": updater.state_dict(),
-            "rng": capture_rng_state(),
-            "config": dict(cfg),
-            **record,
-        },
-    )
-    rotate_checkpoints(path_dir, keep_last)
-    return path
+def _eval_settings(cfg_eval: Mapping[str, Any]) -> dict[str, Any]:
+    return {"num_steps": [int(m) for m in as_list(cfg_eval["num_steps"])], "num_samples": int(cfg_eval["num_samples"]),
+            "num_episodes": int(cfg_eval["num_episodes"])}
 
 
 def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
@@ -184,44 +143,26 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
 
     logger = _make_logger(cfg, out_dir)
     total = int(optim["gradient_steps"])
-    log_every = int(cfg["logger"]["log_interval"])
-    ckpt_every = int(cfg["checkpoint"]["interval"])
-    eval_every = int(cfg["eval"]["interval"])
-    keep_last = int(cfg["checkpoint"]["keep_last"])
-    eval_metrics: dict[str, float] = {}
-    val_metrics: dict[str, float] = {}
-    progress = tqdm(range(start_step, total), initial=start_step, total=total, desc="SORL",
-                    disable=not cfg["logger"].get("progress", True))
-    window_start, window_steps = time.perf_counter(), 0
-    for step in progress:
-        batch = buffer.sample().to(device)
-        metrics = updater.step(batch)
-        done = step + 1
-        window_steps += 1
-        check_finite({k: v for k, v in metrics.items() if k.endswith("loss") or "/loss_" in k}, step=done)
-        if done % log_every == 0 or done == total:
-            rate = window_steps / (time.perf_counter() - window_start)
-            scalars = {k: float(v) for k, v in metrics.items()}
-            scalars["time/updates_per_s"] = rate
-            _log(logger, scalars, done)
-            progress.set_postfix(q=f"{scalars['critic/q_data_mean']:.2f}", ups=f"{rate:.1f}")
-            window_start, window_steps = time.perf_counter(), 0
-        if val_buffer is not None and done % val_every == 0:
-            val_metrics = validation_losses(loss, val_buffer, seed=seed, step=done)
-            _log(logger, val_metrics, done)
-        if eval_every > 0 and done % eval_every == 0 and done != total:
-            eval_metrics = evaluate_steps(loss, env, cfg["eval"], seed)
-            _log(logger, eval_metrics, done)
-            log.info("step %d: %s", done, eval_metrics)
-        if ckpt_every > 0 and done % ckpt_every == 0:
-            _save(ckpt_dir, done, loss, updater, cfg, record, keep_last)
-    if start_step < total:
-        _save(ckpt_dir, total, loss, updater, cfg, record, keep_last)
+    trainer = SORLTrainer(
+        loss_module=loss, replay_buffer=buffer, offline_steps=total, updater=updater, device=device, logger=logger,
+        log_interval=int(cfg["logger"]["log_interval"]), progress_bar=bool(cfg["logger"].get("progress", True)),
+    )
+    trainer._optim_count = start_step  # resumed: the updates the checkpoint already holds (TorchRL's counter)
+    validation = None
+    if val_buffer is not None:
+        validation = SORLValidationHook(val_buffer, interval=val_every, seed=seed)
+        validation.register(trainer)
+    evaluation = SORLEvaluationHook(env, interval=int(cfg["eval"]["interval"]), final=bool(cfg["eval"]["final"]),
+                                    seed=seed, **_eval_settings(cfg["eval"]))
+    evaluation.register(trainer)
+    _CheckpointHook(
+        ckpt_dir, lambda step: _state(step, loss, updater, cfg, record), interval=int(cfg["checkpoint"]["interval"]),
+        keep_last=int(cfg["checkpoint"]["keep_last"]), final_step=total,
+    ).register(trainer)
+    trainer.train()  # a finished run resumed: no update, the final evaluation only
+    eval_metrics = evaluation.last
+    val_metrics = {} if validation is None else validation.last
     summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir)}
-    if cfg["eval"]["final"]:
-        eval_metrics = evaluate_steps(loss, env, cfg["eval"], seed)
-        _log(logger, eval_metrics, total)
-        log.info("final evaluation: %s", eval_metrics)
     summary["eval"] = eval_metrics
     summary["validation"] = val_metrics
     if cfg["eval"].get("video", False):
@@ -236,7 +177,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
 def _video(loss: SORLLoss, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
     """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
     render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
-    num_steps = int(_as_list(cfg["eval"]["num_steps"])[-1])
+    num_steps = int(as_list(cfg["eval"]["num_steps"])[-1])
     with acting_policy(loss, num_steps, int(cfg["eval"]["num_samples"])) as policy:
         written = record_video(policy, render_env, path, seed=seed, max_steps=int(cfg["eval"]["video_max_steps"]))
     render_env.close()

@@ -1,0 +1,63 @@
+"""The trained actor as an acting policy: M Euler steps, best-of-N, and evaluation at every M.
+
+Shared by the training loop, checkpoint evaluation and :class:`~torchrl_sorl.algorithms.SORLEvaluationHook`.
+Espinosa-Dice et al., arXiv 2505.22866 evaluate every k in {1, 2, 4, 8}.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_sorl.evaluation import evaluate_policy
+from torchrl_sorl.modules import BestOfNActor
+from torchrl_sorl.objectives import SORLLoss
+
+__all__ = ["acting_policy", "as_list", "evaluate_steps", "make_policy"]
+
+
+def make_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> TensorDictModuleBase:
+    """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
+
+    This sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards.
+
+    Examples:
+        >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
+    """
+    actor = loss.actor_network
+    actor.num_steps = num_steps
+    if num_samples == 1:
+        return actor
+    return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
+
+
+@contextlib.contextmanager
+def acting_policy(loss: SORLLoss, num_steps: int, num_samples: int) -> Iterator[TensorDictModuleBase]:
+    """:func:`make_policy` for the duration of a ``with`` block; the actor's training step count is restored."""
+    with loss.actor_network.steps(loss.actor_network.num_steps):
+        yield make_policy(loss, num_steps, num_samples)
+
+
+def evaluate_steps(loss: SORLLoss, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
+    """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
+
+    ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
+    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``.
+    """
+    start = time.perf_counter()
+    metrics: dict[str, float] = {}
+    for num_steps in as_list(cfg_eval["num_steps"]):
+        with acting_policy(loss, int(num_steps), int(cfg_eval["num_samples"])) as policy:
+            result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
+        metrics.update({f"eval/M{num_steps}/{k}": float(v) for k, v in result.items()})
+    metrics["time/eval_s"] = time.perf_counter() - start
+    return metrics
+
+
+def as_list(value: Any) -> list:
+    """``value`` as a list: a list or tuple as is, anything else as a one-element list."""
+    return list(value) if isinstance(value, (list, tuple)) else [value]
