@@ -101,7 +101,7 @@ def _tiny(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
         "loss.actor_network.hidden_sizes=[16]", "loss.qvalue_network.hidden_sizes=[16]",
         f"trainer.offline_steps={offline_steps}", "trainer.eval_interval=0", "trainer.eval_num_episodes=1",
         "trainer.eval_num_steps=[1,2]", "trainer.save_trainer_interval=4", "trainer.log_interval=2",
-        "env.max_episode_steps=20",
+        "env.max_episode_steps=20", "trainer.validation_interval=2",
     ]
 
 
@@ -131,6 +131,8 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert (resumed / "logs/sorl/scalars/critic/loss.csv").is_file()
     assert (resumed / "logs/sorl/scalars/eval/M2/success_rate.csv").is_file()
+    validation = (resumed / "logs/sorl/scalars/validation/critic/loss.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in validation] == ["2", "4"]  # every validation_interval updates
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
     cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
     trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])

@@ -32,12 +32,16 @@ from torchrl.trainers.algorithms.configs.common import ConfigBase
 from torchrl.trainers.algorithms.configs.objectives import LossConfig
 from torchrl.trainers.algorithms.configs.trainers import TrainerConfig, _register_trainer_hooks
 
-from torchrl_sorl.algorithms.hooks import OnlineEpisodeLogger, SORLEvaluationHook
+from torchrl_sorl.algorithms.hooks import (
+    OnlineEpisodeLogger,
+    SORLEvaluationHook,
+    SORLValidationHook,
+)
 from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
 from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.builders import load_task_dataset
+from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
 
 __all__ = [
     "OGBenchDatasetConfig",
@@ -120,9 +124,11 @@ class OGBenchDatasetConfig(ConfigBase):
 
     ``generate=true`` makes a missing pointmaze / cube / scene / puzzle file locally once with OGBench's own
     oracles (``generate_*`` as in ``examples/sorl/train.py``'s ``task.generate``), in the same place, so both
-    trainers share one generated file."""
+    trainers share one generated file. ``split="val"``: the held-out ``-val`` file written beside it (``None``
+    when it does not exist), for the trainer's ``validation_dataset``."""
 
     name: str = MISSING
+    split: str = "train"
     dataset_dir: str = "~/.ogbench/data"
     download: bool = False
     storage: str = "memory"
@@ -164,7 +170,9 @@ class SORLTrainerConfig(TrainerConfig):
     after ``offline_steps`` with ``collector`` (a partial of TorchRL's ``collector=sync``; the policy is the
     loss's actor), sampling ``offline_fraction`` of each batch from the dataset (``null``: uniformly from
     dataset and online data together). ``eval_env`` evaluates every ``eval_interval`` updates and at the end,
-    at each ``eval_num_steps``. ``lr`` applies only when ``optimizer`` is ``null``."""
+    at each ``eval_num_steps``. ``validation_dataset`` (``replay_buffer=ogbench`` with ``split: val``) logs the
+    loss terms on one of its batches every ``validation_interval`` updates (:class:`SORLValidationHook`).
+    ``lr`` applies only when ``optimizer`` is ``null``."""
 
     loss_module: Any = MISSING
     replay_buffer: Any = MISSING
@@ -186,6 +194,8 @@ class SORLTrainerConfig(TrainerConfig):
     eval_num_episodes: int = 50
     eval_num_samples: int = 1
     eval_final: bool = True
+    validation_dataset: Any = None
+    validation_interval: int = 0
     device: str | None = None
     batch_size: int | None = None
     logger: Any = None
@@ -250,11 +260,12 @@ def make_sorl_loss(
 
 
 def make_ogbench_dataset(
-    *, name: str, dataset_dir: str, download: bool = False, storage: str = "memory", device: str | None = None,
-    batch_size: int = 256, generate: bool = False, generate_episodes: int | None = None,
+    *, name: str, dataset_dir: str, split: str = "train", download: bool = False, storage: str = "memory",
+    device: str | None = None, batch_size: int = 256, generate: bool = False, generate_episodes: int | None = None,
     generate_max_episode_steps: int | None = None, generate_seed: int = 0, generate_workers: int = 1,
-) -> ReplayBuffer:
-    """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate`` and missing.
+) -> ReplayBuffer | None:
+    """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate`` and missing;
+    ``split="val"``: its ``-val`` split, ``None`` when that file does not exist.
 
     >>> make_ogbench_dataset(name="pointmaze-medium-navigate-singletask-task3-v0", dataset_dir="data_cache/generated",
     ...                      generate=True, generate_episodes=300)  # doctest: +SKIP
@@ -265,8 +276,12 @@ def make_ogbench_dataset(
                      "max_episode_steps": generate_max_episode_steps, "seed": generate_seed,
                      "num_workers": generate_workers},
     }
-    return load_task_dataset(task, batch_size=batch_size, storage=storage,
-                             device=device if storage == "device" else None)
+    if split not in ("train", "val"):
+        raise ValueError(f"replay_buffer.split must be 'train' or 'val', got {split!r}.")
+    options = {"batch_size": batch_size, "storage": storage, "device": device if storage == "device" else None}
+    if split == "val":  # written with the training file, which the trainer's replay_buffer loads first
+        return load_validation_dataset(task, **options)
+    return load_task_dataset(task, **options)
 
 
 def make_ogbench_training_env(
@@ -309,14 +324,15 @@ def make_sorl_trainer(
     *, loss_module: Any, replay_buffer: ReplayBuffer, collector: Any = None, total_frames: int = 0,
     offline_fraction: float | None = 0.5, eval_env: EnvBase | None = None, eval_interval: int = 0,
     eval_num_steps: list[int] = (1, 2, 4, 8), eval_num_episodes: int = 50, eval_num_samples: int = 1,
-    eval_final: bool = True, seed: int | None = None, batch_size: int | None = None,
-    hooks: list[Any] | None = None, **kwargs: Any,
+    eval_final: bool = True, validation_dataset: ReplayBuffer | None = None, validation_interval: int = 0,
+    seed: int | None = None, batch_size: int | None = None, hooks: list[Any] | None = None, **kwargs: Any,
 ) -> SORLTrainer:
     """Connect the SORL loss partial, dataset, collector and evaluation env into a :class:`SORLTrainer`.
 
     The torch RNG is seeded with ``seed`` before the networks are built; a loss partial gets its networks' dims
     from the dataset; with ``total_frames > 0`` the replay becomes :func:`online_replay_buffer` and episode
-    outcomes are logged (:class:`OnlineEpisodeLogger`); ``eval_env`` adds :class:`SORLEvaluationHook`.
+    outcomes are logged (:class:`OnlineEpisodeLogger`); ``eval_env`` adds :class:`SORLEvaluationHook`;
+    ``validation_dataset`` with ``validation_interval > 0`` adds :class:`SORLValidationHook`.
 
     >>> # trainer = make_sorl_trainer(loss_module=cfg_loss_partial, replay_buffer=dataset, offline_steps=1000)
     """
@@ -340,6 +356,8 @@ def make_sorl_trainer(
             eval_env, interval=eval_interval, num_steps=eval_num_steps, num_episodes=eval_num_episodes,
             num_samples=eval_num_samples, final=eval_final, seed=0 if seed is None else seed,
         ).register(trainer)
+    if validation_dataset is not None and validation_interval > 0:
+        SORLValidationHook(validation_dataset, interval=validation_interval, seed=0 if seed is None else seed).register(trainer)
     if total_frames > 0:
         OnlineEpisodeLogger().register(trainer)
     _register_trainer_hooks(trainer, hooks)

@@ -8,6 +8,7 @@ defaults:
   - model@loss.actor_network: sorl_actor
   - model@loss.qvalue_network: sorl_critic
   - replay_buffer@dataset: ogbench
+  - replay_buffer@validation_dataset: ogbench         # the -val split, for validation losses
   - env@env: ogbench
   - trainer@trainer: sorl
   - optimizer@optimizer: adam                         # torchrl
@@ -28,6 +29,16 @@ dataset:
   generate_episodes: 300
   generate_workers: 2
   batch_size: 256
+
+validation_dataset:           # the same file settings as dataset (they locate a generated file), its -val split
+  name: ${task}
+  split: val                  # generated (a tenth as many episodes) with the training file; null if absent
+  dataset_dir: ${dataset.dataset_dir}
+  generate: ${dataset.generate}
+  generate_episodes: ${dataset.generate_episodes}
+  generate_max_episode_steps: ${dataset.generate_max_episode_steps}
+  generate_seed: ${dataset.generate_seed}
+  batch_size: ${dataset.batch_size}
 
 env:
   name: ${task}
@@ -69,6 +80,8 @@ trainer:
   eval_env: ${env}
   eval_interval: 5000
   eval_num_episodes: 10
+  validation_dataset: ${validation_dataset}
+  validation_interval: 5000   # the reference: 25k (validation_log_interval)
   logger: ${logger}
   log_interval: 500
   checkpoint: ${checkpoint}
