@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["aggregate_seeds", "t_interval", "write_seed_report"]
+__all__ = ["aggregate_seeds", "plot_cells", "t_interval", "write_cells_csv", "write_seed_report"]
 
 # two-sided 95% quantiles of Student's t, by degrees of freedom (beyond 30 the normal 1.96 is within 4%)
 _T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -77,6 +77,26 @@ def _cell_text(cell: Mapping[str, Any] | None) -> str:
     return f"{cell['mean']:.2f} [{cell['low']:.2f}, {cell['high']:.2f}]"
 
 
+def write_cells_csv(cells: Sequence[Mapping[str, Any]], path: str | Path, keys: Sequence[str]) -> Path:
+    """Write ``cells`` (from :func:`aggregate_seeds`) as a CSV: ``keys``, then ``mean``, ``low``, ``high``, ``n``
+    and the per-seed ``values`` separated by spaces; other entries of the cells are left out.
+
+    Examples:
+        >>> import tempfile
+        >>> cells = aggregate_seeds([{"v": "a", "success_rate": s} for s in (0.5, 1.0)], ["v"])
+        >>> path = write_cells_csv(cells, Path(tempfile.mkdtemp()) / "c.csv", ["v"])
+        >>> path.read_text().splitlines()[1]
+        'a,0.75,0.0,1.0,2,0.5 1'
+    """
+    path = Path(path)
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=[*keys, "mean", "low", "high", "n", "values"], extrasaction="ignore")
+        writer.writeheader()
+        for cell in cells:
+            writer.writerow({**cell, "values": " ".join(f"{v:g}" for v in cell["values"])})
+    return path
+
+
 def write_seed_report(
     cells: Sequence[Mapping[str, Any]],
     out_dir: str | Path,
@@ -88,8 +108,7 @@ def write_seed_report(
     notes: str = "",
 ) -> dict[str, Path]:
     """Write ``<prefix>.csv``, ``<prefix>.md`` (rows: ``x_key``; columns: one per series, "mean [low, high]")
-    and ``<prefix>.png`` (mean vs ``x_key`` on a log2 axis, the interval shaded; one panel per value of the last
-    series key, one line per value of the others).
+    and ``<prefix>.png`` (:func:`plot_cells`).
 
     Examples:
         >>> import tempfile
@@ -97,17 +116,11 @@ def write_seed_report(
         >>> sorted(write_seed_report(cells, tempfile.mkdtemp(), series_keys=["v"], prefix="t", title="t"))
         ['csv', 'markdown', 'plot']
     """
-    from matplotlib.figure import Figure  # Agg canvas, no pyplot global state
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"csv": out / f"{prefix}.csv", "markdown": out / f"{prefix}.md", "plot": out / f"{prefix}.png"}
-    columns = [*series_keys, x_key, "mean", "low", "high", "n", "values"]
-    with paths["csv"].open("w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=columns, extrasaction="ignore")
-        writer.writeheader()
-        for cell in cells:
-            writer.writerow({**cell, "values": " ".join(f"{v:g}" for v in cell["values"])})
+    paths = {"csv": write_cells_csv(cells, out / f"{prefix}.csv", [*series_keys, x_key]),
+             "markdown": out / f"{prefix}.md",
+             "plot": plot_cells(cells, out / f"{prefix}.png", series_keys=series_keys, x_key=x_key, title=title)}
     series = list(dict.fromkeys(tuple(c[k] for k in series_keys) for c in cells))
     xs = sorted({c[x_key] for c in cells})
     lookup = {(tuple(c[k] for k in series_keys), c[x_key]): c for c in cells}
@@ -119,7 +132,35 @@ def write_seed_report(
     for x in xs:
         lines.append("| " + " | ".join([str(x)] + [_cell_text(lookup.get((s, x))) for s in series]) + " |")
     paths["markdown"].write_text("\n".join(lines) + "\n")
+    return paths
 
+
+def plot_cells(
+    cells: Sequence[Mapping[str, Any]],
+    path: str | Path,
+    *,
+    series_keys: Sequence[str],
+    x_key: str = "num_steps",
+    title: str,
+    reference: Mapping[Any, float] | None = None,
+    reference_label: str = "reference",
+) -> Path:
+    """Plot mean success vs ``x_key`` on a log2 axis with the interval shaded: one panel per value of the last
+    series key, one line per value of the others; ``reference[panel value]``, where given, is drawn as a dashed
+    horizontal line labelled ``reference_label`` (e.g. a published figure).
+
+    Examples:
+        >>> import tempfile
+        >>> cells = aggregate_seeds([{"v": "a", "num_steps": m, "success_rate": 0.5} for m in (1, 2)], ["v", "num_steps"])
+        >>> plot_cells(cells, Path(tempfile.mkdtemp()) / "p.png", series_keys=["v"], title="t",
+        ...            reference={"a": 0.9}).suffix
+        '.png'
+    """
+    from matplotlib.figure import Figure  # Agg canvas, no pyplot global state
+
+    series = list(dict.fromkeys(tuple(c[k] for k in series_keys) for c in cells))
+    xs = sorted({c[x_key] for c in cells})
+    lookup = {(tuple(c[k] for k in series_keys), c[x_key]): c for c in cells}
     panel_key = series_keys[-1]  # one panel per value of the last series key (e.g. N), a line per the rest
     panels = list(dict.fromkeys(s[-1] for s in series))
     fig = Figure(figsize=(3.2 * len(panels) + 1, 3.6), layout="constrained")
@@ -135,6 +176,8 @@ def write_seed_report(
             colors.setdefault(s[:-1], line.get_color())
             ax.fill_between(present, [lookup[(s, x)]["low"] for x in present],
                             [lookup[(s, x)]["high"] for x in present], color=line.get_color(), alpha=0.12)
+        if reference is not None and panel in reference:
+            ax.axhline(reference[panel], color="black", linestyle="--", linewidth=1, label=reference_label)
         ax.set_xscale("log", base=2)
         ax.set_xticks(xs, [str(x) for x in xs])
         ax.set_xlabel(x_key)
@@ -144,5 +187,6 @@ def write_seed_report(
         ax.legend(fontsize=7)
     axes[0].set_ylabel("success rate (mean, 95% interval shaded)")
     fig.suptitle(title, fontsize=10)
-    fig.savefig(paths["plot"], dpi=120)
-    return paths
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    return path

@@ -4,6 +4,7 @@
     python examples/sorl/train.py ogbench=cube-single-play task_id=2 seed=3
     python examples/sorl/train.py task=cube-single-play-singletask-task2 seed=3     # the same run
     python examples/sorl/train.py -m seed=0,1,2                     # multirun, local launcher
+    python examples/sorl/train.py -m +sweep=paper hydra/launcher=slurm   # the paper's grid (docs/sweeps.md)
     python examples/sorl/train.py resume=true                       # continue from the last checkpoint
 
 Espinosa-Dice et al., "Scaling Offline RL via Efficient and Expressive Shortcut Models", arXiv 2505.22866.
@@ -15,6 +16,8 @@ import logging
 import sys
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sorl.trainer.loop import USER_ERRORS, train
@@ -28,6 +31,9 @@ def main(cfg: DictConfig) -> None:
     try:
         summary = train(OmegaConf.to_container(cfg, resolve=True))
     except USER_ERRORS as err:  # the message says what to change; a traceback would only hide it
+        if HydraConfig.get().mode == RunMode.MULTIRUN:  # fail this job only: the launcher runs the others
+            log.error("%s", err)
+            raise
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     log.info("final evaluation (N=%s): %s", cfg.eval.num_samples, summary["eval"])

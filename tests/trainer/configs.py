@@ -19,10 +19,13 @@ CONF = ROOT / "conf"
 SCRIPT_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
-def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12) -> list[str]:
-    """A run of ``steps`` updates on 2 generated pointmaze episodes, with 16-unit networks and 1-episode evals."""
+def tiny_overrides(data_dir: Path, out_dir: Path | None, steps: int = 12) -> list[str]:
+    """A run of ``steps`` updates on 2 generated pointmaze episodes, with 16-unit networks and 1-episode evals.
+
+    ``out_dir=None`` leaves ``output_dir`` to Hydra (a multirun job's ``hydra.sweep.dir``/``subdir``).
+    """
     return [
-        f"output_dir={out_dir}",
+        *([f"output_dir={out_dir}"] if out_dir is not None else []),
         f"task.dataset_dir={data_dir}",
         "task.generate.num_episodes=2",
         "task.generate.max_episode_steps=60",

@@ -1,0 +1,14 @@
+# @package _global_
+# The paper sweep (sweep/paper.yaml) on one CUDA GPU per job: the dataset in GPU memory, the fused update in bf16
+# autocast captured in CUDA graphs (docs/fast_path.md). Not yet run on a GPU: the wall time per job is unmeasured.
+#   python examples/sorl/train.py -m +sweep=paper_gpu hydra/launcher=slurm
+defaults:
+  - paper
+
+device: cuda
+replay_buffer:
+  storage: device
+compile:
+  fused: true
+  precision: bf16
+  cudagraph: true
