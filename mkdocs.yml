@@ -81,6 +81,7 @@ nav:
       - Offline data: data.md
       - Evaluation and checkpoints: evaluation.md
       - The Hydra trainer: trainer.md
+      - "Sweeps: the paper's grid on a laptop or a cluster": sweeps.md
       - SORL in TorchRL's trainer: torchrl_trainer.md
       - Validation: validation.md
       - Fast paths (fused update, bf16, CUDA graphs, fast actors): fast_path.md
@@ -100,4 +101,5 @@ nav:
       - TorchRL trainer: api/algorithms.md
       - Evaluation: api/evaluation.md
       - Scaling report: api/scaling.md
+      - Sweep results: api/results.md
       - Checkpoints: api/checkpoint.md

@@ -1,7 +1,8 @@
 """Results over several seeds: mean and 95% Student-t interval per cell, as a CSV, markdown table and plot.
 
 Used by the matched-budget studies (``examples/sorl/study.py``) on the rows that
-:func:`torchrl_sorl.scaling.run_scaling_sweep` writes, one row per (seed, M, N). SORL, arXiv 2505.22866.
+:func:`torchrl_sorl.scaling.run_scaling_sweep` writes, one row per (seed, M, N), and by the sweep report
+(:mod:`torchrl_sorl.results.report`). SORL, arXiv 2505.22866.
 """
 
 from __future__ import annotations
@@ -77,6 +78,13 @@ def _cell_text(cell: Mapping[str, Any] | None) -> str:
     return f"{cell['mean']:.2f} [{cell['low']:.2f}, {cell['high']:.2f}]"
 
 
+def _grid(cells: Sequence[Mapping[str, Any]], series_keys: Sequence[str], x_key: str) -> tuple[list, list, dict]:
+    """The series (tuples of ``series_keys`` values, first-seen order), the sorted x values, and the cell of each."""
+    series = list(dict.fromkeys(tuple(c[k] for k in series_keys) for c in cells))
+    xs = sorted({c[x_key] for c in cells})
+    return series, xs, {(tuple(c[k] for k in series_keys), c[x_key]): c for c in cells}
+
+
 def write_cells_csv(cells: Sequence[Mapping[str, Any]], path: str | Path, keys: Sequence[str]) -> Path:
     """Write ``cells`` (from :func:`aggregate_seeds`) as a CSV: ``keys``, then ``mean``, ``low``, ``high``, ``n``
     and the per-seed ``values`` separated by spaces; other entries of the cells are left out.
@@ -121,9 +129,7 @@ def write_seed_report(
     paths = {"csv": write_cells_csv(cells, out / f"{prefix}.csv", [*series_keys, x_key]),
              "markdown": out / f"{prefix}.md",
              "plot": plot_cells(cells, out / f"{prefix}.png", series_keys=series_keys, x_key=x_key, title=title)}
-    series = list(dict.fromkeys(tuple(c[k] for k in series_keys) for c in cells))
-    xs = sorted({c[x_key] for c in cells})
-    lookup = {(tuple(c[k] for k in series_keys), c[x_key]): c for c in cells}
+    series, xs, lookup = _grid(cells, series_keys, x_key)
     label = lambda s: ", ".join(f"{k}={v}" for k, v in zip(series_keys, s, strict=True))  # noqa: E731
     lines = [f"# {title}", ""] + ([notes, ""] if notes else [])
     lines += [f"Mean success [95% interval] by {x_key} (rows) and {', '.join(series_keys)} (columns).", ""]
@@ -158,9 +164,7 @@ def plot_cells(
     """
     from matplotlib.figure import Figure  # Agg canvas, no pyplot global state
 
-    series = list(dict.fromkeys(tuple(c[k] for k in series_keys) for c in cells))
-    xs = sorted({c[x_key] for c in cells})
-    lookup = {(tuple(c[k] for k in series_keys), c[x_key]): c for c in cells}
+    series, xs, lookup = _grid(cells, series_keys, x_key)
     panel_key = series_keys[-1]  # one panel per value of the last series key (e.g. N), a line per the rest
     panels = list(dict.fromkeys(s[-1] for s in series))
     fig = Figure(figsize=(3.2 * len(panels) + 1, 3.6), layout="constrained")

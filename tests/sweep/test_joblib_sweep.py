@@ -1,5 +1,6 @@
 """The paper sweep config end to end at tiny scale, through Hydra's joblib launcher: 2 pointmaze tasks x 2 seeds
-in 2 processes, one job killed (SIGKILL) after its first checkpoint and resumed by the sweep, then the table."""
+in 2 processes, one job killed (SIGKILL) after its first checkpoint and resumed by the sweep, two jobs with a bad
+seed that fail alone, then the table."""
 
 from __future__ import annotations
 
@@ -71,16 +72,18 @@ def test_joblib_sweep_runs_in_parallel_resumes_a_killed_job_and_aggregates(tmp_p
     assert f"latest checkpoint at step {step}" in partial and "1 unfinished." in partial
 
     sweep = subprocess.run(
-        _train(sweep_dir, data_dir, "task_id=1,2", "seed=0,1", "hydra/launcher=local", "hydra.launcher.n_jobs=2"),
+        _train(sweep_dir, data_dir, "task_id=1,2", "seed=0,1,-1", "hydra/launcher=local", "hydra.launcher.n_jobs=2"),
         cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=600,
     )
-    assert sweep.returncode == 0, sweep.stderr[-3000:]
+    assert sweep.returncode == 1 and "seed=-1: allowed: an integer >= 0" in sweep.stderr, sweep.stderr[-3000:]
     jobs = {(task, seed): sweep_dir / TASK.format(task) / f"seed{seed}" for task in (1, 2) for seed in (0, 1)}
     for (task, seed), job in jobs.items():
         state = load_checkpoint(latest_checkpoint(job / "checkpoints"))
         assert state["step"] == STEPS
         resumes = [r["step"] for r in state["resumes"]]
         assert resumes == ([step] if job == killed else []), (task, seed)  # the killed job went on from its step
+        if job != killed:  # resume=true in a directory without checkpoints: a fresh start
+            assert "resume=true but no checkpoint" in (job / "train.log").read_text()
     assert "resumed from" in (killed / "train.log").read_text()
     spans = [_log_span(job / "train.log") for job in jobs.values()]
     assert any(a[0] < b[1] and b[0] < a[1] for i, a in enumerate(spans) for b in spans[i + 1:]), "nothing overlapped"
@@ -88,7 +91,7 @@ def test_joblib_sweep_runs_in_parallel_resumes_a_killed_job_and_aggregates(tmp_p
     aggregate = [sys.executable, str(ROOT / "examples/sorl/aggregate.py"), str(sweep_dir)]
     done = subprocess.run(aggregate, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "4 finished." in done.stdout and "missing" not in done.stdout
+    assert "4 finished, 2 failed." in done.stdout and "missing" not in done.stdout
     report = sweep_dir / "report"
     with (report / "environments.csv").open(newline="") as file:
         cells = list(csv.DictReader(file))

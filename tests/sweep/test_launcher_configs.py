@@ -63,7 +63,8 @@ def test_slurm_launcher_requeues_through_submitits_checkpoint():
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="needs hydra-submitit-launcher (.[slurm])")
     import submitit
 
-    cfg = _compose("+sweep=paper", "hydra/launcher=slurm", "hydra.launcher.partition=gpu")
+    cfg = _compose("+sweep=paper_gpu", "hydra/launcher=slurm", "hydra.launcher.partition=gpu",
+                   "hydra.launcher.gpus_per_node=1")  # the command docs/sweeps.md gives
     launcher_cfg = cfg.hydra.launcher
     assert launcher_cfg._target_.endswith("SlurmLauncher") and launcher_cfg.partition == "gpu"
     assert launcher_cfg.max_num_timeout > 0 and launcher_cfg.gpus_per_node == 1
@@ -97,7 +98,8 @@ def test_ray_launcher_config_fits_the_ray_plugins_schema():
     if stand_in:
         ConfigStore.instance().store(group="hydra/launcher", name="ray", node=_RaySchema)
     try:
-        launcher = _compose("+sweep=paper", "hydra/launcher=ray_cluster").hydra.launcher
+        launcher = _compose("+sweep=paper_gpu", "hydra/launcher=ray_cluster",
+                            "hydra.launcher.ray.remote.num_gpus=1").hydra.launcher
     finally:
         if stand_in:
             del repo["ray.yaml"]

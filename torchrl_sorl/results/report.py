@@ -18,7 +18,15 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_sorl.results.published import CITATION, PUBLISHED_SUCCESS, published_success
-from torchrl_sorl.results.runs import FAILED, FINISHED, MISSING, SCALING_CSV, UNFINISHED, Run, find_runs
+from torchrl_sorl.results.runs import (
+    FAILED,
+    FINISHED,
+    MISSING,
+    SCALING_CSV,
+    UNFINISHED,
+    Run,
+    find_runs,
+)
 from torchrl_sorl.seeds import aggregate_seeds, plot_cells, write_cells_csv
 
 __all__ = ["environment_cells", "run_rows", "write_sweep_report"]
@@ -150,6 +158,6 @@ def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path | None = None)
         paths["tasks_csv"] = write_cells_csv(aggregate_seeds(rows, TASK_KEYS), out / "tasks.csv", TASK_KEYS)
         reference = {c["environment"]: c["paper_sorl"] for c in cells if c["paper_sorl"] is not None}
         paths["plot"] = plot_cells(cells, out / "success_vs_steps.png", series_keys=["num_samples", "environment"],
-                                   title=f"SORL sweep {sweep_dir.name}: success vs M", reference=reference,
+                                   title="SORL sweep: success vs M (mean over tasks, then seeds)", reference=reference,
                                    reference_label="paper SORL")
     return paths
