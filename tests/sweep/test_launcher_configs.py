@@ -8,14 +8,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from tests.trainer.configs import CONF
+from tests.trainer.configs import CONF, compose_cfg
 from torchrl_sorl.results.published import PUBLISHED_SUCCESS
 from torchrl_sorl.results.runs import expected_jobs
+from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 
 
 def _compose(*overrides: str):
@@ -46,11 +48,27 @@ def test_a_command_line_value_replaces_the_grids_list(tmp_path):
     assert len(jobs) == 5 * 2 and {job[0] for job in jobs} == {"ogbench=cube-single-play"}
 
 
-def test_gpu_recipe_is_the_paper_sweep_on_cuda_with_the_fast_update():
+def _job(sweep: str, tmp_path: Path) -> dict:
+    """One job of ``sweep`` as the trainer receives it (a pointmaze task: its data can be generated here)."""
+    return compose_cfg([f"+sweep={sweep}", "ogbench=pointmaze-medium-navigate", "task_id=2", "seed=5",
+                        f"output_dir={tmp_path / 'out'}", f"task.dataset_dir={tmp_path / 'data'}"])
+
+
+def test_a_paper_sweep_job_passes_the_trainers_validation(tmp_path):
+    validate_train_config(_job("paper", tmp_path))
+
+
+def test_gpu_recipe_is_the_paper_sweep_on_cuda_with_the_fast_update(tmp_path):
     cfg = _compose("+sweep=paper_gpu")
     assert cfg.device == "cuda" and cfg.replay_buffer.storage == "device"
     assert (cfg.compile.fused, cfg.compile.precision, cfg.compile.cudagraph) == (True, "bf16", True)
     assert cfg.hydra.sweeper.params == _compose("+sweep=paper").hydra.sweeper.params
+    job = _job("paper_gpu", tmp_path)
+    if torch.cuda.is_available():
+        validate_train_config(job)
+    else:  # every key and combination is valid; only the device is missing here
+        with pytest.raises(ConfigError, match=r"\(1 problem\(s\)\):\n  device='cuda': allowed"):
+            validate_train_config(job)
 
 
 def test_local_launcher_is_joblib():
