@@ -93,8 +93,8 @@ def test_environment_mean_over_tasks_then_seeds_beside_the_paper(sweep, tmp_path
     assert "## best-of-4" in table
     assert "cube-single-play seed 2: tasks 2 not finished" in table
     assert "5 finished, 1 unfinished, 1 failed, 1 missing." in table
-    assert "- unfinished: `task_id=2 seed=2`: latest checkpoint at step 500" in table
-    assert "- missing: `task_id=2 seed=3`: never started" in table
+    assert f"- unfinished: `ogbench={ENV} task_id=2 seed=2`: latest checkpoint at step 500" in table
+    assert f"- missing: `ogbench={ENV} task_id=2 seed=3`: never started" in table
     assert paths["plot"].stat().st_size > 0
 
 

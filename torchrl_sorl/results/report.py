@@ -91,16 +91,18 @@ def _table(cells: Sequence[Mapping[str, Any]], tasks: Mapping[str, set[int]], sa
     for env in sorted({c["environment"] for c in cells}):
         seeds = max((c["n"] for (e, _), c in lookup.items() if e == env), default=0)
         published = PUBLISHED_SUCCESS.get(env, {})
-        lines.append(f"| {env} | {len(tasks[env])} | {seeds} | " + " | ".join(_percent(lookup.get((env, m))) for m in steps)
-                     + f" | {published.get('SORL', '')} | {published.get('FQL', '')} |")
+        ours = [_percent(lookup.get((env, m))) for m in steps]
+        row = [env, len(tasks[env]), seeds, *ours, published.get("SORL", ""), published.get("FQL", "")]
+        lines.append("| " + " | ".join(map(str, row)) + " |")
     return lines + [""]
 
 
 def _run_lines(runs: Sequence[Run], swept: set[str]) -> list[str]:
+    keys = swept | {"ogbench", "task_id", "seed"}  # what names a job, and what a relaunch command needs
     counts = {status: sum(r.status == status for r in runs) for status in (FINISHED, UNFINISHED, FAILED, MISSING)}
     lines = ["## Runs", "", ", ".join(f"{n} {status}" for status, n in counts.items() if n) + ".", ""]
     for run in (r for r in runs if r.status != FINISHED):
-        name = " ".join(o for o in run.overrides if o.partition("=")[0].lstrip("+~") in swept) or "(no overrides)"
+        name = " ".join(o for o in run.overrides if o.partition("=")[0].lstrip("+~") in keys)
         where = "" if run.directory is None else f" `{run.directory}`"
         why = {UNFINISHED: f"latest checkpoint at step {run.step} (stopped, or still running)",
                FAILED: "no checkpoint and no scaling report: see its train.log",
