@@ -12,3 +12,7 @@ compile:
   fused: true
   precision: bf16
   cudagraph: true
+
+hydra:
+  sweep:
+    dir: sweeps/paper_gpu   # not sweeps/paper: a CPU job's checkpoints are not continued in bf16 on a GPU
