@@ -71,6 +71,18 @@ def test_runs_are_classified_and_the_never_started_job_is_found(sweep):
     assert len(expected_jobs(sweep / "multirun.yaml")) == 8
 
 
+def test_a_finished_job_relaunched_for_more_updates_is_unfinished_until_it_ends(tmp_path):
+    _finished(tmp_path, 1, 0)
+    job = tmp_path / f"{ENV}-singletask-task1-v0" / "seed0"
+    (job / "checkpoints").mkdir()
+    (job / "checkpoints" / "step_0000000100.pt").write_bytes(b"")
+    config = job / ".hydra" / "config.yaml"
+    config.write_text(config.read_text() + "optim: {gradient_steps: 100}\n")
+    assert [(r.status, r.step) for r in find_runs(tmp_path)] == [("finished", 100)]
+    config.write_text(config.read_text().replace("gradient_steps: 100", "gradient_steps: 200"))
+    assert [(r.status, r.step) for r in find_runs(tmp_path)] == [("unfinished", 100)]
+
+
 def test_environment_mean_over_tasks_then_seeds_beside_the_paper(sweep, tmp_path):
     paths = write_sweep_report(sweep, tmp_path / "report")
     with paths["environments_csv"].open(newline="") as file:

@@ -1,9 +1,10 @@
 """The jobs of a Hydra sweep of ``examples/sorl/train.py``: which finished, stopped part-way, failed or never ran.
 
 Every job directory under a sweep holds ``.hydra/config.yaml`` and ``.hydra/overrides.yaml`` (Hydra writes them
-when the job starts). A job is *finished* when its scaling report ``scaling/scaling.csv`` exists, *unfinished*
-when it has step checkpoints but no report (stopped, pre-empted, or still running), *failed* when it has
-neither. The jobs the sweep asked for come from ``multirun.yaml`` at the sweep's root (its sweeper parameters
+when the job starts). A job is *finished* when its scaling report ``scaling/scaling.csv`` exists and its latest
+checkpoint is at the config's ``optim.gradient_steps`` (a job relaunched for more updates is not finished while
+its earlier report is still there), *unfinished* when it has step checkpoints otherwise (stopped, pre-empted, or
+still running), *failed* when it has neither. The jobs the sweep asked for come from ``multirun.yaml`` at the sweep's root (its sweeper parameters
 and command-line overrides, expanded as Hydra's basic sweeper expands them); a job with no directory whose
 overrides match is *missing* (never started). SORL: Espinosa-Dice et al., arXiv 2505.22866.
 """
@@ -103,12 +104,12 @@ def expected_jobs(multirun_yaml: str | Path) -> list[tuple[str, ...]]:
 def _job(directory: Path) -> Run:
     config = OmegaConf.load(directory / ".hydra" / "config.yaml")
     overrides = tuple(OmegaConf.load(directory / ".hydra" / "overrides.yaml"))
-    if (directory / SCALING_CSV).is_file():
-        return Run(overrides, FINISHED, directory, config)
     latest = latest_checkpoint(directory / "checkpoints")
-    if latest is None:
-        return Run(overrides, FAILED, directory, config)
-    return Run(overrides, UNFINISHED, directory, config, step=int(latest.stem.removeprefix("step_")))
+    step = None if latest is None else int(latest.stem.removeprefix("step_"))
+    total = OmegaConf.select(config, "optim.gradient_steps", default=None)
+    if (directory / SCALING_CSV).is_file() and (step is None or total is None or step == total):
+        return Run(overrides, FINISHED, directory, config, step=step)
+    return Run(overrides, FAILED if latest is None else UNFINISHED, directory, config, step=step)
 
 
 def find_runs(sweep_dir: str | Path) -> list[Run]:
