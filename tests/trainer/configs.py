@@ -19,14 +19,16 @@ CONF = ROOT / "conf"
 SCRIPT_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
-def tiny_overrides(data_dir: Path, out_dir: Path, steps: int = 12, loss: str = "sorl") -> list[str]:
+def tiny_overrides(data_dir: Path, out_dir: Path | None, steps: int = 12, loss: str = "sorl") -> list[str]:
     """A run of ``steps`` updates on 2 generated pointmaze episodes, with 16-unit networks and 1-episode evals.
 
-    ``loss="fql"`` trains FQL, evaluated at M = 1 only (its one-step policy)."""
+    ``out_dir=None`` leaves ``output_dir`` to Hydra (a multirun job's ``hydra.sweep.dir``/``subdir``).
+    ``loss="fql"`` trains FQL, evaluated at M = 1 only (its one-step policy).
+    """
     if loss == "fql":
         return ["loss=fql", *tiny_overrides(data_dir, out_dir, steps), "eval.num_steps=[1]", "eval.sweep.num_steps=[1]"]
     return [
-        f"output_dir={out_dir}",
+        *([f"output_dir={out_dir}"] if out_dir is not None else []),
         f"task.dataset_dir={data_dir}",
         "task.generate.num_episodes=2",
         "task.generate.max_episode_steps=60",
@@ -56,7 +58,7 @@ def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
     """
     overrides = expand_task_overrides(overrides)
     plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
-    groups = {path.name for path in CONF.iterdir() if path.is_dir()}
+    groups = {path.name for path in CONF.iterdir() if path.is_dir() and path.name != "hydra"}  # hydra/: Hydra's own
     with _store_groups_hidden(plain_keys | groups), initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
 

@@ -63,6 +63,23 @@ def test_trainer_update_equals_sorl_updater_loop(mode):
         torch.testing.assert_close(found[key], expected[key], rtol=0, atol=0, msg=key)
 
 
+def test_trainer_steps_a_prebuilt_updater_as_is_and_refuses_settings_beside_it():
+    """``updater=`` (how examples/sorl/train.py passes its fused / bf16 / compiled updater): that updater steps."""
+    data = _transitions()
+    loss = _loss()
+    updater = SORLUpdater(loss, lr=1e-2, optimizer="reference", fused=True)
+    trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(data, batch_size=16),
+                          offline_steps=3, updater=updater)
+    trainer.train()
+    assert trainer.updater is updater and trainer.completed_steps == 3
+    assert updater.optimizers["optimizer"].state_dict()["state"][0]["step"] == 6  # two steps per update
+    buffer = buffer_from_tensordict(data, batch_size=16)
+    with pytest.raises(ValueError, match="lr, tau set together with a pre-built updater"):
+        SORLTrainer(loss_module=loss, replay_buffer=buffer, offline_steps=1, updater=updater, lr=1e-3, tau=0.1)
+    with pytest.raises(ValueError, match="updater must update loss_module"):
+        SORLTrainer(loss_module=_loss(), replay_buffer=buffer, offline_steps=1, updater=updater)
+
+
 def test_trainer_refuses_other_optimisers_and_losses():
     import functools
 
@@ -84,7 +101,7 @@ def _tiny(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
         "loss.actor_network.hidden_sizes=[16]", "loss.qvalue_network.hidden_sizes=[16]",
         f"trainer.offline_steps={offline_steps}", "trainer.eval_interval=0", "trainer.eval_num_episodes=1",
         "trainer.eval_num_steps=[1,2]", "trainer.save_trainer_interval=4", "trainer.log_interval=2",
-        "env.max_episode_steps=20",
+        "env.max_episode_steps=20", "trainer.validation_interval=2",
     ]
 
 
@@ -114,6 +131,8 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert (resumed / "logs/sorl/scalars/critic/loss.csv").is_file()
     assert (resumed / "logs/sorl/scalars/eval/M2/success_rate.csv").is_file()
+    validation = (resumed / "logs/sorl/scalars/validation/critic/loss.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in validation] == ["2", "4"]  # every validation_interval updates
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
     cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
     trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])

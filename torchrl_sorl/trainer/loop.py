@@ -1,56 +1,50 @@
-"""The offline training loop behind ``examples/sorl/train.py``: SORL, or FQL with ``loss=fql``.
+"""The offline SORL (or, with ``loss=fql``, FQL) run behind ``examples/sorl/train.py``, on TorchRL's trainer.
 
 dataset -> replay buffer -> loss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation. What depends on
-the method (loss, updater, acting policy) comes from :mod:`torchrl_sorl.trainer.methods`.
-Espinosa-Dice et al., arXiv 2505.22866.
+the method (loss, updater, acting policy) comes from :mod:`torchrl_sorl.trainer.methods` and
+:mod:`torchrl_sorl.trainer.acting`. The updates
+run in :class:`~torchrl_sorl.algorithms.SORLTrainer` (TorchRL's offline-to-online trainer) with SORL's hooks
+(validation losses, evaluation at every M) and this module's own around it: whole-config validation, the run
+directory, checkpoints with identity checks and exact resume, the M x N sweep. Espinosa-Dice et al., arXiv 2505.22866.
 """
 
 from __future__ import annotations
 
 import logging
-import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torchrl.objectives.common import LossModule
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
-from tqdm import tqdm
+from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
+from torchrl_sorl.algorithms import SORLEvaluationHook, SORLTrainer, SORLValidationHook
 from torchrl_sorl.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
     capture_rng_state,
-    check_finite,
     checkpoint_path,
     dataset_fingerprint,
     parameter_shapes,
     rotate_checkpoints,
     save_checkpoint,
 )
-from torchrl_sorl.evaluation import evaluate_policy, make_ogbench_env, record_video
+from torchrl_sorl.evaluation import make_ogbench_env, record_video
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
+from torchrl_sorl.trainer.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
     load_task_dataset,
     load_validation_dataset,
 )
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
-from torchrl_sorl.trainer.methods import (
-    acting_policy,
-    build_method_loss,
-    build_updater,
-    make_policy,
-    method_name,
-    policy_maker,
-    sweep_extra,
-)
+from torchrl_sorl.trainer.methods import build_method_loss, build_updater, method_name, sweep_extra
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
-from torchrl_sorl.trainer.validation import validation_losses
 
-__all__ = ["USER_ERRORS", "acting_policy", "evaluate_steps", "make_policy", "run_identity", "scaling_sweep", "train"]
+__all__ = ["USER_ERRORS", "run_identity", "scaling_sweep", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -72,57 +66,41 @@ def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
     backend = cfg["logger"]["backend"]
     if not backend:
         return None
-    exp_name = cfg["logger"].get("exp_name") or generate_exp_name(method_name(cfg["loss"]).upper(), cfg["task"]["name"])
+    exp_name = cfg["logger"].get("exp_name") or generate_exp_name(method_name(cfg["loss"]).upper(),
+                                                                    cfg["task"]["name"])
     kwargs = {"project": cfg["logger"]["project_name"]} if backend == "wandb" else {}
     return get_logger(backend, logger_name=str(out_dir / "logs"), experiment_name=exp_name, **kwargs)
 
 
-def _log(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None:
-    if logger is not None:
-        for name, value in metrics.items():
-            logger.log_scalar(name, float(value), step=step)
+def _state(step: int, loss: LossModule, updater: Any, cfg: Mapping, record: Mapping) -> dict[str, Any]:
+    return {"step": step, "loss": loss.state_dict(), "optimizers": updater.state_dict(), "rng": capture_rng_state(),
+            "config": dict(cfg), **record}
 
 
-def evaluate_steps(loss: LossModule, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
-    """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
+class _CheckpointHook(TrainerHookBase):
+    """Save ``state(step)`` atomically every ``interval`` updates and at ``final_step``, keeping ``keep_last``."""
 
-    ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
-    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``. Used by the training loop and by
-    :class:`~torchrl_sorl.algorithms.SORLEvaluationHook`.
-    """
-    start = time.perf_counter()
-    metrics: dict[str, float] = {}
-    for num_steps in _as_list(cfg_eval["num_steps"]):
-        with acting_policy(loss, int(num_steps), int(cfg_eval["num_samples"])) as policy:
-            result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
-        metrics.update({f"eval/M{num_steps}/{k}": float(v) for k, v in result.items()})
-    metrics["time/eval_s"] = time.perf_counter() - start
-    return metrics
+    def __init__(self, directory: Path, state: Callable[[int], dict[str, Any]], *, interval: int, keep_last: int,
+                 final_step: int) -> None:
+        self.directory, self.state = directory, state
+        self.interval, self.keep_last, self.final_step = interval, keep_last, final_step
 
+    def __call__(self, step: int, losses: Any = None) -> None:
+        if step == self.final_step or (self.interval > 0 and step % self.interval == 0):
+            save_checkpoint(checkpoint_path(self.directory, step), self.state(step))
+            rotate_checkpoints(self.directory, self.keep_last)
 
-def _as_list(value: Any) -> list:
-    return list(value) if isinstance(value, (list, tuple)) else [value]
+    def register(self, trainer: Trainer, name: str = "run_checkpoint") -> None:
+        trainer.register_op("post_optim_complete_log", self)
 
 
-def _save(path_dir: Path, step: int, loss: LossModule, updater: Any, cfg: Mapping, record: Mapping,
-          keep_last: int) -> Path:
-    path = save_checkpoint(
-        checkpoint_path(path_dir, step),
-        {
-            "step": step,
-            "loss": loss.state_dict(),
-            "optimizers": updater.state_dict(),
-            "rng": capture_rng_state(),
-            "config": dict(cfg),
-            **record,
-        },
-    )
-    rotate_checkpoints(path_dir, keep_last)
-    return path
+def _eval_settings(cfg_eval: Mapping[str, Any]) -> dict[str, Any]:
+    return {"num_steps": [int(m) for m in as_list(cfg_eval["num_steps"])], "num_samples": int(cfg_eval["num_samples"]),
+            "num_episodes": int(cfg_eval["num_episodes"])}
 
 
 def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """Train SORL offline on ``cfg.task``'s dataset, evaluate in its OGBench env, write the scaling report.
+    """Train SORL (or FQL) offline on ``cfg.task``'s dataset, evaluate in its OGBench env, write the scaling report.
 
     ``cfg`` is the resolved Hydra config as plain containers (see ``conf/config.yaml``), validated in full
     before anything is loaded or generated; the run then owns ``cfg.output_dir`` (see ``docs/validation.md``).
@@ -162,44 +140,26 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
 
     logger = _make_logger(cfg, out_dir)
     total = int(optim["gradient_steps"])
-    log_every = int(cfg["logger"]["log_interval"])
-    ckpt_every = int(cfg["checkpoint"]["interval"])
-    eval_every = int(cfg["eval"]["interval"])
-    keep_last = int(cfg["checkpoint"]["keep_last"])
-    eval_metrics: dict[str, float] = {}
-    val_metrics: dict[str, float] = {}
-    progress = tqdm(range(start_step, total), initial=start_step, total=total, desc=method_name(cfg["loss"]).upper(),
-                    disable=not cfg["logger"].get("progress", True))
-    window_start, window_steps = time.perf_counter(), 0
-    for step in progress:
-        batch = buffer.sample().to(device)
-        metrics = updater.step(batch)
-        done = step + 1
-        window_steps += 1
-        check_finite({k: v for k, v in metrics.items() if k.endswith("loss") or "/loss_" in k}, step=done)
-        if done % log_every == 0 or done == total:
-            rate = window_steps / (time.perf_counter() - window_start)
-            scalars = {k: float(v) for k, v in metrics.items()}
-            scalars["time/updates_per_s"] = rate
-            _log(logger, scalars, done)
-            progress.set_postfix(critic=f"{scalars['critic/loss']:.3f}", ups=f"{rate:.1f}")
-            window_start, window_steps = time.perf_counter(), 0
-        if val_buffer is not None and done % val_every == 0:
-            val_metrics = validation_losses(loss, val_buffer, seed=seed, step=done)
-            _log(logger, val_metrics, done)
-        if eval_every > 0 and done % eval_every == 0 and done != total:
-            eval_metrics = evaluate_steps(loss, env, cfg["eval"], seed)
-            _log(logger, eval_metrics, done)
-            log.info("step %d: %s", done, eval_metrics)
-        if ckpt_every > 0 and done % ckpt_every == 0:
-            _save(ckpt_dir, done, loss, updater, cfg, record, keep_last)
-    if start_step < total:
-        _save(ckpt_dir, total, loss, updater, cfg, record, keep_last)
+    trainer = SORLTrainer(
+        loss_module=loss, replay_buffer=buffer, offline_steps=total, updater=updater, device=device, logger=logger,
+        log_interval=int(cfg["logger"]["log_interval"]), progress_bar=bool(cfg["logger"].get("progress", True)),
+    )
+    trainer._optim_count = start_step  # resumed: the updates the checkpoint already holds (TorchRL's counter)
+    validation = None
+    if val_buffer is not None:
+        validation = SORLValidationHook(val_buffer, interval=val_every, seed=seed)
+        validation.register(trainer)
+    evaluation = SORLEvaluationHook(env, interval=int(cfg["eval"]["interval"]), final=bool(cfg["eval"]["final"]),
+                                    seed=seed, **_eval_settings(cfg["eval"]))
+    evaluation.register(trainer)
+    _CheckpointHook(
+        ckpt_dir, lambda step: _state(step, loss, updater, cfg, record), interval=int(cfg["checkpoint"]["interval"]),
+        keep_last=int(cfg["checkpoint"]["keep_last"]), final_step=total,
+    ).register(trainer)
+    trainer.train()  # a finished run resumed: no update, the final evaluation only
+    eval_metrics = evaluation.last
+    val_metrics = {} if validation is None else validation.last
     summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir)}
-    if cfg["eval"]["final"]:
-        eval_metrics = evaluate_steps(loss, env, cfg["eval"], seed)
-        _log(logger, eval_metrics, total)
-        log.info("final evaluation: %s", eval_metrics)
     summary["eval"] = eval_metrics
     summary["validation"] = val_metrics
     if cfg["eval"].get("video", False):
@@ -214,7 +174,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
 def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
     """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
     render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
-    num_steps = int(_as_list(cfg["eval"]["num_steps"])[-1])
+    num_steps = int(as_list(cfg["eval"]["num_steps"])[-1])
     with acting_policy(loss, num_steps, int(cfg["eval"]["num_samples"])) as policy:
         written = record_video(policy, render_env, path, seed=seed, max_steps=int(cfg["eval"]["video_max_steps"]))
     render_env.close()
@@ -224,7 +184,7 @@ def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> P
 def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
                   cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
     """Steps x best-of-N sweep of the trained policy; CSV, markdown table and plots in ``out_dir``."""
-    with policy_maker(loss) as make:
+    with policy_maker(loss) as make:  # a SORL actor's training step count is restored after the sweep
         rows = run_scaling_sweep(
             make, env,
             num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],

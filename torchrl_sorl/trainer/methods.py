@@ -1,32 +1,26 @@
 """What the trainer trains, by ``loss.name``: SORL (``loss=sorl``) or FQL (``loss=fql``, TorchRL's ``FQLLoss``).
 
-Everything the loop does that depends on the method goes through here: building the loss and its updater, the
-acting policy for M steps and best-of-N, the loss terms that validation logs, and the sweep report's columns.
-FQL acts with its one-step policy, so M has no meaning for it: only M = 1 is accepted (the config schema refuses
-other step counts before a run starts) and best-of-N scores the one-step policy's candidates with FQL's critic.
+What the loop builds that depends on the method comes from here: the loss and its updater, the loss terms that
+validation logs, and the sweep report's columns; the acting policy (M steps, best-of-N; FQL: its one-step policy,
+M = 1 only) is :mod:`torchrl_sorl.trainer.acting`'s.
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torchrl.data import TensorSpec
 from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, fql_policy, make_fql_loss
-from torchrl_sorl.modules import BestOfNActor
-from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, make_fql_loss
 from torchrl_sorl.trainer.builders import build_loss
 from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["METHODS", "acting_policy", "build_method_loss", "build_updater", "loss_terms", "make_policy",
-           "method_name", "policy_maker", "sweep_extra"]
+__all__ = ["METHODS", "build_method_loss", "build_updater", "loss_terms", "method_name", "sweep_extra"]
 
 METHODS = ("sorl", "fql")
 
@@ -74,41 +68,6 @@ def build_updater(loss: LossModule, optim: Mapping[str, Any], compile_cfg: Mappi
         fused=bool(compile_cfg.get("fused", False)), precision=compile_cfg.get("precision", "fp32"),
         cudagraph=bool(compile_cfg.get("cudagraph", False)),
     )
-
-
-def make_policy(loss: LossModule, num_steps: int, num_samples: int) -> TensorDictModuleBase:
-    """The trained policy at ``num_steps`` Euler steps, best-of-``num_samples`` when N > 1.
-
-    SORL: this sets ``loss.actor_network.num_steps`` (:func:`policy_maker` restores it). FQL: its one-step
-    policy; ``num_steps`` must be 1.
-
-    Examples:
-        >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
-    """
-    if isinstance(loss, FQLLoss):
-        if num_steps != 1:
-            raise ValueError(f"FQL acts with its one-step policy: num_steps must be 1, got {num_steps}.")
-        return fql_policy(loss, num_samples)
-    actor = loss.actor_network
-    actor.num_steps = num_steps
-    if num_samples == 1:
-        return actor
-    return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
-
-
-@contextlib.contextmanager
-def policy_maker(loss: LossModule) -> Iterator[Callable[[int, int], TensorDictModuleBase]]:
-    """``make_policy`` bound to ``loss`` for a ``with`` block; a SORL actor's training step count is restored."""
-    steps = loss.actor_network.steps(loss.actor_network.num_steps) if isinstance(loss, SORLLoss) else None
-    with steps or contextlib.nullcontext():
-        yield lambda num_steps, num_samples: make_policy(loss, num_steps, num_samples)
-
-
-@contextlib.contextmanager
-def acting_policy(loss: LossModule, num_steps: int, num_samples: int) -> Iterator[TensorDictModuleBase]:
-    """:func:`make_policy` for the duration of a ``with`` block."""
-    with policy_maker(loss) as make:
-        yield make(num_steps, num_samples)
 
 
 def loss_terms(loss: LossModule, batch: TensorDictBase) -> dict[str, torch.Tensor]:
