@@ -9,19 +9,19 @@ from typing import Any
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from hydra import compose
 from hydra.core.config_store import ConfigStore
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from tests.trainer.configs import CONF, compose_cfg
+from tests.trainer.configs import CONF, compose_cfg, conf_initialized
 from torchrl_sorl.results.published import PUBLISHED_SUCCESS
 from torchrl_sorl.results.runs import expected_jobs
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 
 
 def _compose(*overrides: str):
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+    with conf_initialized(list(overrides)):  # TorchRL's clashing ConfigStore groups (loss, ...) hidden
         return compose("config", overrides=list(overrides), return_hydra_config=True)
 
 

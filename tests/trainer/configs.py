@@ -57,10 +57,17 @@ def compose_cfg(overrides: list[str], config_name: str = "config") -> dict:
     ``task=<name>`` overrides are expanded as the script does (``ogbench=<environment> task_id=<N>``).
     """
     overrides = expand_task_overrides(overrides)
+    with conf_initialized(overrides):
+        return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
+
+
+@contextlib.contextmanager
+def conf_initialized(overrides: list[str]) -> Iterator[None]:
+    """Hydra initialised on ``conf/`` with the ConfigStore groups that would clash hidden (below)."""
     plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
     groups = {path.name for path in CONF.iterdir() if path.is_dir() and path.name != "hydra"}  # hydra/: Hydra's own
     with _store_groups_hidden(plain_keys | groups), initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
+        yield
 
 
 @contextlib.contextmanager
