@@ -246,8 +246,8 @@ class SORLTrainer(OfflineToOnlineTrainer):
         log_timings: bool = False,
     ) -> None:
         if not isinstance(loss_module, SORLLoss) and updater is None:  # FQLLoss comes with its FQLUpdater
-            raise TypeError(f"loss_module must be a SORLLoss (or the loss of a pre-built updater=, such as FQLLoss "
-                            f"with torchrl_sorl.baselines.FQLUpdater), got {type(loss_module).__name__}.")
+            raise TypeError(f"loss_module must be a SORLLoss, got {type(loss_module).__name__} (another loss needs "
+                            "its pre-built updater=, e.g. FQLLoss with torchrl_sorl.baselines.FQLUpdater).")
         if updater is None:
             updater = SORLUpdater(
                 loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
