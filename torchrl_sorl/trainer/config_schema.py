@@ -22,6 +22,7 @@ import torch
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.evaluation import ogbench_env_id
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
+from torchrl_sorl.trainer.methods import method_name
 
 __all__ = ["ConfigError", "flatten", "one_step_problem", "validate_evaluate_config", "validate_train_config",
            "writable_dir_problem"]
@@ -338,7 +339,7 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
     ...
     torchrl_sorl.trainer.config_schema.ConfigError: invalid training config (...
     """
-    name = (cfg.get("loss") or {}).get("name", "sorl")
+    name = method_name(cfg.get("loss") or {})
     problems = _schema_problems(flatten(cfg), {**TRAIN, **LOSSES.get(name, {})})
     if problems:  # the checks below read the values the schema has vetted
         _raise(problems, "training")

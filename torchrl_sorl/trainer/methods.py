@@ -20,9 +20,7 @@ from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, make_fql_loss
 from torchrl_sorl.trainer.builders import build_loss
 from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["METHODS", "build_method_loss", "build_updater", "loss_terms", "method_name", "sweep_extra"]
-
-METHODS = ("sorl", "fql")
+__all__ = ["build_method_loss", "build_updater", "loss_terms", "method_name", "sweep_extra"]
 
 
 def method_name(loss_cfg: Mapping[str, Any]) -> str:
