@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
@@ -115,12 +116,28 @@ def _quiet_box_cast(method: Callable[..., Any]) -> Callable[..., Any]:
     return quiet
 
 
+def _seed_action_space_on_reset(gym_env: Any) -> Any:
+    """Make ``reset(seed=s)`` reproducible: OGBench's reset takes a few ``action_space.sample()`` steps to settle
+    the simulator, and gymnasium's ``reset(seed=)`` reseeds the env's ``np_random`` but not its action space, so
+    without this the same seed gave another start state on every evaluation."""
+    reset = gym_env.reset
+
+    @functools.wraps(reset)
+    def seeded_reset(*args: Any, seed: int | None = None, **kwargs: Any) -> Any:
+        if seed is not None:
+            gym_env.unwrapped.action_space.seed(seed)
+        return reset(*args, seed=seed, **kwargs)
+
+    gym_env.reset = seeded_reset
+    return gym_env
+
+
 def _make_single_env(env_id: str, device: torch.device | str | None, render: bool) -> EnvBase:
     import gymnasium
     import ogbench  # noqa: F401  (registers the environments)
 
     make = _quiet_box_cast(gymnasium.make)
-    gym_env = make(env_id)
+    gym_env = _seed_action_space_on_reset(make(env_id))
     gym_env.reset = _quiet_box_cast(gym_env.reset)
     gym_env.step = _quiet_box_cast(gym_env.step)
     env = _quiet_box_cast(GymWrapper)(gym_env, device=device)
@@ -176,16 +193,23 @@ def _sync() -> None:
 
 @contextlib.contextmanager
 def _acting(env: EnvBase, seed: int | None, exploration_type: ExplorationType) -> Iterator[None]:
-    """No grad, the given exploration type, and with ``seed``: a reseeded env and a forked, seeded torch RNG."""
+    """No grad, the given exploration type, and with ``seed``: a reseeded env and forked, seeded torch and
+    numpy global RNGs (OGBench's mazes draw their start-state noise from numpy's global generator), both restored
+    afterwards, so a seeded evaluation gives the same episodes however the env and the run got there."""
     with torch.no_grad(), set_exploration_type(exploration_type):
         if seed is None:
             yield
             return
         cuda_devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
-        with torch.random.fork_rng(devices=cuda_devices):
-            torch.manual_seed(seed)
-            env.set_seed(seed)
-            yield
+        numpy_state = np.random.get_state()  # noqa: NPY002  (OGBench reads the global generator)
+        try:
+            with torch.random.fork_rng(devices=cuda_devices):
+                torch.manual_seed(seed)
+                np.random.seed(seed)  # noqa: NPY002
+                env.set_seed(seed)
+                yield
+        finally:
+            np.random.set_state(numpy_state)  # noqa: NPY002
 
 
 def _quotas(num_episodes: int, num_envs: int) -> torch.Tensor:

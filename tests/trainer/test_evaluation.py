@@ -92,16 +92,39 @@ def test_batched_env_quota_and_limits():
     env.close()
 
 
-def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng():
-    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0")
-    policy = RandomPolicy(env.action_spec)
+class _RecordingRandomPolicy(RandomPolicy):
+    """A random policy that keeps every observation it is called on."""
+
+    def __init__(self, action_spec):
+        super().__init__(action_spec)
+        self.seen: list[torch.Tensor] = []
+
+    def __call__(self, tensordict):
+        self.seen.append(tensordict["observation"].clone())
+        return super().__call__(tensordict)
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng(num_envs):
+    """The same seed gives the same episodes (start states included) whatever the env did before, and the
+    caller's torch RNG is untouched. OGBench's mazes draw their start noise from numpy's global generator and
+    settle the simulator with action-space samples, neither of which ``reset(seed=)`` reseeds: before both were
+    seeded, the start states differed per call."""
+    env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", num_envs=num_envs)
     torch.manual_seed(123)
     expected_draw = torch.rand(3)
     torch.manual_seed(123)
-    first = evaluate_policy(policy, env, num_episodes=1, seed=7)
+    first = _RecordingRandomPolicy(env.action_spec)
+    evaluate_policy(first, env, num_episodes=num_envs, seed=7)
     assert torch.equal(torch.rand(3), expected_draw)
-    second = evaluate_policy(policy, env, num_episodes=1, seed=7)
-    assert first["return_mean"] == second["return_mean"]
+    env.rollout(37)  # the env moves on between evaluations, as between a run's periodic evaluations
+    second = _RecordingRandomPolicy(env.action_spec)
+    evaluate_policy(second, env, num_episodes=num_envs, seed=7)
+    assert len(first.seen) == len(second.seen) > 100
+    assert all(torch.equal(a, b) for a, b in zip(first.seen, second.seen))
+    other = _RecordingRandomPolicy(env.action_spec)
+    evaluate_policy(other, env, num_episodes=num_envs, seed=8)
+    assert not torch.equal(other.seen[0], first.seen[0])
     env.close()
 
 
