@@ -121,7 +121,7 @@ def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng(num_envs):
     second = _RecordingRandomPolicy(env.action_spec)
     evaluate_policy(second, env, num_episodes=num_envs, seed=7)
     assert len(first.seen) == len(second.seen) > 100
-    assert all(torch.equal(a, b) for a, b in zip(first.seen, second.seen))
+    assert all(torch.equal(a, b) for a, b in zip(first.seen, second.seen, strict=True))
     other = _RecordingRandomPolicy(env.action_spec)
     evaluate_policy(other, env, num_episodes=num_envs, seed=8)
     assert not torch.equal(other.seen[0], first.seen[0])

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
+from torchrl.record.loggers import Logger
 from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
 from torchrl_sorl.trainer.acting import evaluate_steps
@@ -24,6 +25,12 @@ from torchrl_sorl.trainer.validation import validation_losses
 __all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook", "SORLValidationHook"]
 
 log = logging.getLogger(__name__)
+
+
+def _log_scalars(logger: Logger | None, metrics: Mapping[str, float], step: int) -> None:
+    if logger is not None:
+        for name, value in metrics.items():
+            logger.log_scalar(name, float(value), step=step)
 
 
 class SORLEvaluationHook(TrainerHookBase):
@@ -75,10 +82,7 @@ class SORLEvaluationHook(TrainerHookBase):
         """Evaluate now and log at ``step``; returns the metrics."""
         cfg = {"num_steps": self.num_steps, "num_samples": self.num_samples, "num_episodes": self.num_episodes}
         self.last = evaluate_steps(self._trainer.loss_module, self.env, cfg, self.seed)
-        logger = self._trainer.logger
-        if logger is not None:
-            for name, value in self.last.items():
-                logger.log_scalar(name, float(value), step=step)
+        _log_scalars(self._trainer.logger, self.last, step)
         log.info("update %d: %s", step, self.last)
         self._last_step = step
         return self.last
@@ -136,10 +140,7 @@ class SORLValidationHook(TrainerHookBase):
         if step % self.interval:
             return
         self.last = validation_losses(self._trainer.loss_module, self.buffer, seed=self.seed, step=step)
-        logger = self._trainer.logger
-        if logger is not None:
-            for name, value in self.last.items():
-                logger.log_scalar(name, value, step=step)
+        _log_scalars(self._trainer.logger, self.last, step)
 
     def register(self, trainer: Trainer, name: str = "sorl_validation") -> None:
         self._trainer = trainer
@@ -188,10 +189,8 @@ class OnlineEpisodeLogger(TrainerHookBase):
         if self.return_key in step.keys():
             metrics["online/return_mean"] = float(step.get(self.return_key).reshape(-1)[done].mean())
         metrics["online/episodes"] = float(self.episodes)
-        logger = None if self._trainer is None else self._trainer.logger
-        if logger is not None:
-            for name, value in metrics.items():
-                logger.log_scalar(name, value, step=self._trainer.collected_frames)
+        if self._trainer is not None:
+            _log_scalars(self._trainer.logger, metrics, self._trainer.collected_frames)
         self.last = metrics
 
     def state_dict(self) -> dict[str, Any]:

@@ -7,6 +7,7 @@ fine-tuning (``total_frames`` env steps acting with the current policy, one upda
 
 from __future__ import annotations
 
+import inspect
 import pathlib
 import time
 import warnings
@@ -139,14 +140,12 @@ class DatasetIdentity:
             )
 
 
-_UPDATER_ARGUMENTS = {"optimizer": None, "optimizer_mode": "separate", "lr": 1e-4, "grad_clip_norm": 1.0,
-                      "tau": 0.005, "compile": False}
-
-
 def _check_prebuilt_updater(updater: SORLUpdater, loss_module: SORLLoss, **arguments: Any) -> None:
+    """Refuse a pre-built updater over another loss, or beside updater settings changed from their defaults."""
     if updater.loss is not loss_module:
         raise ValueError("updater must update loss_module (SORLUpdater(loss_module, ...)), not another loss.")
-    changed = [name for name, default in _UPDATER_ARGUMENTS.items() if arguments[name] != default]
+    defaults = inspect.signature(SORLTrainer.__init__).parameters
+    changed = [name for name, value in arguments.items() if value != defaults[name].default]
     if changed:
         raise ValueError(f"{', '.join(changed)} set together with a pre-built updater, which has its own: "
                          "set them on the SORLUpdater instead.")

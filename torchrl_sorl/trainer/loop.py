@@ -157,11 +157,8 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
         keep_last=int(cfg["checkpoint"]["keep_last"]), final_step=total,
     ).register(trainer)
     trainer.train()  # a finished run resumed: no update, the final evaluation only
-    eval_metrics = evaluation.last
-    val_metrics = {} if validation is None else validation.last
-    summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir)}
-    summary["eval"] = eval_metrics
-    summary["validation"] = val_metrics
+    summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir), "eval": evaluation.last,
+                               "validation": {} if validation is None else validation.last}
     if cfg["eval"].get("video", False):
         summary["video"] = _video(loss, cfg, out_dir / "videos" / f"step_{total}.gif", seed)
     sweep = cfg["eval"]["sweep"]
