@@ -120,11 +120,13 @@ def main() -> None:
     for label, options in configurations(args):
         if args.only is None or args.only in label:
             runners[label] = make_runner(args, device, options)
+    warmup_s: dict[str, float] = {}
     for label, run in runners.items():
         start = time.perf_counter()
         for _ in range(args.warmup):
             run()
-        print(f"warm: {label} ({time.perf_counter() - start:.0f} s)", flush=True)
+        warmup_s[label] = time.perf_counter() - start
+        print(f"warm: {label} ({warmup_s[label]:.0f} s)", flush=True)
     rates: dict[str, list[float]] = {label: [] for label in runners}
     for round_ in range(args.rounds):
         for label, run in runners.items():
@@ -138,15 +140,16 @@ def main() -> None:
         f"Full SORL update (critic + actor Adam steps + both target updates), batch {args.batch}, obs "
         f"{args.obs_dim}, action {args.action_dim}, MLPs {args.layers} x {args.hidden}; median of {args.rounds} "
         f"interleaved rounds of {args.updates} updates (min-max in brackets). `x JAX` = ratio / "
-        f"{JAX_PER_YARDSTICK}, an estimate from one CPU measurement of the authors' code.",
+        f"{JAX_PER_YARDSTICK}, an estimate from one CPU measurement of the authors' code. `warm-up s`: the "
+        f"{args.warmup} warm-up updates, compiling included (less when torch's compile cache already holds the graphs).",
         "",
-        "| update | updates/s | ratio to yardstick | x JAX (est.) |",
-        "|---|---|---|---|",
+        "| update | updates/s | ratio to yardstick | x JAX (est.) | warm-up s |",
+        "|---|---|---|---|---|",
     ]
     for label, rate in median.items():
         spread = f"{min(rates[label]):.2f}-{max(rates[label]):.2f}"
         ratio = rate / yardstick
-        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / JAX_PER_YARDSTICK:.2f} |")
+        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / JAX_PER_YARDSTICK:.2f} | {warmup_s[label]:.0f} |")
     report(lines, args.markdown)
 
 

@@ -9,6 +9,7 @@ Espinosa-Dice et al., arXiv 2505.22866 (the networks: ``utils/networks.py`` of t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -20,7 +21,28 @@ from torch import nn
 
 from torchrl_sorl.modules.networks import ConcatCritic, ShortcutNet
 
-__all__ = ["FunctionalMLP", "FunctionalCritic", "FunctionalShortcut"]
+__all__ = ["FunctionalMLP", "FunctionalCritic", "FunctionalShortcut", "gelu_tanh"]
+
+_GELU_SCALE = 2.0 * math.sqrt(2.0 / math.pi)  # 2 sqrt(2 / pi): 0.5 (1 + tanh(u)) = sigmoid(2 u)
+_GELU_CUBIC = 0.044715
+
+
+def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    """GELU's tanh form (``F.gelu(x, approximate="tanh")``, Flax's ``nn.gelu``), fast under ``torch.compile``.
+
+    Eager it is ``F.gelu``; inside a compiled graph it is written ``x * sigmoid(2 u)`` with
+    ``u = sqrt(2 / pi) (x + 0.044715 x^3)``, the same function (``0.5 (1 + tanh u) = sigmoid(2 u)``) that
+    inductor's CPU code computes about twice as fast as its lowering of the tanh form (``benchmarks/RESULTS.md``);
+    the two agree to fp32 rounding (tested to 1e-6, gradients to 1e-5).
+
+    Examples:
+        >>> x = torch.linspace(-4, 4, 9)
+        >>> torch.allclose(gelu_tanh(x), F.gelu(x, approximate="tanh"))
+        True
+    """
+    if torch.compiler.is_compiling():
+        return x * torch.sigmoid(x * (_GELU_SCALE + (_GELU_SCALE * _GELU_CUBIC) * x * x))
+    return F.gelu(x, approximate="tanh")
 
 
 class FunctionalMLP:
@@ -57,6 +79,8 @@ class FunctionalMLP:
                     raise ValueError(f"layer {index} ({layer}) must have an elementwise affine weight and bias.")
                 self.layers.append(("layer_norm", (tuple(layer.normalized_shape), layer.eps)))
                 self.keys += [(*path, "weight"), (*path, "bias")]
+            elif type(layer) is nn.GELU and layer.approximate == "tanh":
+                self.layers.append(("call", gelu_tanh))
             elif next(layer.parameters(), None) is None and next(layer.buffers(), None) is None:
                 self.layers.append(("call", layer))
             else:
