@@ -6,7 +6,8 @@ Espinosa-Dice et al., arXiv 2505.22866: sampling is ``M`` Euler steps of the sho
 policy's own ``initial_noise``, so exploration types behave as there) without building TensorDicts or
 vmapping over a functional call inside the sampler. The weights are read from the wrapped policy's modules
 (the same tensors, so training in place is seen); with ``compile=True`` the sampler is ``torch.compile``-d and
-each ``(M, N, batch shape)`` gets its own graph with a fixed loop count.
+each ``(M, N, batch shape)`` gets its own graph with a fixed loop count (torch's recompile limit is raised so
+that all of them stay compiled; at its default of 8 a best-of-N sweep silently ran eagerly).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_sorl.compiling import allow_compiled_graphs
 from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor
 from torchrl_sorl.modules.ensemble import aggregate_members
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
@@ -25,6 +27,7 @@ from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 __all__ = ["FastPolicy"]
 
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+_COMPILED_GRAPHS = 256  # one per (M, N, batch shape) across all FastPolicy instances: the trainer's M x N sweep is 20
 
 
 class _CastWeights:
@@ -94,6 +97,7 @@ class FastPolicy(TensorDictModuleBase):
         self.spec = policy.spec
         self._sample = self._plain_sample
         if compile:
+            allow_compiled_graphs(_COMPILED_GRAPHS)
             self._sample = torch.compile(self._plain_sample, dynamic=False, mode=mode)
 
     def _plain_sample(self, actor_w: list, critic_w: list | None, observation: torch.Tensor, noise: torch.Tensor,

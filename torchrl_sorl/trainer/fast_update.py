@@ -23,6 +23,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_sorl.compiling import allow_compiled_graphs
 from torchrl_sorl.objectives.fused import FusedSORLTerms, SORLNoise
 
 __all__ = ["PRECISIONS", "FusedUpdate", "adam_options"]
@@ -94,7 +95,7 @@ class FusedUpdate:
         self.zeros = {id(p): torch.zeros_like(p) for p in updater.joint_params}
         self._critic_loss, self._actor_loss = self._critic_forward, self._actor_forward
         if compile:
-            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
+            allow_compiled_graphs(64)
             self._critic_loss = torch.compile(self._critic_forward, dynamic=False)
             self._actor_loss = torch.compile(self._actor_forward, dynamic=False)
         self.cudagraph = cudagraph

@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import SoftUpdate
 
+from torchrl_sorl.compiling import allow_compiled_graphs
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.fast_update import PRECISIONS, FusedUpdate, adam_options
 
@@ -149,7 +150,7 @@ class SORLUpdater(OptimizerStates):
         self._actor_backward = self._actor_loss_backward
         self._fused = FusedUpdate(self, compile=compile, precision=precision, cudagraph=cudagraph) if fused else None
         if compile and not fused:
-            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 32)
+            allow_compiled_graphs(32)
             self._critic_backward = torch.compile(self._critic_loss_backward)
             self._actor_backward = torch.compile(self._actor_loss_backward)
 
