@@ -80,6 +80,24 @@ def test_trainer_steps_a_prebuilt_updater_as_is_and_refuses_settings_beside_it()
         SORLTrainer(loss_module=_loss(), replay_buffer=buffer, offline_steps=1, updater=updater)
 
 
+def test_trainer_builds_the_fused_update_from_its_settings():
+    """``fused=True`` (``trainer.fused=true`` in TorchRL's configs) steps SORLUpdater's fused path: the same
+    update as the plain one, here to 1e-5 after three updates; a setting beside a pre-built updater is refused."""
+    data = _transitions()
+    plain, fused = _loss(), _loss()
+    for loss, options in ((plain, {}), (fused, {"fused": True})):
+        torch.manual_seed(1)
+        trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(data, batch_size=16),
+                              offline_steps=3, lr=1e-2, **options)
+        trainer.train()
+        assert (trainer.updater._fused is not None) == bool(options)
+    for key, value in plain.state_dict().items():
+        torch.testing.assert_close(fused.state_dict()[key], value, rtol=1e-5, atol=1e-5, msg=key)
+    with pytest.raises(ValueError, match="fused, precision set together with a pre-built updater"):
+        SORLTrainer(loss_module=fused, replay_buffer=buffer_from_tensordict(data, batch_size=16), offline_steps=1,
+                    updater=SORLUpdater(fused), fused=True, precision="bf16")
+
+
 def test_trainer_refuses_other_optimisers_and_losses():
     import functools
 

@@ -178,7 +178,9 @@ class SORLTrainerConfig(TrainerConfig):
     dataset and online data together). ``eval_env`` evaluates every ``eval_interval`` updates and at the end,
     at each ``eval_num_steps``. ``validation_dataset`` (``replay_buffer=ogbench`` with ``split: val``) logs the
     loss terms on one of its batches every ``validation_interval`` updates (:class:`SORLValidationHook`).
-    ``lr`` applies only when ``optimizer`` is ``null``."""
+    ``lr`` applies only when ``optimizer`` is ``null``. ``fused`` / ``precision`` / ``compile`` pick the update's
+    fast path (``SORLUpdater``'s; ``docs/fast_path.md``): ``trainer.fused=true trainer.compile=true`` is the
+    fastest on a CPU."""
 
     loss_module: Any = MISSING
     replay_buffer: Any = MISSING
@@ -189,6 +191,8 @@ class SORLTrainerConfig(TrainerConfig):
     grad_clip_norm: float | None = 1.0
     tau: float = 0.005
     compile: bool = False
+    fused: bool = False
+    precision: str = "fp32"
     stop_on_nonfinite: bool = True
     collector: Any = None
     total_frames: int = 0

@@ -180,10 +180,12 @@ class SORLTrainer(OfflineToOnlineTrainer):
 
     Keyword Args:
         optimizer: an Adam partial (TorchRL's ``optimizer`` group) whose ``lr``/``betas``/``eps`` are used;
-            ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, lr: see ``SORLUpdater``.
+            ``None`` keeps ``lr``. optimizer_mode, grad_clip_norm, tau, compile, fused, precision, lr: see
+            ``SORLUpdater`` (``fused=True, compile=True``: the fast path, ``docs/fast_path.md``).
         updater (SORLUpdater): an updater built beforehand (for example fused or bf16, or restored from a
             checkpoint) over ``loss_module``, used as is; then ``optimizer``, ``optimizer_mode``, ``lr``,
-            ``grad_clip_norm``, ``tau`` and ``compile`` must keep their defaults (they would be ignored). Any
+            ``grad_clip_norm``, ``tau``, ``compile``, ``fused`` and ``precision`` must keep their defaults (they
+            would be ignored). Any
             updater with the same interface (``step(batch) -> metrics``, ``target_updater``, ``state_dict``) works:
             ``examples/sorl/train.py loss=fql`` passes TorchRL's ``FQLLoss`` with a
             :class:`~torchrl_sorl.baselines.FQLUpdater`.
@@ -225,6 +227,8 @@ class SORLTrainer(OfflineToOnlineTrainer):
         grad_clip_norm: float | None = 1.0,
         tau: float = 0.005,
         compile: bool = False,
+        fused: bool = False,
+        precision: Literal["fp32", "bf16"] = "fp32",
         updater: SORLUpdater | None = None,
         stop_on_nonfinite: bool = True,
         collector: BaseCollector | Callable[[], BaseCollector] | None = None,
@@ -249,12 +253,14 @@ class SORLTrainer(OfflineToOnlineTrainer):
                             "its pre-built updater=, e.g. FQLLoss with torchrl_sorl.baselines.FQLUpdater).")
         if updater is None:
             updater = SORLUpdater(
-                loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile
+                loss_module, lr=lr, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer_mode, compile=compile,
+                fused=fused, precision=precision,
             )
             apply_adam_settings(updater, optimizer)
         else:
             _check_prebuilt_updater(updater, loss_module, optimizer=optimizer, optimizer_mode=optimizer_mode, lr=lr,
-                                    grad_clip_norm=grad_clip_norm, tau=tau, compile=compile)
+                                    grad_clip_norm=grad_clip_norm, tau=tau, compile=compile, fused=fused,
+                                    precision=precision)
         if checkpoint is not None:
             # pre-registered names win over the trainer's defaults: an offline-only run saves the dataset's
             # identity instead of a copy of it; an online run's replay (its online part) is saved as usual
