@@ -60,12 +60,14 @@ def test_compiled_best_of_n_matches_and_follows_training_and_settings():
     assert_same(outputs(policy, (3,)), outputs(fast, (3,)))
 
 
-def test_compiled_policy_has_room_for_a_graph_per_sweep_cell(monkeypatch):
+def test_compiled_policy_has_room_for_a_graph_per_sweep_cell():
     """torch.compile runs a function eagerly past its recompile limit (8 graphs by default, shared by every
     FastPolicy): the trainer's M x N sweep alone needs 20, so a compiled FastPolicy raises it."""
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 8)  # torch's default, whatever ran before
-    FastPolicy(make_actor(), compile=True)  # compiles lazily: construction only sets the limit
-    assert torch._dynamo.config.recompile_limit >= 5 * 4 * 2
+    # torch's default whatever ran before; config.patch restores it after (pytest's monkeypatch deletes the
+    # entry on undo, which hides it from torch.compile for the rest of the session)
+    with torch._dynamo.config.patch(recompile_limit=8):
+        FastPolicy(make_actor(), compile=True)  # compiles lazily: construction only sets the limit
+        assert torch._dynamo.config.recompile_limit >= 5 * 4 * 2
 
 
 def test_deterministic_exploration_starts_from_zero_noise_as_the_actor():
