@@ -98,6 +98,27 @@ def test_trainer_builds_the_fused_update_from_its_settings():
                     updater=SORLUpdater(fused), fused=True, precision="bf16")
 
 
+@pytest.mark.parametrize("interrupt", [KeyboardInterrupt, SystemExit])
+def test_an_interrupt_inside_an_update_stops_training_with_itself(interrupt):
+    """A Ctrl-C or submitit's pre-emption ``sys.exit`` arrives mid-update, here inside the critic loss's
+    ``to_module`` block (where tensordict's context exit turned it into a RuntimeError): it surfaces as itself,
+    so that submitit requeues a pre-empted job."""
+    loss = _loss()
+    calls = []
+
+    def interrupt_on_the_third_call(module, args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise interrupt()
+
+    loss.actor_network.network.register_forward_pre_hook(interrupt_on_the_third_call)
+    trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(_transitions(), batch_size=16),
+                          offline_steps=5)
+    with pytest.raises(interrupt):
+        trainer.train()
+    assert trainer.completed_steps < 5
+
+
 def test_trainer_refuses_other_optimisers_and_losses():
     import functools
 

@@ -7,11 +7,12 @@ fine-tuning (``total_frames`` env steps acting with the current policy, one upda
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import pathlib
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Literal
 
 import torch
@@ -138,6 +139,38 @@ class DatasetIdentity:
             raise CheckpointMismatchError(
                 f"the checkpoint was trained on another dataset: saved {saved}, this run's dataset {self.identity}"
             )
+
+
+_TENSORDICT_TRUTH_ERROR = "Converting a tensordict to boolean value is not permitted"
+
+
+@contextlib.contextmanager
+def interrupts_kept() -> Iterator[None]:
+    """Let a ``KeyboardInterrupt`` or ``SystemExit`` raised inside a ``params.to_module(module)`` block through.
+
+    tensordict's context exit returns the swapped-out parameters, which Python tests for truth when an exception
+    that is not an ``Exception`` passes (a Ctrl-C, submitit's pre-emption requeue ``sys.exit``): that test raises
+    "Converting a tensordict to boolean value is not permitted" in its place, after the parameters were put back.
+    Here that error gives way to the original interrupt (so a pre-empted SLURM job is requeued, not failed).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> net = torch.nn.Linear(2, 2)
+        >>> try:
+        ...     with interrupts_kept(), TensorDict.from_module(net).detach().clone().to_module(net):
+        ...         raise KeyboardInterrupt
+        ... except KeyboardInterrupt:
+        ...     print("interrupted")
+        interrupted
+    """
+    try:
+        yield
+    except RuntimeError as error:
+        interrupt = error.__context__
+        if isinstance(interrupt, (KeyboardInterrupt, SystemExit)) and _TENSORDICT_TRUTH_ERROR in str(error):
+            raise interrupt from None
+        raise
 
 
 def _check_prebuilt_updater(updater: SORLUpdater, loss_module: SORLLoss, **arguments: Any) -> None:
@@ -311,6 +344,12 @@ class SORLTrainer(OfflineToOnlineTrainer):
             self.register_op("shutdown", self._close_bar)
         self.optimization_stepper = SORLOptimizationStepper(updater, stop_on_nonfinite=stop_on_nonfinite)
         self.optimization_stepper.register(self)
+
+    def train(self) -> Any:
+        """TorchRL's ``train()``; a Ctrl-C or a pre-emption signal stops it with its own exception
+        (:func:`interrupts_kept`)."""
+        with interrupts_kept():
+            return super().train()
 
     def record_update(self, step: int, losses: TensorDictBase) -> None:
         """Log the update metrics and ``time/updates_per_s`` at every multiple of ``log_interval`` updates and at
