@@ -7,12 +7,11 @@ fine-tuning (``total_frames`` env steps acting with the current policy, one upda
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import pathlib
 import time
 import warnings
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import torch
@@ -29,6 +28,7 @@ from tqdm import tqdm
 
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
 from torchrl_sorl.checkpoint import CheckpointMismatchError, dataset_fingerprint
+from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.update import SORLUpdater
 
@@ -139,38 +139,6 @@ class DatasetIdentity:
             raise CheckpointMismatchError(
                 f"the checkpoint was trained on another dataset: saved {saved}, this run's dataset {self.identity}"
             )
-
-
-_TENSORDICT_TRUTH_ERROR = "Converting a tensordict to boolean value is not permitted"
-
-
-@contextlib.contextmanager
-def interrupts_kept() -> Iterator[None]:
-    """Let a ``KeyboardInterrupt`` or ``SystemExit`` raised inside a ``params.to_module(module)`` block through.
-
-    tensordict's context exit returns the swapped-out parameters, which Python tests for truth when an exception
-    that is not an ``Exception`` passes (a Ctrl-C, submitit's pre-emption requeue ``sys.exit``): that test raises
-    "Converting a tensordict to boolean value is not permitted" in its place, after the parameters were put back.
-    Here that error gives way to the original interrupt (so a pre-empted SLURM job is requeued, not failed).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> net = torch.nn.Linear(2, 2)
-        >>> try:
-        ...     with interrupts_kept(), TensorDict.from_module(net).detach().clone().to_module(net):
-        ...         raise KeyboardInterrupt
-        ... except KeyboardInterrupt:
-        ...     print("interrupted")
-        interrupted
-    """
-    try:
-        yield
-    except RuntimeError as error:
-        interrupt = error.__context__
-        if isinstance(interrupt, (KeyboardInterrupt, SystemExit)) and _TENSORDICT_TRUTH_ERROR in str(error):
-            raise interrupt from None
-        raise
 
 
 def _check_prebuilt_updater(updater: SORLUpdater, loss_module: SORLLoss, **arguments: Any) -> None:

@@ -8,6 +8,7 @@ from typing import Any
 
 from torchrl_sorl.checkpoint import load_checkpoint, parameter_shapes, verify_checkpoint
 from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.trainer.config_schema import (
     ConfigError,
     one_step_problem,
@@ -42,6 +43,7 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     verify_checkpoint(state, {"parameter_shapes": parameter_shapes({"loss": loss})}, source=path)
     loss.load_state_dict(state["loss"])
     loss.to(cfg["device"])
-    rows, report = scaling_sweep(loss, env, cfg["sweep"], int(cfg["seed"]), Path(cfg["output_dir"]), train_cfg)
+    with interrupts_kept():
+        rows, report = scaling_sweep(loss, env, cfg["sweep"], int(cfg["seed"]), Path(cfg["output_dir"]), train_cfg)
     env.close()
     return rows, report

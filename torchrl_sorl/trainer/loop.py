@@ -32,6 +32,7 @@ from torchrl_sorl.checkpoint import (
     save_checkpoint,
 )
 from torchrl_sorl.evaluation import make_ogbench_env, record_video
+from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.trainer.builders import (
@@ -108,7 +109,8 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """
     validate_train_config(cfg)
     out_dir = Path(cfg["output_dir"])
-    with own_output_dir(out_dir, resume=bool(cfg["resume"]), overwrite=bool(cfg["overwrite"])) as ckpt_dir:
+    with own_output_dir(out_dir, resume=bool(cfg["resume"]), overwrite=bool(cfg["overwrite"])) as ckpt_dir, \
+            interrupts_kept():  # also around the final sweep, outside trainer.train(): a pre-empted job is requeued
         return _train(cfg, out_dir, ckpt_dir)
 
 
