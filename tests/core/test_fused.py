@@ -14,13 +14,14 @@ from torchrl_sorl.trainer import SORLUpdater
 LR, TAU = 1e-3, 0.1
 
 
-def make_updater(optimizer: str, detach_next_action: bool = True, q_agg: str = "mean", **kwargs) -> SORLUpdater:
+def make_updater(optimizer: str, detach_next_action: bool = True, q_agg: str = "mean", fused: bool = False,
+                 **kwargs) -> SORLUpdater:
     torch.manual_seed(0)
     actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(32, 32)))
     critic = make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(32, 32))
     loss = SORLLoss(actor, critic, detach_next_action=detach_next_action, q_agg=q_agg)
     loss.make_value_estimator(gamma=0.99)
-    return SORLUpdater(loss, lr=LR, tau=TAU, optimizer=optimizer, **kwargs)
+    return SORLUpdater(loss, lr=LR, tau=TAU, optimizer=optimizer, fused=fused, **kwargs)
 
 
 def run(updater: SORLUpdater, steps: int = 4) -> list:
@@ -103,32 +104,61 @@ def test_fast_path_options_are_checked():
         make_updater("separate", fused=True, precision="fp16")
     with pytest.raises(ValueError, match="captures CUDA graphs"):
         make_updater("separate", fused=True, cudagraph=True)  # the parameters are on the CPU
+    with pytest.raises(ValueError, match="fused must be True, False or 'auto'"):
+        make_updater("separate", fused="yes")
 
 
-def test_fused_path_refuses_what_it_does_not_compute():
+def test_the_fast_path_is_the_default_and_takes_every_reduction_but_none():
+    assert make_updater("separate", fused="auto").fused
     actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
     loss = SORLLoss(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)), reduction="sum")
     loss.make_value_estimator(gamma=0.99)
-    with pytest.raises(ValueError, match="reduction='mean' only"):
-        SORLUpdater(loss, fused=True)
+    assert SORLUpdater(loss).fused
+    loss.reduction = "none"
+    with pytest.raises(ValueError, match="reduction='none'"):
+        SORLUpdater(loss)
+
+
+def test_a_loss_without_plain_tensor_form_falls_back_and_says_so(caplog):
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
     encoder = TensorDictModule(torch.nn.Linear(OBS_DIM, OBS_DIM), in_keys=["raw"], out_keys=["observation"])
     loss = SORLLoss(TensorDictSequential(encoder, actor), make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
     loss.make_value_estimator(gamma=0.99)
-    with pytest.raises(ValueError, match="plain ShortcutActor"):
+    with caplog.at_level("WARNING", logger="torchrl_sorl.trainer.update"):
+        assert not SORLUpdater(loss).fused
+    assert "encoder" in caplog.text and "module path" in caplog.text
+    with pytest.raises(ValueError, match="fused path cannot run this loss: the actor has an encoder"):
         SORLUpdater(loss, fused=True)
+    with pytest.raises(ValueError, match="fused path cannot run this loss"):
+        SORLUpdater(loss, precision="bf16")
 
 
-@pytest.mark.parametrize("key, match", [("priority_weight", "prioritized-replay weights"),
-                                        ("shifted_valid", "loss masks")])
-def test_fused_path_refuses_weighted_or_masked_batches(key, match):
-    """SORLLoss would weight or mask such a batch; the fused path's plain mean must not silently ignore it."""
-    updater = make_updater("separate", fused=True)
-    batch = make_batch(n=12, seed=0)
-    batch.set(key, torch.ones(12) if key == "priority_weight" else torch.ones(12, 1, dtype=torch.bool))
-    with pytest.raises(ValueError, match=match):
-        updater.step(batch)
-    updater.loss.use_prioritized_weights, updater.loss.loss_mask_key = False, None  # the documented opt-outs
-    updater.step(batch)
+@pytest.mark.parametrize("optimizer", ["reference", "separate"])
+@pytest.mark.parametrize("key", ["priority_weight", "shifted_valid", "both"])
+def test_fused_update_weights_and_masks_as_the_plain_update(optimizer, key):
+    """Prioritized-replay weights and TorchRL's validity masks reduce the same way on both paths."""
+    def batches():
+        for step in range(3):
+            batch = make_batch(n=12, seed=step)
+            g = torch.Generator().manual_seed(step)
+            if key in ("priority_weight", "both"):
+                batch.set("priority_weight", torch.rand(12, generator=g) + 0.5)
+            if key in ("shifted_valid", "both"):
+                batch.set("shifted_valid", (torch.arange(12) % 4 != 0).unsqueeze(-1))
+            yield step, batch
+
+    plain, fused = make_updater(optimizer), make_updater(optimizer, fused=True)
+    for updater in (plain, fused):
+        for step, batch in batches():
+            torch.manual_seed(100 + step)
+            updater.step(batch)
+    assert_same_state(plain, fused)
+    unweighted = make_updater(optimizer, fused=True)
+    for step, batch in batches():
+        torch.manual_seed(100 + step)
+        unweighted.step(batch.exclude("priority_weight", "shifted_valid"))
+    assert not torch.allclose(unweighted.loss.actor_network_params["network", "mlp", "0", "weight"],
+                              fused.loss.actor_network_params["network", "mlp", "0", "weight"])
 
 
 @pytest.mark.parametrize("optimizer", ["reference", "separate"])

@@ -139,7 +139,9 @@ def test_q_term_moves_samples_to_the_preferred_mode():
     torch.manual_seed(0)
     q = TensorDictModule(PreferPositiveMode(), in_keys=["observation", "action"], out_keys=["state_action_value"])
     loss = make_loss(q, num_qvalue_nets=1, q_loss_coef=5.0)
-    train(loss, bimodal_dataset(), STEPS)
+    # twice the BC runs' budget: at STEPS, M = 8 still held 0.48-0.65 of the samples at the preferred mode on an
+    # AMD EPYC CPU (2 seeds), where it had passed on Intel ones; at 2 x STEPS 0.92-0.98 there
+    train(loss, bimodal_dataset(), 2 * STEPS)
     noise = torch.randn(2000, 2, generator=torch.Generator().manual_seed(5))
     for num_steps in (1, 2, 4, 8):
         stats = mode_stats(loss.actor_network, num_steps, noise)

@@ -191,13 +191,13 @@ def test_set_vmap_randomness_reaches_the_ensemble_call():
     assert loss.vmap_randomness == "error"  # no module TorchRL knows as random
     with pytest.raises(RuntimeError, match="randomness"):
         loss.qvalue_loss(make_batch(n=5), num_steps=1)
-    states = TensorDict(observation=torch.zeros(5, OBS_DIM), batch_size=[5])
+    states = {"observation": torch.zeros(5, OBS_DIM)}
     action = torch.zeros(5, 2)
     loss.set_vmap_randomness("same")
-    same = loss._q_values(states, (), action, 1, loss.qvalue_network_params)
+    same = loss.module_networks().q(states, action, 1)
     assert torch.equal(same[0], same[1])
     loss.set_vmap_randomness("different")
-    different = loss._q_values(states, (), action, 1, loss.qvalue_network_params)
+    different = loss.module_networks().q(states, action, 1)
     assert not torch.equal(different[0], different[1])
     loss.qvalue_loss(make_batch(n=5), num_steps=1)
     with pytest.raises(ValueError, match="randomness"):

@@ -22,8 +22,10 @@ def make_loss(**kwargs) -> SORLLoss:
     return loss
 
 
-def make_updater(optimizer: str = "reference", grad_clip_norm: float | None = 1.0, **kwargs) -> SORLUpdater:
-    return SORLUpdater(make_loss(**kwargs), lr=LR, tau=TAU, optimizer=optimizer, grad_clip_norm=grad_clip_norm)
+def make_updater(optimizer: str = "reference", grad_clip_norm: float | None = 1.0, fused: bool | str = "auto",
+                 **kwargs) -> SORLUpdater:
+    return SORLUpdater(make_loss(**kwargs), lr=LR, tau=TAU, optimizer=optimizer, grad_clip_norm=grad_clip_norm,
+                       fused=fused)
 
 
 class HandWrittenReference:
@@ -69,10 +71,11 @@ def _all_state(loss: SORLLoss) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in loss.state_dict().items()}
 
 
+@pytest.mark.parametrize("fused", [True, False])  # the plain-tensor path (the default) and the module path
 @pytest.mark.parametrize("detach_next_action", [True, False])
 @pytest.mark.parametrize("clip", [1e-3, 1e3])  # always clipping (joint norm matters) / never clipping
-def test_reference_mode_equals_the_hand_written_joint_adam(detach_next_action, clip):
-    updater = make_updater(grad_clip_norm=clip, detach_next_action=detach_next_action)
+def test_reference_mode_equals_the_hand_written_joint_adam(detach_next_action, clip, fused):
+    updater = make_updater(grad_clip_norm=clip, detach_next_action=detach_next_action, fused=fused)
     hand = HandWrittenReference(make_loss(detach_next_action=detach_next_action), clip)
     for step in range(3):
         batch = make_batch(seed=step)
@@ -87,7 +90,7 @@ def test_reference_mode_equals_the_hand_written_joint_adam(detach_next_action, c
 
 
 def test_critic_step_moves_the_actor_by_adams_moments_alone():
-    updater = make_updater(detach_next_action=True)  # the TD loss gives the actor no gradient
+    updater = make_updater(detach_next_action=True, fused=False)  # the TD loss gives the actor no gradient
     loss = updater.loss
     updater.step(make_batch(seed=0))
     adam = updater.optimizers["optimizer"]
@@ -97,13 +100,13 @@ def test_critic_step_moves_the_actor_by_adams_moments_alone():
                    adam.state[loss.actor_network_params[k]]["exp_avg_sq"].clone()) for k in actor_keys}
     count = 3  # two Adam steps per batch: this is the third
     seen = {}
-    actor_backward = updater._actor_backward
+    actor_forward = updater._actor_forward
 
     def record_actor_then_continue(*args, **kwargs):
         seen.update({k: loss.actor_network_params[k].detach().clone() for k in actor_keys})
-        return actor_backward(*args, **kwargs)
+        return actor_forward(*args, **kwargs)
 
-    updater._actor_backward = record_actor_then_continue
+    updater._actor_forward = record_actor_then_continue
     updater.step(make_batch(seed=1))
     b1, b2 = BETAS
     for k in actor_keys:
@@ -123,18 +126,18 @@ def test_reference_mode_counts_two_adam_steps_per_batch_for_every_parameter():
 
 
 def test_reference_actor_q_term_reads_the_critic_from_before_the_critic_step():
-    updater = make_updater()
+    updater = make_updater(fused=False)  # the plain-tensor path reads the same snapshot (test_fused)
     loss = updater.loss
     updater.step(make_batch(seed=0))
     pre_critic = loss.qvalue_network_params.detach().clone()
     received = {}
-    actor_backward = updater._actor_backward
+    actor_forward = updater._actor_forward
 
     def record(batch, num_steps, qvalue_params=None):
         received["params"], received["live"] = qvalue_params.clone(), loss.qvalue_network_params.detach().clone()
-        return actor_backward(batch, num_steps, qvalue_params)
+        return actor_forward(batch, num_steps, qvalue_params)
 
-    updater._actor_backward = record
+    updater._actor_forward = record
     updater.step(make_batch(seed=1))
     assert (received["params"] == pre_critic).all()
     assert not (received["live"] == pre_critic).all()

@@ -85,12 +85,12 @@ def test_trainer_builds_the_fused_update_from_its_settings():
     update as the plain one, here to 1e-5 after three updates; a setting beside a pre-built updater is refused."""
     data = _transitions()
     plain, fused = _loss(), _loss()
-    for loss, options in ((plain, {}), (fused, {"fused": True})):
+    for loss, options in ((plain, {"fused": False}), (fused, {})):  # the fused path is the default
         torch.manual_seed(1)
         trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(data, batch_size=16),
                               offline_steps=3, lr=1e-2, **options)
         trainer.train()
-        assert (trainer.updater._fused is not None) == bool(options)
+        assert trainer.updater.fused == (not options)
     for key, value in plain.state_dict().items():
         torch.testing.assert_close(fused.state_dict()[key], value, rtol=1e-5, atol=1e-5, msg=key)
     with pytest.raises(ValueError, match="fused, precision set together with a pre-built updater"):
@@ -113,7 +113,7 @@ def test_an_interrupt_inside_an_update_stops_training_with_itself(interrupt):
 
     loss.actor_network.network.register_forward_pre_hook(interrupt_on_the_third_call)
     trainer = SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(_transitions(), batch_size=16),
-                          offline_steps=5)
+                          offline_steps=5, fused=False)  # the module path: the plain-tensor one swaps nothing
     with pytest.raises(interrupt):
         trainer.train()
     assert trainer.completed_steps < 5

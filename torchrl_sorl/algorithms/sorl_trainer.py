@@ -228,7 +228,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
         grad_clip_norm: float | None = 1.0,
         tau: float = 0.005,
         compile: bool = False,
-        fused: bool = False,
+        fused: bool | Literal["auto"] = "auto",
         precision: Literal["fp32", "bf16"] = "fp32",
         updater: SORLUpdater | None = None,
         stop_on_nonfinite: bool = True,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
 
 import torch
@@ -28,7 +28,7 @@ from torchrl_sorl.modules.ensemble import (
 )
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 
-__all__ = ["ShortcutActor", "BestOfNActor", "select_best", "validate_num_steps"]
+__all__ = ["ShortcutActor", "BestOfNActor", "euler_sample", "select_best", "validate_num_steps"]
 
 _MODEL_LOW, _MODEL_HIGH = -1.0, 1.0
 _DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
@@ -49,6 +49,39 @@ def validate_num_steps(num_steps: int) -> int:
             f"for; got {num_steps}."
         )
     return num_steps
+
+
+def euler_sample(
+    velocity: Callable[..., torch.Tensor],
+    observation: torch.Tensor,
+    noise: torch.Tensor,
+    num_steps: int,
+    first_velocity: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``num_steps`` Euler steps of a shortcut model from ``x_0 = noise``, clipped to the model's [-1, 1].
+
+    For ``i`` in ``0..M-1``: ``x <- x + (1/M) velocity(observation, x, i/M, log2 M)`` (SORL's sampler,
+    Espinosa-Dice et al., arXiv 2505.22866, Sec. 4); differentiable through every step. ``velocity`` is any
+    callable with the shortcut contract (a :class:`~torchrl_sorl.modules.ShortcutNet`, or its plain-tensor form);
+    ``first_velocity``, when given, is the first step's velocity already computed (the loss batches it with its
+    other passes).
+
+    Examples:
+        >>> velocity = lambda obs, x, t, log2_steps: torch.ones_like(x)
+        >>> euler_sample(velocity, torch.zeros(2, 3), torch.full((2, 1), -0.5), num_steps=4)
+        tensor([[0.5000],
+                [0.5000]])
+    """
+    step = 1.0 / num_steps
+    log2_steps = noise.new_full((*noise.shape[:-1], 1), float(math.log2(num_steps)))
+    x = noise
+    for i in range(num_steps):
+        if i == 0 and first_velocity is not None:
+            v = first_velocity
+        else:
+            v = velocity(observation, x, torch.full_like(log2_steps, i * step), log2_steps)
+        x = x + step * v
+    return x.clamp(_MODEL_LOW, _MODEL_HIGH)
 
 
 def select_best(candidates: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -202,13 +235,7 @@ class ShortcutActor(TensorDictModuleBase):
                 f"noise has shape {tuple(noise.shape)}, expected {(*batch_shape, self.action_dim)} "
                 f"(observation batch {tuple(batch_shape)} + action_dim {self.action_dim})."
             )
-        x = noise
-        step = 1.0 / num_steps
-        log2_steps = torch.full((*batch_shape, 1), float(math.log2(num_steps)), device=x.device, dtype=x.dtype)
-        for i in range(num_steps):
-            t = torch.full_like(log2_steps, i * step)
-            x = x + step * self.network(observation, x, t, log2_steps)
-        return x.clamp(_MODEL_LOW, _MODEL_HIGH)
+        return euler_sample(self.network, observation, noise, num_steps)
 
     def sample(
         self, observation: torch.Tensor, num_steps: int | None = None, noise: torch.Tensor | None = None

@@ -12,14 +12,14 @@ that all of them stay compiled; at its default of 8 a best-of-N sweep silently r
 
 from __future__ import annotations
 
-import math
+from functools import partial
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_sorl.compiling import allow_compiled_graphs
-from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor
+from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, euler_sample, select_best
 from torchrl_sorl.modules.ensemble import aggregate_members
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
@@ -105,23 +105,16 @@ class FastPolicy(TensorDictModuleBase):
         """``ShortcutActor.sample`` (and best-of-N's scoring and argmax) on flattened plain tensors."""
         shape = noise.shape[:-1]
         obs = observation.expand(*shape, observation.shape[-1]).reshape(-1, observation.shape[-1])
-        x = noise.reshape(-1, noise.shape[-1])
-        step = 1.0 / num_steps
-        log2_steps = x.new_full((x.shape[0], 1), float(math.log2(num_steps)))
-        for i in range(num_steps):
-            x = x + step * self.velocity(actor_w, obs, x, torch.full_like(log2_steps, i * step), log2_steps)
-        action = self.actor.from_model_space(x.clamp(-1.0, 1.0))
+        x = euler_sample(partial(self.velocity, actor_w), obs, noise.reshape(-1, noise.shape[-1]), num_steps)
+        action = self.actor.from_model_space(x)
         if critic_w is None:
             return (action.reshape(noise.shape),)
         policy = self.policy
         inputs = {self.actor.in_keys[0]: obs, policy.action_key: action,
                   policy.num_steps_key: x.new_full((x.shape[0], 1), float(num_steps))}
         values = aggregate_members(self.critic(critic_w, inputs), q_agg).reshape(shape)
-        best = values.argmax(0)
-        candidates = action.reshape(noise.shape)
-        index = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
-        chosen = values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1)
-        return candidates.gather(0, index).squeeze(0), chosen, values.movedim(0, -1)
+        chosen_action, chosen = select_best(action.reshape(noise.shape), values)
+        return chosen_action, chosen, values.movedim(0, -1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, caller="FastPolicy")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -17,13 +18,14 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _cache_values, dispatch_value_estimator
-from torchrl.objectives.value import ValueEstimatorBase
+from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
+from torchrl.objectives.value.functional import td0_return_estimate
 
-from torchrl_sorl.modules.actors import ShortcutActor, validate_num_steps
+from torchrl_sorl.modules.actors import ShortcutActor, euler_sample, validate_num_steps
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 from torchrl_sorl.modules.inputs import require_keys
 
-__all__ = ["SORLLoss"]
+__all__ = ["SORLLoss", "SORLNetworks", "consistency_target", "flow_path"]
 
 
 def _scalar(x: torch.Tensor) -> torch.Tensor:
@@ -262,7 +264,12 @@ class SORLLoss(LossModule):
         self._set_in_keys()
 
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> SORLLoss:
-        """Build the TD estimator (``gamma`` as a keyword, e.g. ``make_value_estimator(gamma=0.995)``); returns ``self``."""
+        """Build the TD(0) estimator (``gamma`` as a keyword, e.g. ``make_value_estimator(gamma=0.995)``); returns ``self``.
+
+        The TD target is TorchRL's ``td0_return_estimate`` with the estimator's ``gamma`` (raised to the batch's
+        ``steps_to_next_obs`` when present, as ``TD0Estimator`` does); other estimators and ``average_rewards``
+        are refused.
+        """
         if value_type is None:
             value_type = self.default_value_estimator
         if isinstance(value_type, ValueEstimatorBase) or (
@@ -270,20 +277,17 @@ class SORLLoss(LossModule):
         ):
             LossModule.make_value_estimator(self, value_type, **hyperparams)
             self._forward_value_estimator_keys()
-            return self
-        dispatch_value_estimator(
-            self,
-            value_type,
-            supported=self.SUPPORTED_VALUE_ESTIMATORS,
-            tensor_keys={
-                "value": self.tensor_keys.state_action_value,
-                "reward": self.tensor_keys.reward,
-                "done": self.tensor_keys.done,
-                "terminated": self.tensor_keys.terminated,
-            },
-            value_network=None,
-            **hyperparams,
-        )
+        else:
+            dispatch_value_estimator(
+                self, value_type, supported=self.SUPPORTED_VALUE_ESTIMATORS,
+                tensor_keys={"value": self.tensor_keys.state_action_value, "reward": self.tensor_keys.reward,
+                             "done": self.tensor_keys.done, "terminated": self.tensor_keys.terminated},
+                value_network=None, **hyperparams,
+            )
+        estimator = self._value_estimator
+        if not isinstance(estimator, TD0Estimator) or estimator.average_rewards:
+            raise ValueError(f"SORLLoss computes TD(0) targets: got {type(estimator).__name__}"
+                             f"{' with average_rewards=True' if getattr(estimator, 'average_rewards', False) else ''}.")
         return self
 
     def _make_vmap(self) -> None:
@@ -302,10 +306,37 @@ class SORLLoss(LossModule):
     def _resolve_num_steps(self, num_steps: int | None) -> int:
         return self.draw_num_steps() if num_steps is None else validate_num_steps(num_steps)
 
-    def _reduce(self, loss: torch.Tensor, tensordict: TensorDictBase, reduction: str | None = None) -> torch.Tensor:
-        """Reduce per-sample ``loss`` with TorchRL's masks and the batch's prioritized-replay weights."""
-        weights = self._maybe_get_priority_weight(tensordict)
-        return self._reduce_loss(loss, tensordict, reduction=reduction, weights=weights)
+    def draw_critic_noise(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The TD loss's random draw for a flat batch of data actions ``[N, A]``: the next action's ``x_0``."""
+        return {"next_x0": torch.randn(action.shape, device=action.device, dtype=action.dtype)}
+
+    def draw_actor_noise(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The actor loss's random draws for ``[N, A]`` data actions, in the order the loss has always made them.
+
+        Flow-matching time index and ``x_0``, consistency time draw and ``x_0``, the Q term's sampling ``x_0``.
+        """
+        n, like = action.shape[0], action
+        return {
+            "flow_t": torch.randint(self.denoise_timesteps, (n, 1), device=like.device),
+            "flow_x0": torch.randn_like(like),
+            "consistency_u": torch.rand(n, 1, device=like.device, dtype=like.dtype),
+            "consistency_x0": torch.randn_like(like),
+            "policy_x0": torch.randn_like(like),
+        }
+
+    def _reduce(self, loss: torch.Tensor, reduction_inputs: TensorDictBase | None,
+                reduction: str | None = None) -> torch.Tensor:
+        """Reduce per-sample ``loss`` with TorchRL's masks and prioritized-replay weights (``_reduction_inputs``)."""
+        weights = None if reduction_inputs is None else self._maybe_get_priority_weight(reduction_inputs)
+        return self._reduce_loss(loss, reduction_inputs, reduction=reduction, weights=weights)
+
+    def _reduction_inputs(self, flat: TensorDictBase) -> TensorDictBase | None:
+        """The entries of a flat batch that weight or mask the reduction (``None`` when it holds none)."""
+        keys = [*self._loss_mask_keys()]
+        if self.use_prioritized_weights in (True, "auto"):
+            keys.append(self.tensor_keys.priority_weight)
+        present = [key for key in keys if key in flat.keys(True)]
+        return flat.select(*present) if present else None
 
     def _actor_observation(self, tensordict: TensorDictBase, prefix: tuple = ()) -> torch.Tensor:
         """The shortcut actor's observation from ``tensordict[prefix]``, through the actor's encoder if any.
@@ -317,15 +348,33 @@ class SORLLoss(LossModule):
             source = self._actor_encoder(source.select(*self._actor_encoder.in_keys))
         return source.get(self.shortcut_actor.in_keys[0])
 
-    def _q_values(
-        self, source: TensorDictBase, prefix: tuple, action: torch.Tensor, num_steps: int, params: TensorDictBase
-    ) -> torch.Tensor:
-        """Q of every member at ``(source[prefix + state keys], action, num_steps)``: ``[E, *B]``."""
-        states = {k: source.get((*prefix, *_as_tuple(k))) for k in self._q_state_keys}
-        return step_conditioned_values(
-            self.qvalue_network, params, states, action, num_steps, action_key=self.tensor_keys.action,
-            num_steps_key=self.tensor_keys.num_steps, value_key=self.tensor_keys.state_action_value,
-            randomness=self.vmap_randomness,
+    def _q_values(self, params: TensorDictBase) -> Callable[..., torch.Tensor]:
+        """``q(states, action, k) -> [E, N]``: the Q ensemble called with ``params`` (its functional form)."""
+
+        def q(states: dict, action: torch.Tensor, num_steps: int) -> torch.Tensor:
+            return step_conditioned_values(
+                self.qvalue_network, params, states, action, num_steps, action_key=self.tensor_keys.action,
+                num_steps_key=self.tensor_keys.num_steps, value_key=self.tensor_keys.state_action_value,
+                randomness=self.vmap_randomness,
+            )
+
+        return q
+
+    def _target_velocity(self, *args: torch.Tensor) -> torch.Tensor:
+        with self.target_actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            return self.shortcut_actor.velocity(*args)
+
+    def module_networks(self, policy_qvalue_params: TensorDictBase | None = None) -> SORLNetworks:
+        """The loss's networks called as TorchRL modules (any actor and Q network; encoders, vmap randomness).
+
+        The live velocity is the shortcut actor's own call: use it inside ``actor_network_params.to_module``.
+        """
+        policy_params = (self._cached_detach_qvalue_network_params if policy_qvalue_params is None
+                         else policy_qvalue_params.detach())
+        return SORLNetworks(
+            velocity=self.shortcut_actor.velocity, target_velocity=self._target_velocity,
+            q=self._q_values(self.qvalue_network_params), target_q=self._q_values(self.target_qvalue_network_params),
+            policy_q=self._q_values(policy_params),
         )
 
     def _data_action(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -342,108 +391,89 @@ class SORLLoss(LossModule):
         bound = 1.0 - self.action_clip_eps
         return action.clamp(-bound, bound)
 
-    def _flow_path(self, action: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x_t`` on the reference's flow path and the velocity target ``a - (1 - eps) x_0``."""
-        x0 = torch.randn_like(action)
-        x_t = (1.0 - (1.0 - self.t_epsilon) * t) * x0 + t * action
-        return x_t, action - (1.0 - self.t_epsilon) * x0
+    def _states(self, flat: TensorDictBase, prefix: tuple = ()) -> dict[NestedKey, torch.Tensor]:
+        return {k: flat.get((*prefix, *_as_tuple(k))) for k in self._q_state_keys}
 
-    # -- critic -------------------------------------------------------------------------------------------
-    def qvalue_loss(self, tensordict: TensorDictBase, num_steps: int | None = None) -> tuple[torch.Tensor, dict]:
-        """TD loss of the step-conditioned Q ensemble; returns ``(loss, metadata)``."""
-        require_keys(tensordict, self.in_keys, caller="SORLLoss.qvalue_loss")
-        k = self._resolve_num_steps(num_steps)
-        tensordict = tensordict.clone(False)
-        grad_context = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
-        with grad_context, self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            next_observation = self._actor_observation(tensordict, ("next",))
-            next_action = self.shortcut_actor.sample(next_observation, num_steps=k)
-        next_values = self._q_values(tensordict, ("next",), next_action, k, self.target_qvalue_network_params)
-        next_value = aggregate_members(next_values, self.q_agg)
+    def critic_batch(self, flat: TensorDictBase, next_observation: torch.Tensor) -> dict:
+        """What the TD loss reads from a flat batch, as tensors; ``next_observation`` is the actor's input at ``s'``."""
+        reward = flat.get(_next(self.tensor_keys.reward)).reshape(-1)
+        return {
+            "next_observation": next_observation, "state": self._states(flat), "next_state": self._states(flat, ("next",)),
+            "action": self._data_action(flat), "reward": reward,
+            "terminated": flat.get(_next(self.tensor_keys.terminated)).reshape(-1),
+            "gamma": self._discount(flat, reward), "reduction": self._reduction_inputs(flat),
+        }
+
+    def _discount(self, flat: TensorDictBase, reward: torch.Tensor) -> torch.Tensor:
+        """``gamma``, or ``gamma ** steps_to_next_obs`` per sample where the batch holds it (multi-step returns)."""
+        estimator = self.value_estimator
+        gamma = estimator.gamma.to(reward.device)
+        steps = flat.get(estimator.tensor_keys.steps_to_next_obs, None)
+        return gamma if steps is None else gamma ** steps.reshape(-1)
+
+    def actor_batch(self, flat: TensorDictBase, observation: torch.Tensor, teacher_observation: torch.Tensor) -> dict:
+        """What the actor loss reads from a flat batch; the observations are the live and the target actor's inputs."""
+        return {
+            "observation": observation, "teacher_observation": teacher_observation, "state": self._states(flat),
+            "action": self._model_space_data_action(flat), "reduction": self._reduction_inputs(flat),
+        }
+
+    # -- the two losses on tensors (one definition, called by the TorchRL methods and the fused update) ------
+    def critic_terms(self, nets: SORLNetworks, batch: dict, noise: dict, k: int) -> tuple[torch.Tensor, dict]:
+        """Per-sample squared TD errors ``[E, N]`` of the Q ensemble at step count ``k``, and diagnostics."""
+        grad = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
+        with grad:
+            next_x = euler_sample(nets.velocity, batch["next_observation"], noise["next_x0"], k)
+        next_action = self.shortcut_actor.from_model_space(next_x)
+        next_value = aggregate_members(nets.target_q(batch["next_state"], next_action, k), self.q_agg)
         if self.detach_next_action:
             next_value = next_value.detach()
-        tensordict.set(("next", self.tensor_keys.state_action_value), next_value.unsqueeze(-1))
-        target = self.value_estimator.value_estimate(tensordict).squeeze(-1)
-        data_action = self._data_action(tensordict)
-        current = self._q_values(tensordict, (), data_action, k, self.qvalue_network_params)
+        target = td0_return_estimate(batch["gamma"], next_value, batch["reward"], batch["terminated"])
+        current = nets.q(batch["state"], batch["action"], k)
         td_error = current - target.unsqueeze(0)
-        squared_error = td_error.pow(2)
-        loss = self._reduce(squared_error.mean(0), tensordict)
-        metadata = {
-            "td_error": squared_error.detach().amax(0),
-            "q_data_mean": _scalar(current),
-            "target_value_mean": _scalar(target),
-            "td_error_mean": _scalar(td_error),
-            "td_error_std": td_error.detach().std() if td_error.numel() > 1 else td_error.detach().sum() * 0,
-            "critic_num_steps": torch.tensor(float(k)),
+        d = td_error.detach()
+        info = {
+            "q_data_mean": _scalar(current), "target_value_mean": _scalar(target), "td_error_mean": d.mean(),
+            "td_error_std": d.std() if d.numel() > 1 else d.sum() * 0, "critic_num_steps": torch.tensor(float(k)),
         }
-        return loss, metadata
+        return td_error.pow(2), info
 
-    # -- actor --------------------------------------------------------------------------------------------
-    def _flow_matching_error(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Per-sample flow-matching MSE at ``d = 1/T`` on the grid ``t in {0, 1/T, ..., (T-1)/T}``."""
-        steps = self.denoise_timesteps
-        t = torch.randint(steps, (*action.shape[:-1], 1), device=action.device).to(action.dtype) / steps
-        x_t, velocity = self._flow_path(action, t)
-        log2_steps = torch.full_like(t, math.log2(steps))
-        prediction = self.shortcut_actor.velocity(observation, x_t, t, log2_steps)
-        return (prediction - velocity).pow(2).mean(-1)
+    def actor_terms(self, nets: SORLNetworks, batch: dict, noise: dict, k: int) -> dict[str, torch.Tensor]:
+        """Flow matching, self-consistency and the Q term through ``k`` Euler steps, reduced; and diagnostics.
 
-    def consistency_log2_steps(self, batch_size: int, device: torch.device | None = None) -> torch.Tensor:
-        """The reference's ladder: ``log2(1/d)`` = ``log2 T - 1, ..., 0`` in equal blocks, remainder 0."""
-        sections = int(math.log2(self.denoise_timesteps))
-        ladder = torch.arange(sections - 1, -1, -1, device=device).repeat_interleave(batch_size // sections)
-        return torch.cat([ladder, ladder.new_zeros(batch_size - ladder.numel())])
-
-    def _consistency_error(
-        self, tensordict: TensorDictBase, observation: torch.Tensor, action: torch.Tensor
-    ) -> torch.Tensor:
-        """Per-sample MSE of one jump of ``d`` against two target-actor jumps of ``d/2``.
-
-        ``observation`` is the live actor's; the teacher encodes ``tensordict`` with the target parameters.
+        The three live-actor passes at the batch's observations (flow matching, consistency, the sampler's first
+        step) run as one pass over three times the batch.
         """
-        log2_steps = self.consistency_log2_steps(action.shape[0], action.device).to(action.dtype).unsqueeze(-1)
-        sections = torch.exp2(log2_steps)
-        t = torch.floor(torch.rand_like(sections) * sections) / sections
-        half = 0.5 / sections
-        x_t, _ = self._flow_path(action, t)
-        with torch.no_grad(), self.target_actor_network_params.to_module(
-            self.actor_network, preserve_module_state=False
-        ):
-            teacher_observation = observation if self._actor_encoder is None else self._actor_observation(tensordict)
-            v1 = self.shortcut_actor.velocity(teacher_observation, x_t, t, log2_steps + 1)
-            v2 = self.shortcut_actor.velocity(teacher_observation, x_t + half * v1, t + half, log2_steps + 1)
-            target = (v1 + v2) / 2
-        prediction = self.shortcut_actor.velocity(observation, x_t, t, log2_steps)
-        return (prediction - target).pow(2).mean(-1)
-
-    def _actor_terms(
-        self, tensordict: TensorDictBase, num_steps: int | None, qvalue_params: TensorDictBase | None = None
-    ) -> dict[str, torch.Tensor]:
-        require_keys(tensordict, [self.tensor_keys.action, *self._state_keys], caller="SORLLoss.actor_loss")
-        k = self._resolve_num_steps(num_steps)
-        qvalue_params = (
-            self._cached_detach_qvalue_network_params if qvalue_params is None else qvalue_params.detach()
+        observation, action = batch["observation"], batch["action"]
+        n, dtype = action.shape[0], action.dtype
+        flow_t = noise["flow_t"].to(dtype) / self.denoise_timesteps
+        flow_x, flow_velocity = flow_path(action, flow_t, noise["flow_x0"], self.t_epsilon)
+        log2_d = self.consistency_log2_steps(n, action.device).to(dtype).unsqueeze(-1)
+        sections = torch.exp2(log2_d)
+        cons_t = torch.floor(noise["consistency_u"] * sections) / sections
+        cons_x, _ = flow_path(action, cons_t, noise["consistency_x0"], self.t_epsilon)
+        with torch.no_grad():
+            cons_target = consistency_target(nets.target_velocity, batch["teacher_observation"], cons_x, cons_t, log2_d)
+        log2_k = action.new_full((n, 1), math.log2(k))
+        joint = nets.velocity(
+            observation.repeat(3, *([1] * (observation.dim() - 1))),
+            torch.cat([flow_x, cons_x, noise["policy_x0"]]), torch.cat([flow_t, cons_t, torch.zeros_like(log2_k)]),
+            torch.cat([action.new_full((n, 1), math.log2(self.denoise_timesteps)), log2_d, log2_k]),
         )
-        batch_shape = tensordict.batch_size
-        flat = tensordict.reshape(-1)
-        action = self._model_space_data_action(flat)
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            observation = self._actor_observation(flat)
-            flow_error = self._flow_matching_error(observation, action)
-            consistency_error = self._consistency_error(flat, observation, action)
-            policy_x = self.shortcut_actor.sample_model_space(observation, num_steps=k)
-            policy_action = self.shortcut_actor.from_model_space(policy_x)
-        q = self._q_values(flat, (), policy_action, k, qvalue_params).mean(0)
+        flow_pred, cons_pred, first_velocity = joint.split(n)
+        flow_error = (flow_pred - flow_velocity).pow(2).mean(-1)
+        consistency_error = (cons_pred - cons_target).pow(2).mean(-1)
+        policy_x = euler_sample(nets.velocity, observation, noise["policy_x0"], k, first_velocity)
+        q = nets.policy_q(batch["state"], self.shortcut_actor.from_model_space(policy_x), k).mean(0)
+        reduction = batch["reduction"]
         if self.normalize_q_loss:
-            normalizer = 1.0 / self._reduce(q.detach().abs(), flat, reduction="mean")
+            normalizer = 1.0 / self._reduce(q.detach().abs(), reduction, reduction="mean")
         else:
             normalizer = q.new_ones(())
-        unflatten = (lambda x: x.reshape(batch_shape)) if self.reduction == "none" else (lambda x: x)
         return {
-            "loss_flow": self.bc_flow_coef * unflatten(self._reduce(flow_error, flat)),
-            "loss_consistency": self.consistency_coef * unflatten(self._reduce(consistency_error, flat)),
-            "loss_q": self.q_loss_coef * unflatten(self._reduce(-q * normalizer, flat)),
+            "loss_flow": self.bc_flow_coef * self._reduce(flow_error, reduction),
+            "loss_consistency": self.consistency_coef * self._reduce(consistency_error, reduction),
+            "loss_q": self.q_loss_coef * self._reduce(-q * normalizer, reduction),
             "flow_mse": _scalar(flow_error),
             "consistency_mse": _scalar(consistency_error),
             "q_policy_mean": _scalar(q),
@@ -451,6 +481,53 @@ class SORLLoss(LossModule):
             "policy_data_mse": _scalar((policy_x - action).pow(2)),
             "actor_num_steps": torch.tensor(float(k)),
         }
+
+    def consistency_log2_steps(self, batch_size: int, device: torch.device | None = None) -> torch.Tensor:
+        """The reference's ladder: ``log2(1/d)`` = ``log2 T - 1, ..., 0`` in equal blocks, remainder 0."""
+        sections = int(math.log2(self.denoise_timesteps))
+        ladder = torch.arange(sections - 1, -1, -1, device=device).repeat_interleave(batch_size // sections)
+        return torch.cat([ladder, ladder.new_zeros(batch_size - ladder.numel())])
+
+    # -- the TorchRL methods ------------------------------------------------------------------------------
+    def qvalue_loss(self, tensordict: TensorDictBase, num_steps: int | None = None) -> tuple[torch.Tensor, dict]:
+        """TD loss of the step-conditioned Q ensemble; returns ``(loss, metadata)``."""
+        require_keys(tensordict, self.in_keys, caller="SORLLoss.qvalue_loss")
+        k = self._resolve_num_steps(num_steps)
+        flat = tensordict.reshape(-1)
+        grad = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            with grad:
+                next_observation = self._actor_observation(flat, ("next",))
+            batch = self.critic_batch(flat, next_observation)
+            squared_error, info = self.critic_terms(
+                self.module_networks(), batch, self.draw_critic_noise(batch["action"]), k)
+        loss = self._reduce(squared_error.mean(0), batch["reduction"])
+        if self.reduction == "none":
+            loss = loss.reshape(tensordict.batch_size)
+        return loss, {"td_error": squared_error.detach().amax(0).reshape(tensordict.batch_size), **info}
+
+    def _actor_loss_terms(
+        self, tensordict: TensorDictBase, num_steps: int | None, qvalue_params: TensorDictBase | None = None
+    ) -> dict[str, torch.Tensor]:
+        require_keys(tensordict, [self.tensor_keys.action, *self._state_keys], caller="SORLLoss.actor_loss")
+        k = self._resolve_num_steps(num_steps)
+        flat = tensordict.reshape(-1)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            observation = self._actor_observation(flat)
+            if self._actor_encoder is None:
+                teacher_observation = observation
+            else:
+                with torch.no_grad(), self.target_actor_network_params.to_module(
+                    self.actor_network, preserve_module_state=False
+                ):
+                    teacher_observation = self._actor_observation(flat)
+            batch = self.actor_batch(flat, observation, teacher_observation)
+            terms = self.actor_terms(
+                self.module_networks(qvalue_params), batch, self.draw_actor_noise(batch["action"]), k)
+        if self.reduction == "none":
+            for key in ("loss_flow", "loss_consistency", "loss_q"):
+                terms[key] = terms[key].reshape(tensordict.batch_size)
+        return terms
 
     def actor_loss(
         self, tensordict: TensorDictBase, num_steps: int | None = None, qvalue_params: TensorDictBase | None = None
@@ -463,7 +540,7 @@ class SORLLoss(LossModule):
         The metadata holds the three weighted terms (``loss_flow``, ``loss_consistency``, ``loss_q``, detached)
         and the diagnostics.
         """
-        terms = self._actor_terms(tensordict, num_steps, qvalue_params)
+        terms = self._actor_loss_terms(tensordict, num_steps, qvalue_params)
         loss = terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"]
         metadata = {key: value.detach() for key, value in terms.items()}
         return loss, metadata
@@ -477,8 +554,55 @@ class SORLLoss(LossModule):
         """
         loss_qvalue, critic_info = self.qvalue_loss(tensordict)
         tensordict.set(self.tensor_keys.priority, critic_info.pop("td_error"))
-        actor_terms = self._actor_terms(tensordict, None)
+        actor_terms = self._actor_loss_terms(tensordict, None)
         return TensorDict({"loss_qvalue": loss_qvalue, **critic_info, **actor_terms}, batch_size=[])
+
+
+@dataclass(frozen=True)
+class SORLNetworks:
+    """How :meth:`SORLLoss.critic_terms` / :meth:`SORLLoss.actor_terms` call the networks.
+
+    ``velocity`` / ``target_velocity``: ``(observation, x, t, log2_steps) -> velocity`` of the live and the target
+    actor; ``q`` / ``target_q`` / ``policy_q``: ``(states, action, k) -> [E, N]`` of the live critic, the target
+    critic and the (detached) critic the actor's Q term reads. :meth:`SORLLoss.module_networks` gives the TorchRL
+    modules' form, :func:`~torchrl_sorl.trainer.update.plain_tensor_networks` the fused update's.
+    """
+
+    velocity: Callable[..., torch.Tensor]
+    target_velocity: Callable[..., torch.Tensor]
+    q: Callable[..., torch.Tensor]
+    target_q: Callable[..., torch.Tensor]
+    policy_q: Callable[..., torch.Tensor]
+
+
+def flow_path(action: torch.Tensor, t: torch.Tensor, x0: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x_t = (1 - (1 - eps) t) x_0 + t a`` on the reference's flow path, and its velocity ``a - (1 - eps) x_0``.
+
+    Examples:
+        >>> flow_path(torch.ones(1, 1), torch.full((1, 1), 0.5), torch.zeros(1, 1), 0.0)
+        (tensor([[0.5000]]), tensor([[1.]]))
+    """
+    return (1.0 - (1.0 - eps) * t) * x0 + t * action, action - (1.0 - eps) * x0
+
+
+def consistency_target(
+    velocity: Callable[..., torch.Tensor], observation: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor,
+    log2_steps: torch.Tensor,
+) -> torch.Tensor:
+    """Self-consistency teacher: the mean velocity of two jumps of ``d/2`` from ``x_t`` (``d = 2^-log2_steps``).
+
+    ``v_1 = velocity(obs, x_t, t, log2 + 1)``, ``v_2 = velocity(obs, x_t + (d/2) v_1, t + d/2, log2 + 1)``,
+    target ``(v_1 + v_2) / 2`` (Frans et al., "One Step Diffusion via Shortcut Models"; SORL Sec. 4).
+
+    Examples:
+        >>> velocity = lambda obs, x, t, log2: x
+        >>> consistency_target(velocity, None, torch.ones(1, 1), torch.zeros(1, 1), torch.zeros(1, 1))
+        tensor([[1.2500]])
+    """
+    half = 0.5 / torch.exp2(log2_steps)
+    v1 = velocity(observation, x_t, t, log2_steps + 1)
+    v2 = velocity(observation, x_t + half * v1, t + half, log2_steps + 1)
+    return (v1 + v2) / 2
 
 
 def _split_actor(

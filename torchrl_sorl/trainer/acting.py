@@ -9,6 +9,7 @@ scores its one-step candidates with its own critic (:func:`~torchrl_sorl.baselin
 from __future__ import annotations
 
 import contextlib
+import logging
 import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
@@ -19,17 +20,22 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.baselines import fql_policy
 from torchrl_sorl.evaluation import evaluate_policy
-from torchrl_sorl.modules import BestOfNActor
+from torchrl_sorl.modules import BestOfNActor, FastPolicy
 from torchrl_sorl.objectives import SORLLoss
 
 __all__ = ["acting_policy", "as_list", "evaluate_steps", "make_policy", "policy_maker"]
+
+_log = logging.getLogger(__name__)
+_SAID_SLOW: set[int] = set()  # losses whose policies were said to act through the modules
 
 
 def make_policy(loss: LossModule, num_steps: int, num_samples: int) -> TensorDictModuleBase:
     """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
 
-    SORL: this sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards. FQL: its
-    one-step policy (best-of-N over its critic); ``num_steps`` must be 1.
+    SORL: this sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards. The policy
+    acts through :class:`~torchrl_sorl.modules.FastPolicy` (plain tensors, eager: the same actions for the same
+    noise) where the networks have a plain-tensor form, else through the modules (said once in the log). FQL:
+    its one-step policy (best-of-N over its critic); ``num_steps`` must be 1.
 
     Examples:
         >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
@@ -40,9 +46,14 @@ def make_policy(loss: LossModule, num_steps: int, num_samples: int) -> TensorDic
         return fql_policy(loss, num_samples)
     actor = loss.actor_network
     actor.num_steps = num_steps
-    if num_samples == 1:
-        return actor
-    return BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
+    policy = actor if num_samples == 1 else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
+    try:
+        return FastPolicy(policy, compile=False)
+    except (TypeError, ValueError) as error:
+        if id(loss) not in _SAID_SLOW:
+            _SAID_SLOW.add(id(loss))
+            _log.warning("acting through the TorchRL modules: no plain-tensor form (%s)", error)
+        return policy
 
 
 @contextlib.contextmanager

@@ -1,11 +1,17 @@
-"""One SORL gradient update in the reference order, with either of two optimisers and optional compile.
+"""One SORL gradient update in the reference order, with either of two optimisers, on modules or plain tensors.
 
 Espinosa-Dice et al., arXiv 2505.22866 (reference ``agents/sorl.py`` and ``utils/flax_utils.py``): critic step,
-critic target update, actor step, actor target update; Adam with global-norm clipping.
+critic target update, actor step, actor target update; Adam with global-norm clipping. Each optimiser mode is
+written once (:meth:`SORLUpdater._reference_update`, :meth:`SORLUpdater._separate_update`); the losses are the
+loss's own :meth:`~torchrl_sorl.SORLLoss.critic_terms` / :meth:`~torchrl_sorl.SORLLoss.actor_terms`, called
+either through the TorchRL modules or, on the fast path, through the networks' plain-tensor forms.
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from functools import partial
 from typing import Literal
 
 import torch
@@ -13,12 +19,16 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import SoftUpdate
 
 from torchrl_sorl.compiling import allow_compiled_graphs
+from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.fast_update import PRECISIONS, FusedUpdate, adam_options
+from torchrl_sorl.objectives.sorl import SORLNetworks
 
-__all__ = ["OPTIMIZER_MODES", "OptimizerStates", "SORLUpdater", "clip_global_norm_"]
+__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "OptimizerStates", "SORLUpdater", "adam_options", "clip_global_norm_",
+           "plain_tensor_networks"]
 
 OPTIMIZER_MODES = ("reference", "separate")
+PRECISIONS = ("fp32", "bf16")
+_log = logging.getLogger(__name__)
 
 
 def clip_global_norm_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
@@ -38,9 +48,50 @@ def clip_global_norm_(grads: list[torch.Tensor], max_norm: float) -> torch.Tenso
     return norm
 
 
+def adam_options(fused: bool, cudagraph: bool) -> dict:
+    """The ``torch.optim.Adam`` implementation flags of a path (the module path: torch's defaults).
+
+    Also applied to a loaded optimiser state, so that a checkpoint moves between the paths.
+
+    Examples:
+        >>> adam_options(True, False)
+        {'fused': True, 'foreach': None, 'capturable': False}
+    """
+    return {"fused": True if fused else None, "foreach": None, "capturable": cudagraph}
+
+
 def _trainable(params: TensorDictBase) -> list[torch.Tensor]:
     """The leaves that take gradients (a ``ShortcutActor``'s action bounds are buffers, not parameters)."""
     return [p for p in params.values(True, True) if p.requires_grad]
+
+
+def _leaves(params: TensorDictBase) -> list[torch.Tensor]:
+    return list(params.values(True, True))
+
+
+def plain_tensor_networks(loss: SORLLoss) -> tuple[FunctionalShortcut, FunctionalCritic]:
+    """The plain-tensor forms of a loss's shortcut net and Q ensemble, or ``ValueError`` naming what does not fit.
+
+    They need a bare ``ShortcutActor`` over a ``ShortcutNet`` (no encoder), critics from ``make_sorl_critic``
+    reading the actor's observation, and the TD(0) estimator.
+
+    Examples:
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, make_sorl_critic
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> velocity, critic = plain_tensor_networks(loss)
+        >>> len(critic.weights(loss.qvalue_network_params))  # two Linear + one LayerNorm per hidden layer, output Linear
+        6
+    """
+    if loss._actor_encoder is not None or loss.actor_network is not loss.shortcut_actor:
+        raise ValueError("the actor has an encoder before its ShortcutActor")
+    try:
+        velocity = FunctionalShortcut(loss.shortcut_actor.network, ("network",))
+        critic = FunctionalCritic(loss.qvalue_network)
+    except TypeError as error:
+        raise ValueError(str(error)) from None
+    if loss._q_state_keys != [loss.shortcut_actor.in_keys[0]]:
+        raise ValueError(f"the Q network reads {loss._q_state_keys}, not only the actor's observation")
+    return velocity, critic
 
 
 class OptimizerStates:
@@ -91,21 +142,25 @@ class SORLUpdater(OptimizerStates):
       parameters. With ``detach_next_action=False`` the TD loss's actor gradient is applied as an extra actor
       step, clipped on its own.
 
-    ``compile=True`` compiles the two loss-and-backward computations; the step counts ``k`` are drawn outside
-    and passed as Python ints, so each ``k`` gets its own graph and nothing syncs with the device.
-
-    ``fused=True`` runs the same update (same modes, order, random draws and arithmetic, tested to 1e-5 in
-    fp32) on plain tensors: the Q ensemble as stacked weights, fused Adam, ``_foreach_lerp_`` target updates
-    (:class:`~torchrl_sorl.trainer.fast_update.FusedUpdate`; it needs a ``ShortcutNet`` actor, critics from
-    ``make_sorl_critic`` and ``reduction="mean"``). On that path ``precision="bf16"`` runs the networks under
-    bf16 autocast with fp32 weights, Adam state and losses, and ``cudagraph=True`` (CUDA only) captures the
-    whole update in one CUDA graph per pair of step counts (see ``docs/fast_path.md``).
+    ``fused`` picks how the losses are called (``docs/fast_path.md``): on plain tensors (the Q ensemble as
+    stacked weights, one batched matmul per layer; fused Adam) or through the TorchRL modules (any actor,
+    encoder and Q network). ``"auto"`` (default) takes the plain-tensor path wherever the loss's networks have
+    a plain-tensor form (a ``ShortcutNet`` actor without encoder, critics from ``make_sorl_critic``) and
+    otherwise the module path, saying so once in the log; ``True`` requires it, ``False`` never takes it. Both
+    paths compute the same losses (the loss's one definition; tested equal to 1e-5 in fp32, with weights and
+    masks). ``compile=True`` compiles the two loss computations (one graph per step count ``k``, drawn outside
+    as Python ints). On the plain-tensor path ``precision="bf16"`` runs the networks under bf16 autocast with
+    fp32 weights, Adam state and losses, and ``cudagraph=True`` (CUDA only) captures the whole update in one
+    CUDA graph per pair of step counts.
 
     Examples:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,)))
         >>> loss = SORLLoss(actor, make_sorl_critic(3, 2, hidden_sizes=(8,)), detach_next_action=False)
+        >>> _ = loss.make_value_estimator(gamma=0.99)  # returns the loss
         >>> updater = SORLUpdater(loss, lr=1e-4, optimizer="reference")
+        >>> updater.fused
+        True
         >>> metrics = updater.step(batch)  # doctest: +SKIP
     """
 
@@ -119,22 +174,26 @@ class SORLUpdater(OptimizerStates):
         tau: float = 0.005,
         optimizer: Literal["reference", "separate"] = "separate",
         compile: bool = False,
-        fused: bool = False,
+        fused: bool | Literal["auto"] = "auto",
         precision: Literal["fp32", "bf16"] = "fp32",
         cudagraph: bool = False,
     ) -> None:
         if optimizer not in OPTIMIZER_MODES:
             raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
-        _check_fast_options(loss, fused, precision, cudagraph)
         if grad_clip_norm is not None and not grad_clip_norm > 0:
             raise ValueError(f"grad_clip_norm must be > 0, or None for no clipping; got {grad_clip_norm!r}.")
+        if loss.reduction == "none":
+            raise ValueError("SORLUpdater steps on a scalar loss: the loss has reduction='none' (use 'mean' or 'sum').")
         self.loss = loss
         self.mode = optimizer
         self.tau = tau
+        self.grad_clip_norm = grad_clip_norm
+        self.fused = _fast_path(loss, fused, precision, cudagraph)
+        self.precision, self.cudagraph = precision, cudagraph
         self.actor_params = _trainable(loss.actor_network_params)
         self.critic_params = _trainable(loss.qvalue_network_params)
         self.joint_params = self.actor_params + self.critic_params
-        self._adam_options = adam_options(fused, cudagraph)
+        self._adam_options = adam_options(self.fused, cudagraph)
         if optimizer == "reference":
             self.optimizers = {"optimizer": self._adam(self.joint_params, lr, betas)}
         else:
@@ -142,102 +201,185 @@ class SORLUpdater(OptimizerStates):
                 "actor_optimizer": self._adam(self.actor_params, lr, betas),
                 "critic_optimizer": self._adam(self.critic_params, lr, betas),
             }
-        # registered in both modes (TorchRL warns about a loss with targets and no updater); stepped only by the
-        # separate mode, the reference mode averages towards its pre-step snapshot itself
+        # registered in both modes (TorchRL warns about a loss with targets and no updater); its weight 1 - eps
+        # moves the separate mode's targets, the reference mode averages towards its pre-step snapshot by tau
         self.target_updater = SoftUpdate(loss, tau=tau)
-        self.grad_clip_norm = grad_clip_norm
-        self._critic_backward = self._critic_loss_backward
-        self._actor_backward = self._actor_loss_backward
-        self._fused = FusedUpdate(self, compile=compile, precision=precision, cudagraph=cudagraph) if fused else None
-        if compile and not fused:
-            allow_compiled_graphs(32)
-            self._critic_backward = torch.compile(self._critic_loss_backward)
-            self._actor_backward = torch.compile(self._actor_loss_backward)
+        online = (loss.actor_network_params, loss.qvalue_network_params)
+        targets = (loss.target_actor_network_params, loss.target_qvalue_network_params)
+        self._sources = [p for params in online for p in _leaves(params)]  # every leaf (buffers too), as SoftUpdate
+        self._targets = [target.get(k) for params, target in zip(online, targets, strict=True)
+                         for k in params.keys(True, True)]
+        # the reference mode's pre-step snapshot, kept between steps; its actor's Q term reads the critic part
+        self._pre_critic = loss.qvalue_network_params.detach().clone()
+        self._pre = _leaves(loss.actor_network_params.detach().clone()) + _leaves(self._pre_critic)
+        self._zeros = {id(p): torch.zeros_like(p) for p in self.joint_params} if optimizer == "reference" else {}
+        forwards = (self._module_critic_forward, self._module_actor_forward)
+        if self.fused:
+            forwards = self._plain_tensor_forwards()
+        self._critic_forward, self._actor_forward = forwards
+        if compile:
+            allow_compiled_graphs(64)
+            self._critic_forward = torch.compile(self._critic_forward, dynamic=False)
+            self._actor_forward = torch.compile(self._actor_forward, dynamic=False)
+        self._graphs: dict[tuple[str, int, int], object] = {}
 
     def _adam(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=betas, **self._adam_options)
 
-    def _critic_loss_backward(self, batch: TensorDictBase, num_steps: int) -> tuple[torch.Tensor, dict]:
+    # -- the losses: through the TorchRL modules, or on plain tensors ------------------------------------
+    def _module_critic_forward(self, batch: TensorDictBase, num_steps: int) -> tuple[torch.Tensor, dict]:
         value, info = self.loss.qvalue_loss(batch, num_steps=num_steps)
-        value.backward()
         info.pop("td_error")
-        return value.detach(), info
+        return value, info
 
-    def _actor_loss_backward(
-        self, batch: TensorDictBase, num_steps: int, qvalue_params: TensorDictBase | None = None
-    ) -> tuple[torch.Tensor, dict]:
-        value, info = self.loss.actor_loss(batch, num_steps=num_steps, qvalue_params=qvalue_params)
-        value.backward()
-        return value.detach(), info
+    def _module_actor_forward(self, batch: TensorDictBase, num_steps: int,
+                              qvalue_params: TensorDictBase | None = None) -> tuple[torch.Tensor, dict]:
+        return self.loss.actor_loss(batch, num_steps=num_steps, qvalue_params=qvalue_params)
+
+    def _plain_tensor_forwards(self) -> tuple:
+        loss = self.loss
+        velocity, critic = plain_tensor_networks(loss)
+        actor_w = velocity.weights(loss.actor_network_params)
+        critic_w = critic.weights(loss.qvalue_network_params)
+        for name, weights, params in (("actor", actor_w, self.actor_params), ("critic", critic_w, self.critic_params)):
+            if {id(w) for w in weights} != {id(p) for p in params}:
+                raise ValueError(f"the {name}'s trainable parameters are not exactly its network's layers")
+        observation_key = loss.shortcut_actor.in_keys[0]
+        keys = loss.tensor_keys
+
+        def q(weights: list[torch.Tensor], states, action: torch.Tensor, num_steps: int) -> torch.Tensor:
+            inputs = {observation_key: states[observation_key], keys.action: action,
+                      keys.num_steps: action.new_full((action.shape[0], 1), float(num_steps))}
+            return critic(weights, inputs)
+
+        target_critic_w = critic.weights(loss.target_qvalue_network_params)
+        self._policy_critic_w = {"live": [w.detach() for w in critic_w],
+                                 "pre": critic.weights(self._pre_critic)}
+        nets = {
+            name: SORLNetworks(
+                velocity=partial(velocity, actor_w),
+                target_velocity=partial(velocity, velocity.weights(loss.target_actor_network_params)),
+                q=partial(q, critic_w), target_q=partial(q, target_critic_w),
+                policy_q=partial(q, policy_w),
+            )
+            for name, policy_w in self._policy_critic_w.items()
+        }
+        autocast = (partial(torch.autocast, actor_w[0].device.type, dtype=torch.bfloat16)
+                    if self.precision == "bf16" else contextlib.nullcontext)
+
+        def critic_forward(inputs: dict, num_steps: int) -> tuple[torch.Tensor, dict]:
+            with autocast():
+                squared_error, info = loss.critic_terms(nets["live"], inputs["critic"], inputs["critic_noise"], num_steps)
+                return loss._reduce(squared_error.mean(0), inputs["critic"]["reduction"]), info
+
+        def actor_forward(inputs: dict, num_steps: int, qvalue: str) -> tuple[torch.Tensor, dict]:
+            with autocast():
+                terms = loss.actor_terms(nets[qvalue], inputs["actor"], inputs["actor_noise"], num_steps)
+            value = terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"]
+            return value, {key: v.detach() for key, v in terms.items()}
+
+        return critic_forward, actor_forward
+
+    def _inputs(self, batch: TensorDictBase):
+        """What the losses read: the batch itself (module path), or its tensors and this update's draws."""
+        if not self.fused:
+            return batch
+        loss = self.loss
+        flat = batch.reshape(-1)
+        key = loss.shortcut_actor.in_keys[0]
+        observation = flat.get(key)
+        critic = loss.critic_batch(flat, flat.get(("next", *(key if isinstance(key, tuple) else (key,)))))
+        actor = loss.actor_batch(flat, observation, observation)
+        return {"critic": critic, "actor": actor, "critic_noise": loss.draw_critic_noise(critic["action"]),
+                "actor_noise": loss.draw_actor_noise(actor["action"])}
+
+    def _policy_critic(self, pre: bool):
+        """The critic the actor's Q term reads: the pre-step snapshot (reference) or the live one."""
+        if self.fused:
+            return "pre" if pre else "live"
+        return self._pre_critic if pre else None
+
+    # -- gradients ----------------------------------------------------------------------------------------
+    def _set_grads(self, value: torch.Tensor, params: list[torch.Tensor]) -> None:
+        """``p.grad`` for ``params``; where ``value`` does not reach ``p``: the reference's zero, else ``None``.
+
+        A zero gradient still moves Adam's moments (the reference's joint optimiser); ``None`` skips the
+        parameter (one Adam per network).
+        """
+        grads = torch.autograd.grad(value, params, allow_unused=True)
+        for p, g in zip(params, grads, strict=True):
+            p.grad = self._zeros.get(id(p)) if g is None else g.contiguous()  # fused Adam reads p's layout
+
+    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
+        if self.grad_clip_norm is None:
+            return torch.zeros(())
+        return torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
+
+    def _joint_step(self) -> torch.Tensor:
+        grads = [p.grad for p in self.joint_params]
+        norm = torch.zeros(()) if self.grad_clip_norm is None else clip_global_norm_(grads, self.grad_clip_norm)
+        self.optimizers["optimizer"].step()
+        return norm
+
+    # -- the two optimiser modes, each once -------------------------------------------------------------
+    def _reference_update(self, inputs, critic_k: int, actor_k: int) -> tuple:
+        """The authors' update: one Adam stepped twice, joint clipping, pre-step critic and target sources."""
+        with torch.no_grad():
+            torch._foreach_copy_(self._pre, self._sources)
+        critic_loss, critic_info = self._critic_forward(inputs, critic_k)
+        self._set_grads(critic_loss, self.joint_params)
+        critic_norm = self._joint_step()
+        actor_loss, actor_info = self._actor_forward(inputs, actor_k, self._policy_critic(pre=True))
+        self._set_grads(actor_loss, self.joint_params)
+        actor_norm = self._joint_step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._targets, self._pre, self.tau)
+        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm
+
+    def _separate_update(self, inputs, critic_k: int, actor_k: int) -> tuple:
+        """One Adam per network, each clipped on its own; the actor reads the stepped critic."""
+        actor_opt, critic_opt = self.optimizers["actor_optimizer"], self.optimizers["critic_optimizer"]
+        leak = not self.loss.detach_next_action
+        critic_loss, critic_info = self._critic_forward(inputs, critic_k)
+        self._set_grads(critic_loss, self.critic_params + (self.actor_params if leak else []))
+        critic_norm = self._clip(self.critic_params)
+        critic_opt.step()
+        if leak:
+            self._clip(self.actor_params)
+            actor_opt.step()
+        actor_loss, actor_info = self._actor_forward(inputs, actor_k, self._policy_critic(pre=False))
+        self._set_grads(actor_loss, self.actor_params)
+        actor_norm = self._clip(self.actor_params)
+        actor_opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._targets, self._sources, 1.0 - self.target_updater.eps)
+        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm
 
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``)."""
-        if self._fused is not None:
-            _refuse_weighted_batch(self.loss, batch)
         critic_k, actor_k = self.loss.draw_num_steps(), self.loss.draw_num_steps()
-        owner = self if self._fused is None else self._fused
-        step = owner._reference_step if self.mode == "reference" else owner._separate_step
-        critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm = step(batch, critic_k, actor_k)
+        update = self._reference_update if self.mode == "reference" else self._separate_update
+        inputs = self._inputs(batch)
+        if self.cudagraph:
+            out = self._graphed(update, critic_k, actor_k)(_pack(inputs))
+        else:
+            out = update(inputs, critic_k, actor_k)
+        critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm = out
         metrics = {"critic/loss": critic_loss, "critic/grad_norm": critic_norm.detach()}
         metrics.update({f"critic/{k}": v for k, v in critic_info.items()})
         metrics.update({"actor/loss": actor_loss, "actor/grad_norm": actor_norm.detach()})
         metrics.update({f"actor/{k}": v for k, v in actor_info.items()})
         return TensorDict(metrics, batch_size=[])
 
-    # -- the reference's joint optimiser ------------------------------------------------------------------
-    def _zero_filled_grads(self) -> list[torch.Tensor]:
-        """Every parameter's gradient, a zero tensor where the loss did not reach it (Adam then still steps)."""
-        for p in self.joint_params:
-            if p.grad is None:
-                p.grad = torch.zeros_like(p)
-        return [p.grad for p in self.joint_params]
+    def _graphed(self, update, critic_k: int, actor_k: int):
+        """One ``CudaGraphModule`` per ``(mode, critic k, actor k)``, built on first use."""
+        key = (self.mode, critic_k, actor_k)
+        if key not in self._graphs:
+            from tensordict.nn import CudaGraphModule
 
-    def _joint_step(self) -> torch.Tensor:
-        grads = self._zero_filled_grads()
-        norm = torch.zeros(()) if self.grad_clip_norm is None else clip_global_norm_(grads, self.grad_clip_norm)
-        self.optimizers["optimizer"].step()
-        self.optimizers["optimizer"].zero_grad(set_to_none=False)  # zeros stay allocated for the next loss
-        return norm
-
-    def _reference_step(self, batch: TensorDictBase, critic_k: int, actor_k: int) -> tuple:
-        loss = self.loss
-        pre_actor = loss.actor_network_params.detach().clone()
-        pre_critic = loss.qvalue_network_params.detach().clone()
-        self.optimizers["optimizer"].zero_grad(set_to_none=False)
-        critic_loss, critic_info = self._critic_backward(batch, critic_k)
-        critic_norm = self._joint_step()
-        actor_loss, actor_info = self._actor_backward(batch, actor_k, pre_critic)
-        actor_norm = self._joint_step()
-        for target, source in (
-            (loss.target_actor_network_params, pre_actor), (loss.target_qvalue_network_params, pre_critic)
-        ):
-            keys = list(source.keys(True, True))
-            torch._foreach_lerp_([target[k] for k in keys], [source[k] for k in keys], self.tau)
-        return critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm
-
-    # -- one optimiser per network ------------------------------------------------------------------------
-    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
-        if self.grad_clip_norm is None:
-            return torch.zeros(())
-        return torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
-
-    def _separate_step(self, batch: TensorDictBase, critic_k: int, actor_k: int) -> tuple:
-        actor_opt, critic_opt = self.optimizers["actor_optimizer"], self.optimizers["critic_optimizer"]
-        critic_opt.zero_grad(set_to_none=True)
-        actor_opt.zero_grad(set_to_none=True)
-        critic_loss, critic_info = self._critic_backward(batch, critic_k)
-        critic_norm = self._clip(self.critic_params)
-        critic_opt.step()
-        if not self.loss.detach_next_action:
-            self._clip(self.actor_params)
-            actor_opt.step()
-            actor_opt.zero_grad(set_to_none=True)
-        critic_opt.zero_grad(set_to_none=True)
-        actor_loss, actor_info = self._actor_backward(batch, actor_k)
-        actor_norm = self._clip(self.actor_params)
-        actor_opt.step()
-        self.target_updater.step()
-        return critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm
+            self._graphs[key] = CudaGraphModule(lambda data: update(_unpack(data), critic_k, actor_k),
+                                                warmup=3, in_keys=[], out_keys=[])
+        return self._graphs[key]
 
     # -- checkpoints --------------------------------------------------------------------------------------
     def _restorable(self, saved: dict) -> dict:
@@ -245,26 +387,40 @@ class SORLUpdater(OptimizerStates):
         return {**saved, "param_groups": [{**group, **self._adam_options} for group in saved["param_groups"]]}
 
 
-def _refuse_weighted_batch(loss: SORLLoss, batch: TensorDictBase) -> None:
-    """The fused path reduces by a plain mean: refuse a batch that SORLLoss would weight or mask instead."""
-    keys = set(batch.keys(True))
-    if loss.use_prioritized_weights and loss.tensor_keys.priority_weight in keys:
-        raise ValueError(f"fused=True does not apply prioritized-replay weights, but the batch holds "
-                         f"{loss.tensor_keys.priority_weight!r}: use fused=False, or "
-                         f"SORLLoss(use_prioritized_weights=False) to ignore them.")
-    masks = [key for key in loss._loss_mask_keys() if key in keys]
-    if masks:
-        raise ValueError(f"fused=True does not apply loss masks, but the batch holds {masks}: use fused=False, "
-                         f"or set loss.loss_mask_key = None to ignore them.")
+def _pack(inputs: dict) -> TensorDict:
+    """The plain-tensor path's inputs as one TensorDict (a CUDA graph's input); weighted batches are refused."""
+    if inputs["critic"]["reduction"] is not None:
+        raise ValueError("cudagraph=True does not take prioritized-replay weights or loss masks; use cudagraph=False.")
+    return TensorDict({name: {k: v for k, v in part.items() if k != "reduction"} for name, part in inputs.items()},
+                      batch_size=[])
 
 
-def _check_fast_options(loss: SORLLoss, fused: bool, precision: str, cudagraph: bool) -> None:
-    """Refuse fast-path options that do not go together, naming the fix."""
+def _unpack(data: TensorDictBase) -> dict:
+    parts = {name: {k: data.get((name, k)) for k in data.get(name).keys()} for name in data.keys()}
+    for name in ("critic", "actor"):
+        parts[name]["reduction"] = None
+    return parts
+
+
+def _fast_path(loss: SORLLoss, fused: bool | str, precision: str, cudagraph: bool) -> bool:
+    """Whether the update runs on plain tensors; refuses options that do not go together, naming the fix."""
+    if fused not in (True, False, "auto"):
+        raise ValueError(f"fused must be True, False or 'auto', got {fused!r}.")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
-    if not fused and (precision != "fp32" or cudagraph):
+    if fused is False and (precision != "fp32" or cudagraph):
         raise ValueError("precision='bf16' and cudagraph=True need the fused path: pass fused=True.")
     if cudagraph:
         device = next(loss.parameters()).device
         if device.type != "cuda":
             raise ValueError(f"cudagraph=True captures CUDA graphs: the loss's parameters are on {device}.")
+    if fused is False:
+        return False
+    try:
+        plain_tensor_networks(loss)
+    except ValueError as error:
+        if fused is True or precision != "fp32" or cudagraph:
+            raise ValueError(f"the fused path cannot run this loss: {error}; use fused=False.") from None
+        _log.warning("SORLUpdater: the loss's networks have no plain-tensor form (%s); using the module path.", error)
+        return False
+    return True
