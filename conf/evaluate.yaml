@@ -1,14 +1,8 @@
-# Test-time scaling sweep of a checkpoint (examples/sorl/evaluate.py).
-checkpoint: ???
-seed: 0
-device: cpu
-output_dir: ${hydra:runtime.output_dir}
-num_envs: 10
-sweep:
-  enabled: true
-  num_steps: [1, 2, 4, 8, 16]
-  num_samples: [1, 4, 16, 32]
-  num_episodes: 50
+# Test-time scaling sweep of a checkpoint (examples/sorl/evaluate.py). The keys, their defaults and checks are
+# declared once in torchrl_sorl/trainer/config_schema.py (EvaluateSettings): checkpoint=<step_*.pt> is required.
+defaults:
+  - /torchrl_sorl/evaluate@_here_
+  - _self_
 
 hydra:
   run:

@@ -1,5 +1,2 @@
-# The paper's networks: actor 4 x 512 GELU (no LayerNorm), critic ensemble 4 x 512 GELU + LayerNorm.
-actor_hidden: [512, 512, 512, 512]
-actor_layer_norm: false
-critic_hidden: [512, 512, 512, 512]
-critic_layer_norm: true
+# The paper's networks: actor 4 x 512 GELU (no LayerNorm), critic ensemble 4 x 512 GELU + LayerNorm: the
+# defaults of network (NetworkSettings in torchrl_sorl/trainer/config_schema.py, from the modules' signatures).

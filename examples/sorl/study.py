@@ -44,9 +44,9 @@ def _grid(num_samples: list[int], num_steps: str = "1,2,4,8,16") -> list[str]:
     return [f"eval.sweep.num_steps=[{num_steps}]", f"eval.sweep.num_samples=[{samples}]",
             "eval.sweep.num_episodes=50", "eval.num_envs=50"]
 VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.yaml)
-    "reference": ["optim.optimizer=reference", "loss.detach_next_action=false"],
-    "separate": ["optim.optimizer=separate", "loss.detach_next_action=true"],
-    "bc": ["optim.optimizer=reference", "loss.detach_next_action=true", "loss.q_loss_coef=0"],
+    "reference": ["optim.optimizer_mode=reference", "loss.detach_next_action=false"],
+    "separate": ["optim.optimizer_mode=separate", "loss.detach_next_action=true"],
+    "bc": ["optim.optimizer_mode=reference", "loss.detach_next_action=true", "loss.q_loss_coef=0"],
     # TorchRL's FQLLoss (conf/loss/fql.yaml: alpha 10, 10 flow steps, no clipping, the FQL authors' joint Adam) at
     # the embedded default's lr 1e-3, tau 0.02, 15k updates and 3 x 128 networks; it acts in one step: M = 1 only
     "fql": ["loss=fql"],
@@ -206,8 +206,8 @@ def checkpoints(args: argparse.Namespace) -> None:
             print(f"missing: {path}")
     cells = aggregate_seeds(rows, ["step", "num_samples", "num_steps"])
     config = OmegaConf.load(args.run / ".hydra" / "config.yaml")
-    notes = (f"One run of the embedded default ({config.optim.gradient_steps} updates, optim.optimizer="
-             f"{config.optim.optimizer}, loss.detach_next_action={str(config.loss.detach_next_action).lower()}, "
+    notes = (f"One run of the embedded default ({config.optim.gradient_steps} updates, optim.optimizer_mode="
+             f"{config.optim.optimizer_mode}, loss.detach_next_action={str(config.loss.detach_next_action).lower()}, "
              f"seed {config.seed}), evaluated at its checkpoints (50 episodes per cell). Regenerate: `python examples/sorl/study.py checkpoints "
              f"--run {args.run} --steps {' '.join(map(str, args.steps))} --num-samples "
              f"{' '.join(map(str, args.num_samples))} --out {args.out}`.")

@@ -1,7 +1,8 @@
 """Train SORL with TorchRL's trainer and configs (``loss=sorl trainer=sorl``); ``resume=<checkpoints dir>`` continues.
 
-    python examples/torchrl_native/train_sorl.py trainer.offline_steps=20000 trainer.total_frames=10000
+    python examples/torchrl_native/train_sorl.py trainer.gradient_steps=20000 trainer.total_frames=10000
     python examples/torchrl_native/train_sorl.py --config-name fql     # FQL: TorchRL's loss=fql trainer=fql
+                                                 # (TorchRL's names: loss.gamma, trainer.offline_steps)
 """
 import hydra
 from torchrl.trainers.algorithms.configs import instantiate_trainer

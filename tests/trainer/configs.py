@@ -11,6 +11,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
+import torchrl_sorl.trainer.config_schema  # noqa: F401  (stores the declared defaults that conf/ lists)
 from torchrl_sorl.trainer.task_override import expand_task_overrides
 
 ROOT = Path(__file__).resolve().parents[2]

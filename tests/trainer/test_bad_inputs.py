@@ -31,8 +31,9 @@ BAD_TRAIN = [
     (["optim.gradient_steps=-5"], r"optim.gradient_steps=-5"),
     (["optim.lr=0"], r"optim.lr=0: allowed: a number > 0"),
     (["optim.grad_clip_norm=-1"], r"optim.grad_clip_norm=-1: allowed: null or a number > 0"),
-    (["optim.optimizer=adam"], r"optim.optimizer='adam': allowed: one of 'reference', 'separate'"),
+    (["optim.optimizer_mode=adam"], r"optim.optimizer_mode='adam': allowed: one of 'reference', 'separate'"),
     (["+optim.learning_rate=1e-3"], r"optim.learning_rate: unknown key \(allowed here: .*optim.lr"),
+    (["+optim.optimizer=reference"], r"optim.optimizer: renamed optim.optimizer_mode"),
     (["loss.discount=1.5"], r"loss.discount=1.5: allowed: a number in \[0, 1\]"),
     (["loss.q_agg=max"], r"loss.q_agg='max': allowed: one of 'mean', 'min'"),
     (["loss.denoise_timesteps=6"], r"loss.denoise_timesteps=6: allowed: a power of two >= 2"),
@@ -81,7 +82,7 @@ BAD_FQL = [  # with loss=fql (tiny_overrides(..., loss="fql"))
     (["eval.num_steps=4"], r"eval.num_steps=4: loss=fql acts with its one-step policy"),
     (["compile.enabled=true"], r"compile.enabled=True: not available with loss=fql"),
     (["compile.fused=true"], r"compile.fused=True: not available with loss=fql"),
-    (["optim.optimizer=joint"], r"optim.optimizer='joint': allowed: one of 'reference', 'separate'"),
+    (["optim.optimizer_mode=joint"], r"optim.optimizer_mode='joint': allowed: one of 'reference', 'separate'"),
     (["loss.name=iql"], r"loss.name='iql': allowed: one of 'sorl', 'fql'"),
 ]
 

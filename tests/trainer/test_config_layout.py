@@ -46,10 +46,60 @@ def test_task_overrides_expand_and_bad_names_are_refused():
         expand_task_overrides(["task=cube-single-play"])
 
 
-def test_the_script_refuses_a_bad_task_name_without_a_traceback():
+@pytest.mark.parametrize(("override", "error"), [
+    ("task=not-a-task", "error: task='not-a-task': expected"),
+    ("optim.optimizer=reference", "error: optim.optimizer: renamed optim.optimizer_mode"),  # the old name
+])
+def test_the_script_refuses_a_bad_task_name_or_an_old_key_without_a_traceback(override, error):
     run = subprocess.run(
-        [sys.executable, str(ROOT / "examples/sorl/train.py"), "task=not-a-task"],
+        [sys.executable, str(ROOT / "examples/sorl/train.py"), override],
         capture_output=True, text=True, timeout=300, cwd=ROOT, env=SCRIPT_ENV,
     )
     assert run.returncode == 2
-    assert run.stderr.startswith("error: task='not-a-task': expected") and "Traceback" not in run.stderr
+    assert run.stderr.startswith(error) and "Traceback" not in run.stderr
+
+
+def _hydra_compose(overrides: list[str]) -> dict:
+    """``hydra.compose`` over ``conf/`` as a user calls it: no rewriting of ``task=`` first."""
+    from hydra import compose
+    from omegaconf import OmegaConf
+
+    from tests.trainer.configs import conf_initialized
+
+    with conf_initialized([]):
+        return OmegaConf.to_container(compose(config_name="config", overrides=overrides), resolve=True)
+
+
+@pytest.mark.parametrize("loss", ["sorl", "fql"])
+def test_compose_api_task_gives_that_environment_s_settings(loss):
+    """The issue's case: compose-API ``task=antmaze-giant-...-task1`` once gave the default loss settings."""
+    extra = ["output_dir=/x", *(["loss=fql"] if loss == "fql" else [])]
+    cfg = _hydra_compose(["task=antmaze-giant-navigate-singletask-task1", *extra])
+    assert cfg == compose_cfg(["ogbench=antmaze-giant-navigate", "task_id=1", *extra])
+    assert (cfg["loss"]["discount"], cfg["loss"]["q_agg"]) == (0.995, "min")
+    if loss == "sorl":
+        assert cfg["loss"]["q_loss_coef"] == 500.0 and cfg["optim"]["optimizer_mode"] == "reference"
+    assert _hydra_compose(["task=scene-play-singletask-task4-v0", *extra]) == compose_cfg(
+        ["ogbench=scene-play", "task_id=4", *extra])
+    assert _hydra_compose(["task=scene-play-singletask", *extra])["task_id"] == 2
+
+
+def test_compose_api_refuses_a_task_it_does_not_know():
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException, match=r"Could not find 'task/antmaze-giant-navigate'"):
+        _hydra_compose(["task=antmaze-giant-navigate"])
+
+
+def test_every_setting_is_declared_once_and_yaml_only_changes_values():
+    """conf/'s defaults are the declarations' (SORLLoss's / SORLUpdater's signatures); loss/sorl.yaml sets none."""
+    from torchrl_sorl import SORLLoss
+    from torchrl_sorl.trainer.config_schema import LOSSES, TRAIN, SORLLossSettings, default_of
+    from torchrl_sorl.trainer.update import SORLUpdater
+
+    assert "discount:" not in (CONF / "loss/sorl.yaml").read_text()
+    cfg = compose_cfg(["ogbench=pointmaze-medium-navigate", "output_dir=/x"])
+    assert cfg["loss"]["q_loss_coef"] == default_of(SORLLoss, "q_loss_coef") == SORLLossSettings.q_loss_coef
+    assert cfg["optim"]["lr"] == default_of(SORLUpdater, "lr") and cfg["optim"]["optimizer_mode"] == "separate"
+    assert "loss.discount" in LOSSES["sorl"] and "optim.optimizer_mode" in TRAIN
+

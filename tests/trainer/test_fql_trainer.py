@@ -66,7 +66,7 @@ def test_fql_run_evaluates_the_one_step_policy_and_its_best_of_n(data_dir, tmp_p
 @pytest.mark.parametrize("optimizer", ["reference", "separate"])
 def test_fql_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path, optimizer):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    overrides = ["eval.interval=4", "eval.sweep.enabled=false", "eval.final=false", f"optim.optimizer={optimizer}",
+    overrides = ["eval.interval=4", "eval.sweep.enabled=false", "eval.final=false", f"optim.optimizer_mode={optimizer}",
                  "logger.validation_interval=4"]
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16, loss="fql") + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8, loss="fql") + overrides))

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import hydra.utils
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -133,12 +134,12 @@ def test_trainer_refuses_other_optimisers_and_losses():
         SORLTrainer(loss_module=torch.nn.Linear(1, 1), replay_buffer=buffer, offline_steps=1)
 
 
-def _tiny(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
+def _tiny(data_dir: Path, run_dir: Path, gradient_steps: int) -> list[str]:
     return [
         f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate_episodes=2",
         "dataset.generate_max_episode_steps=60", "dataset.generate_workers=1", "dataset.batch_size=32",
         "loss.actor_network.hidden_sizes=[16]", "loss.qvalue_network.hidden_sizes=[16]",
-        f"trainer.offline_steps={offline_steps}", "trainer.eval_interval=0", "trainer.eval_num_episodes=1",
+        f"trainer.gradient_steps={gradient_steps}", "trainer.eval_interval=0", "trainer.eval_num_episodes=1",
         "trainer.eval_num_steps=[1,2]", "trainer.save_trainer_interval=4", "trainer.log_interval=2",
         "env.max_episode_steps=20", "trainer.validation_interval=2",
     ]
@@ -158,6 +159,30 @@ def test_sorl_configs_compose_with_torchrl_groups(tmp_path):
     assert cfg.checkpoint._target_ == "torchrl.checkpoint.Checkpoint" and cfg.collector._target_.endswith("Collector")
 
 
+def test_sorl_settings_have_the_main_path_s_names_defaults_and_checks(tmp_path):
+    """loss=sorl / trainer=sorl read the declarations examples/sorl/train.py reads: the same names and defaults,
+    every bad value reported at once when instantiated, and the old names refused."""
+    from hydra.errors import ConfigCompositionException, InstantiationException
+
+    from tests.trainer.configs import compose_cfg
+    from torchrl_sorl.trainer.config_schema import ConfigError
+
+    cfg, main = _compose(_tiny(tmp_path, tmp_path / "run", 3)), compose_cfg(["output_dir=/x"])
+    assert {k: v for k, v in cfg.loss.items() if k in main["loss"]} == {k: v for k, v in main["loss"].items()
+                                                                       if k != "name"}
+    assert (cfg.trainer.optimizer_mode, cfg.trainer.grad_clip_norm) == (main["optim"]["optimizer_mode"], 1.0)
+    loss = hydra.utils.instantiate(_compose(["loss.num_qvalue_nets=3", "loss.discount=0.9"]).loss)(obs_dim=3, action_dim=2)
+    assert loss.qvalue_network_params.shape[0] == 3 and loss.value_estimator.gamma == pytest.approx(0.9)
+    with pytest.raises(ConfigError, match=r"\(2 problem\(s\)\)") as err:
+        hydra.utils.instantiate(_compose(["loss.discount=1.5", "loss.max_k_backprop=3"]).loss)(obs_dim=3, action_dim=2)
+    assert "loss.discount=1.5: allowed: a number in [0, 1]" in str(err.value)
+    with pytest.raises(InstantiationException, match=r"trainer.tau=2.0: allowed: a number in \(0, 1\]"):
+        instantiate_trainer(_compose([*_tiny(tmp_path, tmp_path / "run", 3), "trainer.tau=2"]))
+    for old in ("loss.gamma=0.99", "trainer.offline_steps=3"):
+        with pytest.raises(ConfigCompositionException, match=old.split("=")[0].split(".")[1]):
+            _compose([old])
+
+
 def _loss_params(checkpoint: Path) -> dict:
     return Checkpoint.read_component(checkpoint, "loss_module")
 
@@ -174,7 +199,7 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     assert [line.split(",")[0] for line in validation] == ["2", "4"]  # every validation_interval updates
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
     cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
-    trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])
+    trainer = instantiate_trainer(cfg, overrides=["trainer.gradient_steps=8"])
     assert trainer.completed_steps == 4
     trainer.train()
     expected = _loss_params(straight / "checkpoints/checkpoint-000000000008")

@@ -45,7 +45,7 @@ def test_every_task_config_composes_and_its_environment_is_created():
     for task in TASKS:  # the paper's 40 tasks train with the authors' update exactly; the rest with the default
         cfg = compose_cfg([f"task={task}", "output_dir=/x"])
         paper = not task.startswith(("pointmaze", "default"))
-        assert (cfg["optim"]["optimizer"], cfg["loss"]["detach_next_action"]) == (
+        assert (cfg["optim"]["optimizer_mode"], cfg["loss"]["detach_next_action"]) == (
             ("reference", False) if paper else ("separate", True)
         ), task
     for task in TASKS:

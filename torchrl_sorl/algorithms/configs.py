@@ -19,7 +19,7 @@ Examples:
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import torch
@@ -45,6 +45,8 @@ from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
+from torchrl_sorl.trainer.config_schema import SORLLossSettings, UpdateSettings, check_settings, default_of
+from torchrl_sorl.trainer.update import SORLUpdater
 
 __all__ = [
     "FQLNetworkConfig",
@@ -86,12 +88,11 @@ class ShortcutActorConfig(ConfigBase):
 
 @dataclass
 class SORLCriticConfig(ConfigBase):
-    """:func:`~torchrl_sorl.make_sorl_critic`: the step-conditioned Q ensemble (reference: 2 x 4 x 512,
-    LayerNorm after GELU). A partial, sized like :class:`ShortcutActorConfig`."""
+    """:func:`~torchrl_sorl.make_sorl_critic`: the step-conditioned Q ensemble (reference: 4 x 512, LayerNorm
+    after GELU). A partial, sized like :class:`ShortcutActorConfig`; the loss's ``num_qvalue_nets`` sets the count."""
 
     obs_dim: int | None = None
     action_dim: int | None = None
-    num_qvalue_nets: int = 2
     hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
     layer_norm: bool = True
     _target_: str = "torchrl_sorl.modules.make_sorl_critic"
@@ -103,22 +104,16 @@ class SORLCriticConfig(ConfigBase):
 
 
 @dataclass
-class SORLLossConfig(LossConfig):
-    """:class:`~torchrl_sorl.SORLLoss` with the reference hyperparameters; ``gamma`` sets its TD(0) estimator.
+class SORLLossConfig(SORLLossSettings, LossConfig):
+    """:class:`~torchrl_sorl.SORLLoss` with the settings of
+    :class:`~torchrl_sorl.trainer.config_schema.SORLLossSettings` (the names, defaults and checks of
+    ``examples/sorl/train.py``'s ``loss=sorl``: ``discount`` sets its TD(0) estimator, ``num_qvalue_nets`` the
+    critics).
 
     A partial by default, so that :func:`make_sorl_trainer` can size the networks from the dataset."""
 
     actor_network: Any = field(default_factory=ShortcutActorConfig)
     qvalue_network: Any = field(default_factory=SORLCriticConfig)
-    denoise_timesteps: int = 8
-    max_k_backprop: int = 8
-    bc_flow_coef: float = 10.0
-    consistency_coef: float = 10.0
-    q_loss_coef: float = 100.0
-    q_agg: str = "mean"
-    normalize_q_loss: bool = True
-    detach_next_action: bool = True
-    gamma: float = 0.99
     _partial_: bool = True
     _target_: str = "torchrl_sorl.algorithms.configs.make_sorl_loss"
     _convert_: str = "object"
@@ -168,12 +163,15 @@ class OGBenchEnvConfig(ConfigBase):
 
 
 @dataclass
-class SORLTrainerConfig(TrainerConfig):
+class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     """Hydra configuration for :class:`~torchrl_sorl.algorithms.SORLTrainer` (see :func:`make_sorl_trainer`).
 
+    The update's settings are :class:`~torchrl_sorl.trainer.config_schema.UpdateSettings`, as
+    ``examples/sorl/train.py``'s ``optim`` group: ``optimizer_mode``, ``lr``, ``grad_clip_norm``, ``tau``,
+    ``gradient_steps`` (the offline updates, ``SORLTrainer``'s ``offline_steps``).
     ``optimizer`` takes TorchRL's ``optimizer=adam`` partial (its ``lr``/``betas``/``eps``; note TorchRL's
     ``AdamConfig`` defaults to ``eps=1e-4``, the reference uses 1e-8). ``total_frames > 0`` fine-tunes online
-    after ``offline_steps`` with ``collector`` (a partial of TorchRL's ``collector=sync``; the policy is the
+    after ``gradient_steps`` with ``collector`` (a partial of TorchRL's ``collector=sync``; the policy is the
     loss's actor), sampling ``offline_fraction`` of each batch from the dataset (``null``: uniformly from
     dataset and online data together). ``eval_env`` evaluates every ``eval_interval`` updates and at the end,
     at each ``eval_num_steps``. ``validation_dataset`` (``replay_buffer=ogbench`` with ``split: val``) logs the
@@ -184,15 +182,10 @@ class SORLTrainerConfig(TrainerConfig):
 
     loss_module: Any = MISSING
     replay_buffer: Any = MISSING
-    offline_steps: int = 1_000_000
     optimizer: Any = None
-    optimizer_mode: str = "separate"
-    lr: float = 1e-4
-    grad_clip_norm: float | None = 1.0
-    tau: float = 0.005
-    compile: bool = False
-    fused: bool = False
-    precision: str = "fp32"
+    compile: bool = default_of(SORLUpdater, "compile")
+    fused: bool = default_of(SORLUpdater, "fused")
+    precision: str = default_of(SORLUpdater, "precision")
     stop_on_nonfinite: bool = True
     collector: Any = None
     total_frames: int = 0
@@ -243,30 +236,33 @@ def make_shortcut_actor(
     )
 
 
-def _sized(network: Any, obs_dim: int | None, action_dim: int | None) -> Any:
-    """``network`` as is when built; a partial called with the dims its config left unset."""
+def _sized(network: Any, obs_dim: int | None, action_dim: int | None, **extra: Any) -> Any:
+    """``network`` as is when built; a partial called with the dims its config left unset (and ``extra``)."""
     if isinstance(network, (nn.Module, list, tuple)):
         return network
     keywords = getattr(network, "keywords", {})
     dims = {"obs_dim": obs_dim, "action_dim": action_dim}
-    return network(**{k: v for k, v in dims.items() if keywords.get(k) is None})
+    return network(**{k: v for k, v in dims.items() if keywords.get(k) is None}, **extra)
 
 
 def make_sorl_loss(
-    *, actor_network: Any, qvalue_network: Any, gamma: float = 0.99, obs_dim: int | None = None,
-    action_dim: int | None = None, **kwargs: Any,
+    *, actor_network: Any, qvalue_network: Any, obs_dim: int | None = None, action_dim: int | None = None,
+    **settings: Any,
 ) -> SORLLoss:
-    """Build :class:`~torchrl_sorl.SORLLoss` (networks sized by ``obs_dim``/``action_dim`` where unset) with
-    a TD(0) value estimator at ``gamma``.
+    """Build :class:`~torchrl_sorl.SORLLoss` (networks sized by ``obs_dim``/``action_dim`` where unset) from
+    :class:`~torchrl_sorl.trainer.config_schema.SORLLossSettings` (checked, every problem at once; unset: their
+    defaults), with a TD(0) value estimator at ``discount``.
 
     >>> loss = make_sorl_loss(actor_network=functools.partial(make_shortcut_actor, hidden_sizes=[8]),
     ...                       qvalue_network=functools.partial(make_sorl_critic, hidden_sizes=[8]), obs_dim=3, action_dim=2)
-    >>> loss.k_values
-    [1, 2, 4, 8]
+    >>> loss.k_values, loss.num_qvalue_nets
+    ([1, 2, 4, 8], 2)
     """
-    loss = SORLLoss(_sized(actor_network, obs_dim, action_dim), _sized(qvalue_network, obs_dim, action_dim), **kwargs)
-    loss.make_value_estimator(gamma=gamma)
-    return loss
+    settings = {**asdict(SORLLossSettings()), **settings}
+    check_settings(SORLLossSettings, settings, "loss.")
+    critic = _sized(qvalue_network, obs_dim, action_dim, num_qvalue_nets=settings["num_qvalue_nets"])
+    discount = settings.pop("discount")
+    return SORLLoss(_sized(actor_network, obs_dim, action_dim), critic, **settings).make_value_estimator(gamma=discount)
 
 
 def make_ogbench_dataset(
@@ -335,17 +331,21 @@ def make_sorl_trainer(
     offline_fraction: float | None = 0.5, eval_env: EnvBase | None = None, eval_interval: int = 0,
     eval_num_steps: list[int] = (1, 2, 4, 8), eval_num_episodes: int = 50, eval_num_samples: int = 1,
     eval_final: bool = True, validation_dataset: ReplayBuffer | None = None, validation_interval: int = 0,
-    seed: int | None = None, batch_size: int | None = None, hooks: list[Any] | None = None, **kwargs: Any,
+    seed: int | None = None, batch_size: int | None = None, hooks: list[Any] | None = None,
+    gradient_steps: int = UpdateSettings.gradient_steps, **kwargs: Any,
 ) -> SORLTrainer:
     """Connect the SORL loss partial, dataset, collector and evaluation env into a :class:`SORLTrainer`.
 
     The torch RNG is seeded with ``seed`` before the networks are built; a loss partial gets its networks' dims
     from the dataset; with ``total_frames > 0`` the replay becomes :func:`online_replay_buffer` and episode
     outcomes are logged (:class:`OnlineEpisodeLogger`); ``eval_env`` adds :class:`SORLEvaluationHook`;
-    ``validation_dataset`` with ``validation_interval > 0`` adds :class:`SORLValidationHook`.
+    ``validation_dataset`` with ``validation_interval > 0`` adds :class:`SORLValidationHook`. The update's
+    settings (:class:`~torchrl_sorl.trainer.config_schema.UpdateSettings`) are checked first, all at once.
 
-    >>> # trainer = make_sorl_trainer(loss_module=cfg_loss_partial, replay_buffer=dataset, offline_steps=1000)
+    >>> # trainer = make_sorl_trainer(loss_module=cfg_loss_partial, replay_buffer=dataset, gradient_steps=1000)
     """
+    update = {f.name: kwargs.get(f.name, f.default) for f in fields(UpdateSettings) if f.name != "gradient_steps"}
+    check_settings(UpdateSettings, {**update, "gradient_steps": gradient_steps}, "trainer.")
     if seed is not None:
         torch.manual_seed(seed)
     if not isinstance(loss_module, LossModule):
@@ -357,8 +357,8 @@ def make_sorl_trainer(
             replay_buffer, online_frames=total_frames, offline_fraction=offline_fraction, batch_size=batch_size
         )
     trainer = SORLTrainer(
-        loss_module=loss_module, replay_buffer=replay_buffer, total_frames=total_frames, seed=seed,
-        batch_size=batch_size, collector=_collector_factory(collector, loss_module.actor_network, total_frames),
+        loss_module=loss_module, replay_buffer=replay_buffer, offline_steps=gradient_steps, total_frames=total_frames,
+        seed=seed, batch_size=batch_size, collector=_collector_factory(collector, loss_module.actor_network, total_frames),
         **kwargs,
     )
     if eval_env is not None:

@@ -27,16 +27,17 @@ GENERATABLE_PREFIXES = ("cube-", "scene-", "puzzle-", "pointmaze-")
 def build_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any], loss: Mapping[str, Any]) -> SORLLoss:
     """``SORLLoss`` with the shortcut actor and critic ensemble described by the ``network``/``loss`` configs.
 
+    ``loss`` holds ``SORLLoss``'s keyword arguments by their own names (``SORLLossSettings``), plus ``discount``
+    (its TD(0) estimator's ``gamma``) and ``name``; other keys it lacks take ``SORLLoss``'s defaults.
+
     Examples:
         >>> from torchrl.data import Bounded
         >>> spec = Bounded(-1, 1, shape=(2,))
         >>> net = {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False, "critic_layer_norm": True}
-        >>> cfg = {"num_qvalue_nets": 2, "discount": 0.99, "q_agg": "mean", "q_loss_coef": 100.0,
-        ...        "bc_flow_coef": 10.0, "consistency_coef": 10.0, "denoise_timesteps": 8, "max_k_backprop": 8,
-        ...        "normalize_q_loss": True, "detach_next_action": True}
-        >>> build_loss(3, spec, net, cfg).k_values
-        [1, 2, 4, 8]
+        >>> build_loss(3, spec, net, {"discount": 0.99, "max_k_backprop": 4, "num_qvalue_nets": 2}).k_values
+        [1, 2, 4]
     """
+    settings = {key: value for key, value in loss.items() if key not in ("name", "discount")}
     action_dim = action_spec.shape[-1]
     actor = ShortcutActor(
         ShortcutNet(obs_dim, action_dim, hidden_sizes=tuple(network["actor_hidden"]),
@@ -48,20 +49,7 @@ def build_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any]
         obs_dim, action_dim, num_qvalue_nets=int(loss["num_qvalue_nets"]),
         hidden_sizes=tuple(network["critic_hidden"]), layer_norm=network["critic_layer_norm"],
     )
-    sorl = SORLLoss(
-        actor,
-        critics,
-        denoise_timesteps=int(loss["denoise_timesteps"]),
-        max_k_backprop=int(loss["max_k_backprop"]),
-        bc_flow_coef=float(loss["bc_flow_coef"]),
-        consistency_coef=float(loss["consistency_coef"]),
-        q_loss_coef=float(loss["q_loss_coef"]),
-        q_agg=loss["q_agg"],
-        normalize_q_loss=bool(loss["normalize_q_loss"]),
-        detach_next_action=bool(loss["detach_next_action"]),
-    )
-    sorl.make_value_estimator(gamma=float(loss["discount"]))
-    return sorl
+    return SORLLoss(actor, critics, **settings).make_value_estimator(gamma=float(loss["discount"]))
 
 
 def dataset_path(task: Mapping[str, Any]) -> Path:

@@ -1,4 +1,13 @@
-"""One schema for the trainer's and the evaluator's composed configs, checked before any data is touched.
+"""Every setting of the trainer and the evaluator, declared once, and the check of their composed configs.
+
+Each setting is one dataclass field (:func:`setting`: name, type, default, a one-line doc and its
+:class:`Rule`); where the Python API has the default (``SORLLoss.__init__``, ``SORLUpdater.__init__``,
+``make_fql_loss``, the networks) the field reads it from the signature (:func:`default_of`). The dataclasses'
+defaults are stored in Hydra's ConfigStore (group ``torchrl_sorl``: ``train``, ``evaluate``, ``loss_sorl``,
+``loss_fql``) as plain values that ``conf/`` lists in its defaults, so its YAML holds only what an environment
+or a method changes; the TorchRL-native configs (:mod:`torchrl_sorl.algorithms.configs`) inherit the same
+dataclasses. Values are not type-checked by OmegaConf while composing (it stops at the first bad value): the
+rules below check every key and report all problems together.
 
 :func:`validate_train_config` runs first in :func:`~torchrl_sorl.trainer.loop.train`: every key the run reads
 (and no other), its type and range, powers of two where a shortcut model needs them, the device, optional
@@ -9,23 +18,33 @@ what is checked where.
 
 from __future__ import annotations
 
+import copy
 import importlib.util
+import inspect
 import math
 import os
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
 
+from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.evaluation import ogbench_env_id
+from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
+from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.methods import method_name
+from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
+from torchrl_sorl.trainer.update import SORLUpdater
 
-__all__ = ["ConfigError", "flatten", "one_step_problem", "validate_evaluate_config", "validate_train_config",
-           "writable_dir_problem"]
+__all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
+           "default_of", "flatten", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
+           "validate_train_config", "writable_dir_problem"]
 
 
 class ConfigError(ValueError):
@@ -108,98 +127,256 @@ BOOLEAN = Rule("true or false", lambda v: isinstance(v, bool))
 STRING = Rule("a non-empty string", lambda v: isinstance(v, str) and bool(v))
 POSITIVE = integer(1)
 STEP_COUNTS = list_of(power_of_two())
+STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
+                            lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
 
-SWEEP = {
-    "enabled": BOOLEAN,
-    "num_steps": STEP_COUNTS,
-    "num_samples": list_of(POSITIVE),
-    "num_episodes": POSITIVE,
-}
 
-TRAIN = {
-    "seed": integer(0),
-    "device": STRING,
-    "resume": BOOLEAN,
-    "overwrite": BOOLEAN,
-    "output_dir": STRING,
-    "loss.name": choice("sorl", "fql"),
-    "optim.lr": number(0, low_open=True),
-    "optim.grad_clip_norm": nullable(number(0, low_open=True)),
-    "optim.tau": number(0, 1, low_open=True),
-    "optim.batch_size": POSITIVE,
-    "optim.gradient_steps": POSITIVE,
-    "optim.optimizer": choice("reference", "separate"),
-    "replay_buffer.storage": choice("memory", "memmap", "device"),
-    "eval.interval": integer(0),
-    "eval.final": BOOLEAN,
-    "eval.num_episodes": POSITIVE,
-    "eval.num_envs": POSITIVE,
-    "eval.num_steps": Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
-                           lambda v: power_of_two().test(v) or STEP_COUNTS.test(v)),
-    "eval.num_samples": POSITIVE,
-    "eval.video": BOOLEAN,
-    "eval.video_max_steps": POSITIVE,
-    **{f"eval.sweep.{key}": rule for key, rule in SWEEP.items()},
-    "checkpoint.interval": integer(0),
-    "checkpoint.keep_last": POSITIVE,
-    "checkpoint.fingerprint_rows": nullable(POSITIVE),
-    "compile.enabled": BOOLEAN,
-    "compile.fused": optional(BOOLEAN),
-    "compile.precision": optional(choice("fp32", "bf16")),
-    "compile.cudagraph": optional(BOOLEAN),
-    "logger.backend": nullable(choice("", "csv", "tensorboard", "wandb", "mlflow")),
-    "logger.project_name": STRING,
-    "logger.exp_name": nullable(STRING),
-    "logger.log_interval": POSITIVE,
-    "logger.validation_interval": integer(0),
-    "logger.progress": BOOLEAN,
-    "network.actor_hidden": list_of(POSITIVE, nonempty=False),
-    "network.actor_layer_norm": BOOLEAN,
-    "network.critic_hidden": list_of(POSITIVE, nonempty=False),
-    "network.critic_layer_norm": BOOLEAN,
-    "task_id": POSITIVE,
-    "task.name": STRING,
-    "task.dataset_dir": STRING,
-    "task.download": BOOLEAN,
-    "task.generate.enabled": optional(BOOLEAN),
-    "task.generate.num_episodes": optional(nullable(POSITIVE)),
-    "task.generate.max_episode_steps": optional(nullable(POSITIVE)),
-    "task.generate.seed": optional(integer(0)),
-    "task.generate.num_workers": optional(POSITIVE),
-}
+def setting(default: Any, rule: Rule, doc: str) -> Any:
+    """A dataclass field declaring one config key: its default, its check and a one-line doc.
 
-#: The ``loss`` block's keys, by ``loss.name`` (conf/loss/<name>.yaml).
-LOSSES = {
-    "sorl": {
-        "loss.discount": number(0, 1),
-        "loss.q_agg": choice("mean", "min"),
-        "loss.q_loss_coef": number(0),
-        "loss.bc_flow_coef": number(0),
-        "loss.consistency_coef": number(0),
-        "loss.denoise_timesteps": power_of_two(2),
-        "loss.max_k_backprop": power_of_two(),
-        "loss.normalize_q_loss": BOOLEAN,
-        "loss.detach_next_action": BOOLEAN,
-        "loss.num_qvalue_nets": POSITIVE,
-    },
-    "fql": {
-        "loss.discount": number(0, 1),
-        "loss.q_agg": choice("mean", "min"),
-        "loss.alpha": number(0),
-        "loss.flow_steps": POSITIVE,
-        "loss.normalize_q_loss": BOOLEAN,
-        "loss.num_qvalue_nets": POSITIVE,
-    },
-}
+    >>> fields(SweepSettings)[0].metadata["doc"]
+    'run the M x best-of-N sweep after training'
+    """
+    metadata = {"rule": rule, "doc": doc}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
-EVALUATE = {
-    "checkpoint": STRING,
-    "seed": integer(0),
-    "device": STRING,
-    "output_dir": STRING,
-    "num_envs": POSITIVE,
-    **{f"sweep.{key}": rule for key, rule in SWEEP.items()},
-}
+
+def default_of(func: Callable[..., Any], name: str) -> Any:
+    """The default of ``func``'s argument ``name`` (a setting's default is the Python API's, never a second copy).
+
+    >>> default_of(SORLLoss, "q_loss_coef")
+    100.0
+    """
+    value = inspect.signature(func).parameters[name].default
+    return list(value) if isinstance(value, tuple) else value
+
+
+def group(cls: type) -> Any:
+    """A dataclass field holding the nested group ``cls``."""
+    return field(default_factory=cls)
+
+
+@dataclass
+class UpdateSettings:
+    """How SORL updates: the same names and defaults (:class:`~torchrl_sorl.trainer.SORLUpdater`'s) in
+    ``examples/sorl/train.py``'s ``optim`` group and in ``trainer=sorl`` of the TorchRL-native path."""
+
+    optimizer_mode: str = setting(default_of(SORLUpdater, "optimizer"), choice("reference", "separate"),
+                                  "separate: one Adam per network; reference: the authors' one Adam over both")
+    lr: float = setting(default_of(SORLUpdater, "lr"), number(0, low_open=True), "Adam's learning rate")
+    grad_clip_norm: float | None = setting(default_of(SORLUpdater, "grad_clip_norm"),
+                                           nullable(number(0, low_open=True)), "gradient norm clip; null: none")
+    tau: float = setting(default_of(SORLUpdater, "tau"), number(0, 1, low_open=True), "target-network averaging")
+    gradient_steps: int = setting(1_000_000, POSITIVE, "offline gradient updates")
+
+
+@dataclass
+class SORLLossSettings:
+    """``loss=sorl``: :class:`~torchrl_sorl.SORLLoss`'s settings (its signature's defaults) and the TD discount.
+
+    Both entry paths read this one declaration (``conf/`` through the stored ``torchrl_sorl/loss_sorl`` and
+    ``loss=sorl`` of the TorchRL-native path through :class:`~torchrl_sorl.algorithms.configs.SORLLossConfig`)."""
+
+    discount: float = setting(0.99, number(0, 1), "the TD target's discount (the TD(0) estimator's gamma)")
+    q_agg: str = setting(default_of(SORLLoss, "q_agg"), choice("mean", "min"), "the TD target's aggregation")
+    q_loss_coef: float = setting(default_of(SORLLoss, "q_loss_coef"), number(0), "weight of the normalised Q term")
+    bc_flow_coef: float = setting(default_of(SORLLoss, "bc_flow_coef"), number(0), "weight of flow matching")
+    consistency_coef: float = setting(default_of(SORLLoss, "consistency_coef"), number(0),
+                                      "weight of the self-consistency term")
+    denoise_timesteps: int = setting(default_of(SORLLoss, "denoise_timesteps"), power_of_two(2),
+                                     "the finest step count of the shortcut ladder")
+    max_k_backprop: int = setting(default_of(SORLLoss, "max_k_backprop"), power_of_two(),
+                                  "Euler steps the Q term back-propagates through")
+    normalize_q_loss: bool = setting(default_of(SORLLoss, "normalize_q_loss"), BOOLEAN,
+                                     "divide the Q term by the batch's mean |Q|")
+    detach_next_action: bool = setting(default_of(SORLLoss, "detach_next_action"), BOOLEAN,
+                                       "false: the TD target's gradient reaches the actor (the reference)")
+    num_qvalue_nets: int = setting(default_of(make_sorl_critic, "num_qvalue_nets"), POSITIVE, "critics")
+
+
+@dataclass
+class FQLLossSettings:
+    """``loss=fql``: :func:`~torchrl_sorl.baselines.make_fql_loss`'s settings (its signature's defaults)."""
+
+    discount: float = setting(default_of(make_fql_loss, "discount"), number(0, 1), "the TD target's discount")
+    q_agg: str = setting(default_of(make_fql_loss, "q_agg"), choice("mean", "min"), "the TD target's aggregation")
+    alpha: float = setting(default_of(make_fql_loss, "alpha"), number(0), "distillation weight")
+    flow_steps: int = setting(default_of(make_fql_loss, "flow_steps"), POSITIVE, "Euler steps of the BC flow")
+    normalize_q_loss: bool = setting(default_of(make_fql_loss, "normalize_q_loss"), BOOLEAN,
+                                     "divide the Q term by the batch's mean |Q|")
+    num_qvalue_nets: int = setting(default_of(make_fql_loss, "num_qvalue_nets"), POSITIVE, "critics")
+
+
+@dataclass
+class OptimSettings(UpdateSettings):
+    """``optim``: the update's settings and the batch size."""
+
+    batch_size: int = setting(256, POSITIVE, "transitions per update")
+
+
+@dataclass
+class SweepSettings:
+    """``eval.sweep`` (and ``conf/evaluate.yaml``'s ``sweep``): the test-time scaling grid."""
+
+    enabled: bool = setting(True, BOOLEAN, "run the M x best-of-N sweep after training")
+    num_steps: list[int] = setting([1, 2, 4, 8, 16], STEP_COUNTS, "the Euler step counts M")
+    num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE), "the best-of-N sample counts N")
+    num_episodes: int = setting(50, POSITIVE, "episodes per cell")
+
+
+@dataclass
+class EvalSettings:
+    """``eval``: evaluation during and after training."""
+
+    interval: int = setting(100_000, integer(0), "updates between evaluations; 0: none")
+    final: bool = setting(True, BOOLEAN, "evaluate after the last update")
+    num_episodes: int = setting(50, POSITIVE, "episodes per evaluation")
+    num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
+    num_steps: list[int] = setting([1, 2, 4, 8], STEP_COUNT_OR_COUNTS, "Euler steps M, each evaluated")
+    num_samples: int = setting(1, POSITIVE, "best-of-N")
+    video: bool = setting(False, BOOLEAN, "one final episode as a GIF in <output_dir>/videos")
+    video_max_steps: int = setting(300, POSITIVE, "the video's episode length limit")
+    sweep: SweepSettings = group(SweepSettings)
+
+
+@dataclass
+class ReplayBufferSettings:
+    """``replay_buffer``: where the dataset lives."""
+
+    storage: str = setting("memory", choice("memory", "memmap", "device"), "RAM, a disk memmap or the device")
+
+
+@dataclass
+class CheckpointSettings:
+    """``checkpoint``: step checkpoints."""
+
+    interval: int = setting(50_000, integer(0), "updates between checkpoints; 0: only the last")
+    keep_last: int = setting(3, POSITIVE, "checkpoints kept")
+    fingerprint_rows: int | None = setting(None, nullable(POSITIVE), "rows hashed into the dataset's identity; null: all")
+
+
+@dataclass
+class CompileSettings:
+    """``compile``: the update's fast paths (``docs/fast_path.md``), :class:`~torchrl_sorl.trainer.SORLUpdater`'s."""
+
+    enabled: bool = setting(default_of(SORLUpdater, "compile"), BOOLEAN, "torch.compile the update")
+    fused: bool = setting(default_of(SORLUpdater, "fused"), optional(BOOLEAN), "the fused update: plain tensors")
+    precision: str = setting(default_of(SORLUpdater, "precision"), optional(choice("fp32", "bf16")),
+                             "bf16: autocast with fp32 weights (needs fused)")
+    cudagraph: bool = setting(default_of(SORLUpdater, "cudagraph"), optional(BOOLEAN),
+                              "capture the update in CUDA graphs (CUDA only; needs fused)")
+
+
+@dataclass
+class LoggerSettings:
+    """``logger``: TorchRL's loggers."""
+
+    backend: str | None = setting("csv", nullable(choice("", "csv", "tensorboard", "wandb", "mlflow")),
+                                  "csv, tensorboard, wandb, mlflow or \"\" (none)")
+    project_name: str = setting("torchrl_sorl", STRING, "the wandb project")
+    exp_name: str | None = setting(None, nullable(STRING), "null: generated from method and task")
+    log_interval: int = setting(1000, POSITIVE, "updates between logged metrics")
+    validation_interval: int = setting(25_000, integer(0), "updates between -val losses; 0: none")
+    progress: bool = setting(True, BOOLEAN, "a progress bar")
+
+
+@dataclass
+class NetworkSettings:
+    """``network``: the actor's and the critics' MLPs (defaults: the reference's, from the modules' signatures)."""
+
+    actor_hidden: list[int] = setting(default_of(ShortcutNet, "hidden_sizes"), list_of(POSITIVE, nonempty=False),
+                                      "the actor's hidden widths")
+    actor_layer_norm: bool = setting(default_of(ShortcutNet, "layer_norm"), BOOLEAN, "LayerNorm in the actor")
+    critic_hidden: list[int] = setting(default_of(make_sorl_critic, "hidden_sizes"),
+                                       list_of(POSITIVE, nonempty=False), "each critic's hidden widths")
+    critic_layer_norm: bool = setting(default_of(make_sorl_critic, "layer_norm"), BOOLEAN, "LayerNorm in the critics")
+
+
+@dataclass
+class GenerateSettings:
+    """``task.generate``: make a missing dataset locally with OGBench's oracles."""
+
+    enabled: bool = setting(False, optional(BOOLEAN), "generate the dataset when its file is missing")
+    num_episodes: int | None = setting(None, optional(nullable(POSITIVE)), "null: OGBench's default")
+    max_episode_steps: int | None = setting(None, optional(nullable(POSITIVE)), "null: OGBench's default")
+    seed: int = setting(0, optional(integer(0)), "the generator's seed")
+    num_workers: int = setting(1, optional(POSITIVE), "generator processes")
+
+
+@dataclass
+class TaskSettings:
+    """``task``: the OGBench task and its dataset (``conf/ogbench/<environment>.yaml`` sets them)."""
+
+    name: str = setting(MISSING, STRING, "the OGBench single-task name")
+    dataset_dir: str = setting("~/.ogbench/data", STRING, "the directory of the dataset files")
+    download: bool = setting(False, BOOLEAN, "fetch a missing official file")
+    generate: GenerateSettings = group(GenerateSettings)
+
+
+@dataclass
+class TrainSettings:
+    """``examples/sorl/train.py``'s config (``conf/config.yaml``), less the ``loss`` group."""
+
+    seed: int = setting(0, integer(0), "the run's seed")
+    device: str = setting("cpu", STRING, "a torch device")
+    resume: bool = setting(False, BOOLEAN, "continue from the latest checkpoint in output_dir")
+    overwrite: bool = setting(False, BOOLEAN, "delete an earlier run's checkpoints in output_dir")
+    output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "the run's directory")
+    task_id: int = setting(1, POSITIVE, "the OGBench task number")
+    task: TaskSettings = group(TaskSettings)
+    optim: OptimSettings = group(OptimSettings)
+    replay_buffer: ReplayBufferSettings = group(ReplayBufferSettings)
+    eval: EvalSettings = group(EvalSettings)
+    checkpoint: CheckpointSettings = group(CheckpointSettings)
+    compile: CompileSettings = group(CompileSettings)
+    logger: LoggerSettings = group(LoggerSettings)
+    network: NetworkSettings = group(NetworkSettings)
+
+
+@dataclass
+class EvaluateSettings:
+    """``examples/sorl/evaluate.py``'s config (``conf/evaluate.yaml``)."""
+
+    checkpoint: str = setting(MISSING, STRING, "a step_*.pt checkpoint")
+    seed: int = setting(0, integer(0), "the sweep's seed")
+    device: str = setting("cpu", STRING, "a torch device")
+    output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "where the report goes")
+    num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
+    sweep: SweepSettings = group(SweepSettings)
+
+
+def rules(cls: type, prefix: str = "") -> dict[str, Rule]:
+    """Every key of the settings dataclass ``cls`` (nested groups flattened) and its :class:`Rule`.
+
+    >>> rules(SweepSettings, "eval.sweep.")["eval.sweep.num_episodes"].allowed
+    'an integer >= 1'
+    """
+    out: dict[str, Rule] = {}
+    for f in fields(cls):
+        if "rule" in f.metadata:
+            out[prefix + f.name] = f.metadata["rule"]
+        else:
+            out.update(rules(f.default_factory, f"{prefix}{f.name}."))
+    return out
+
+
+def settings_problems(cls: type, values: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """One line per key of ``values`` that ``cls`` does not declare or whose value its rule refuses."""
+    return _schema_problems(flatten(values, prefix), rules(cls, prefix))
+
+
+def check_settings(cls: type, values: Mapping[str, Any], prefix: str = "") -> None:
+    """Raise :class:`ConfigError` listing every problem of ``values`` against ``cls`` (the TorchRL-native path's
+    check, at instantiation)."""
+    _raise(settings_problems(cls, values, prefix), "SORL")
+
+
+TRAIN = {**rules(TrainSettings), "loss.name": choice("sorl", "fql")}
+#: The ``loss`` block's keys, by ``loss.name``.
+LOSSES = {"sorl": rules(SORLLossSettings, "loss."), "fql": rules(FQLLossSettings, "loss.")}
+EVALUATE = rules(EvaluateSettings)
 
 #: Python modules each logger backend needs (``torchrl.record.loggers`` imports them only when used).
 LOGGER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
@@ -222,8 +399,10 @@ def flatten(cfg: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def _unknown(key: str, schema: Mapping[str, Rule]) -> str:
-    group = key.rpartition(".")[0]
-    known = sorted(k for k in schema if k.rpartition(".")[0] == group)
+    if key in RENAMED:
+        return f"{key}: renamed {RENAMED[key]}"
+    parent = key.rpartition(".")[0]
+    known = sorted(k for k in schema if k.rpartition(".")[0] == parent)
     return f"{key}: unknown key (allowed here: {', '.join(known) or 'none'})"
 
 
@@ -380,3 +559,31 @@ def validate_evaluate_config(cfg: Mapping[str, Any]) -> None:
         problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint file (step_*.pt)")
     problems += _output_problems("output_dir", Path(cfg["output_dir"]), [])
     _raise(problems, "evaluation")
+
+
+#: ``conf/`` of this checkout (``examples/`` and the tests compose it); its environments give ``task=`` options.
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+def register_configs(conf_dir: Path = CONF_DIR) -> None:
+    """Store the settings' defaults for ``conf/`` (group ``torchrl_sorl``) and one ``task=<OGBench task name>``
+    option per task of each environment in ``conf_dir/ogbench`` (so that ``hydra.compose`` over ``conf/`` with
+    ``task=...`` selects that environment's settings). Runs at import.
+
+    >>> ConfigStore.instance().repo["torchrl_sorl"]["loss_sorl.yaml"].node.q_loss_coef
+    100.0
+    """
+    cs = ConfigStore.instance()
+    cs.store(group="torchrl_sorl", name="train", node=asdict(TrainSettings()))
+    cs.store(group="torchrl_sorl", name="evaluate", node=asdict(EvaluateSettings()))
+    cs.store(group="torchrl_sorl", name="loss_sorl", node={"name": "sorl", **asdict(SORLLossSettings())})
+    fql_optim = {"optimizer_mode": default_of(FQLUpdater, "optimizer"), "lr": default_of(FQLUpdater, "lr"),
+                 "grad_clip_norm": default_of(FQLUpdater, "grad_clip_norm")}
+    cs.store(group="torchrl_sorl", name="loss_fql", node={  # FQL acts in one step: M = 1 only
+        "loss": {"name": "fql", **asdict(FQLLossSettings())}, "optim": fql_optim,
+        "eval": {"num_steps": [1], "sweep": {"num_steps": [1]}},
+    })
+    register_task_options(sorted(p.stem for p in (conf_dir / "ogbench").glob("*.yaml")))
+
+
+register_configs()

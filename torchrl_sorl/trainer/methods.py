@@ -39,9 +39,7 @@ def build_method_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[st
     Examples:
         >>> from torchrl.data import Bounded
         >>> net = {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False, "critic_layer_norm": True}
-        >>> cfg = {"name": "fql", "num_qvalue_nets": 2, "discount": 0.99, "q_agg": "mean", "alpha": 10.0,
-        ...        "flow_steps": 10, "normalize_q_loss": False}
-        >>> type(build_method_loss(3, Bounded(-1, 1, shape=(2,)), net, cfg)).__name__
+        >>> type(build_method_loss(3, Bounded(-1, 1, shape=(2,)), net, {"name": "fql", "alpha": 10.0})).__name__
         'FQLLoss'
     """
     if method_name(loss_cfg) == "sorl":
@@ -49,20 +47,18 @@ def build_method_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[st
     return make_fql_loss(
         obs_dim, action_spec.shape[-1], actor_hidden=tuple(network["actor_hidden"]),
         critic_hidden=tuple(network["critic_hidden"]), actor_layer_norm=network["actor_layer_norm"],
-        critic_layer_norm=network["critic_layer_norm"], num_qvalue_nets=int(loss_cfg["num_qvalue_nets"]),
-        flow_steps=int(loss_cfg["flow_steps"]), alpha=float(loss_cfg["alpha"]), q_agg=loss_cfg["q_agg"],
-        normalize_q_loss=bool(loss_cfg["normalize_q_loss"]), discount=float(loss_cfg["discount"]),
+        critic_layer_norm=network["critic_layer_norm"], **{k: v for k, v in loss_cfg.items() if k != "name"},
     )
 
 
 def build_updater(loss: LossModule, optim: Mapping[str, Any], compile_cfg: Mapping[str, Any]) -> SORLUpdater | FQLUpdater:
     """The loss's updater from the ``optim`` and ``compile`` configs (the fast paths exist for SORL only)."""
+    options = {"lr": float(optim["lr"]), "grad_clip_norm": optim["grad_clip_norm"], "tau": float(optim["tau"]),
+               "optimizer": optim["optimizer_mode"]}
     if isinstance(loss, FQLLoss):
-        return FQLUpdater(loss, lr=float(optim["lr"]), grad_clip_norm=optim["grad_clip_norm"],
-                          tau=float(optim["tau"]), optimizer=optim["optimizer"])
+        return FQLUpdater(loss, **options)
     return SORLUpdater(
-        loss, lr=float(optim["lr"]), grad_clip_norm=optim["grad_clip_norm"], tau=float(optim["tau"]),
-        optimizer=optim["optimizer"], compile=bool(compile_cfg["enabled"]),
+        loss, **options, compile=bool(compile_cfg["enabled"]),
         fused=bool(compile_cfg.get("fused", False)), precision=compile_cfg.get("precision", "fp32"),
         cudagraph=bool(compile_cfg.get("cudagraph", False)),
     )

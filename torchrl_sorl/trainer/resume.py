@@ -18,6 +18,7 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
+from torchrl_sorl.trainer.task_override import RENAMED
 
 __all__ = ["FIXED", "ResumeError", "config_changes", "resume_run", "with_learning_rate"]
 
@@ -25,7 +26,7 @@ log = logging.getLogger(__name__)
 
 #: Settings (a key, or a group ending in ".") that cannot change on resume.
 FIXED = ("seed", "task.name", "network.", "loss.name", "loss.num_qvalue_nets", "loss.denoise_timesteps",
-         "optim.optimizer")
+         "optim.optimizer_mode")
 #: Where and how a run was started, not what it is.
 IGNORED = ("resume", "overwrite", "output_dir")
 #: Stands for a key that one of the two configs does not have.
@@ -41,12 +42,13 @@ class ResumeError(ConfigError):
 
 
 def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """``{"a.b": (saved value, current value)}`` for every setting that differs (:data:`ABSENT` if missing).
+    """``{"a.b": (saved value, current value)}`` for every setting that differs (:data:`ABSENT` if missing); a key
+    saved under its old name (:data:`~torchrl_sorl.trainer.task_override.RENAMED`) is compared under its new one.
 
     >>> config_changes({"optim": {"lr": 1e-4}, "resume": False}, {"optim": {"lr": 1e-3}, "resume": True})
     {'optim.lr': (0.0001, 0.001)}
     """
-    old, new = flatten(saved), flatten(current)
+    old, new = {RENAMED.get(k, k): v for k, v in flatten(saved).items()}, flatten(current)
     changes = {}
     for key in sorted(old.keys() | new.keys()):
         before, after = old.get(key, ABSENT), new.get(key, ABSENT)

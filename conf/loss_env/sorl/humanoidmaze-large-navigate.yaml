@@ -1,4 +1,4 @@
 # SORL on humanoidmaze-large-navigate (loss=sorl, the reference README's settings); discount and q_agg: conf/ogbench/humanoidmaze-large-navigate.yaml.
 loss:
   q_loss_coef: 500.0
-  detach_next_action: false   # with optim.optimizer=reference (conf/setup/paper.yaml): the authors' update exactly
+  detach_next_action: false   # with optim.optimizer_mode=reference (conf/setup/paper.yaml): the authors' update exactly

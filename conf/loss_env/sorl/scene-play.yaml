@@ -1,4 +1,4 @@
 # SORL on scene-play (loss=sorl, the reference README's settings); discount and q_agg: conf/ogbench/scene-play.yaml.
 loss:
   q_loss_coef: 100.0
-  detach_next_action: false   # with optim.optimizer=reference (conf/setup/paper.yaml): the authors' update exactly
+  detach_next_action: false   # with optim.optimizer_mode=reference (conf/setup/paper.yaml): the authors' update exactly

@@ -2,7 +2,9 @@
 # The groups marked "torchrl" are TorchRL's; loss=sorl, trainer=sorl, model=sorl_*, replay_buffer=ogbench and
 # env=ogbench are registered by `import torchrl_sorl.algorithms.configs`. The values below are the embedded
 # default of examples/sorl/train.py (pointmaze-medium task 3, 300 generated episodes, 3 x 128 networks,
-# lr 1e-3, tau 0.02, 15k updates); online fine-tuning is off (trainer.total_frames=0).
+# lr 1e-3, tau 0.02, 15k updates); online fine-tuning is off (trainer.total_frames=0). SORL's settings have the
+# names of examples/sorl/train.py (loss.discount, trainer.optimizer_mode, trainer.gradient_steps, ...), declared
+# once in torchrl_sorl/trainer/config_schema.py; TorchRL's own groups (optimizer, logger, ...) keep TorchRL's.
 defaults:
   - loss@loss: sorl
   - model@loss.actor_network: sorl_actor
@@ -43,9 +45,7 @@ validation_dataset:           # the same file settings as dataset (they locate a
 env:
   name: ${task}
 
-loss:
-  q_loss_coef: 100.0
-  gamma: 0.99
+loss:                         # SORLLossSettings: the same names and defaults as examples/sorl/train.py's loss
   actor_network:
     hidden_sizes: [128, 128, 128]
   qvalue_network:
@@ -74,7 +74,7 @@ trainer:
   optimizer: ${optimizer}
   optimizer_mode: separate    # or reference: the authors' joint Adam (with loss.detach_next_action=false)
   tau: 0.02
-  offline_steps: 15000
+  gradient_steps: 15000       # offline updates (optim.gradient_steps of examples/sorl/train.py)
   total_frames: 0             # > 0: online fine-tuning for that many env steps after the offline phase
   collector: ${collector}
   eval_env: ${env}
