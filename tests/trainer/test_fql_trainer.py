@@ -29,7 +29,7 @@ def test_loss_fql_composes_the_fql_defaults_and_each_environment_s_alpha():
     assert cfg["loss"] == {"name": "fql", "discount": 0.99, "q_agg": "mean", "alpha": 10.0, "flow_steps": 10,
                            "normalize_q_loss": False, "num_qvalue_nets": 2}
     # the embedded default's budget (lr 1e-3, tau 0.02, 15k updates), FQL's unclipped joint Adam, M = 1 only
-    assert cfg["optim"] == {"optimizer": "reference", "lr": 1e-3, "grad_clip_norm": None, "tau": 0.02,
+    assert cfg["optim"] == {"optimizer_mode": "reference", "lr": 1e-3, "grad_clip_norm": None, "tau": 0.02,
                             "batch_size": 256, "gradient_steps": 15000}
     assert cfg["eval"]["num_steps"] == [1] and cfg["eval"]["sweep"]["num_steps"] == [1]
     environments = sorted(p.stem for p in (CONF / "ogbench").glob("*.yaml") if p.stem != "default")
@@ -66,7 +66,7 @@ def test_fql_run_evaluates_the_one_step_policy_and_its_best_of_n(data_dir, tmp_p
 @pytest.mark.parametrize("optimizer", ["reference", "separate"])
 def test_fql_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path, optimizer):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    overrides = ["eval.interval=4", "eval.sweep.enabled=false", "eval.final=false", f"optim.optimizer={optimizer}",
+    overrides = ["eval.interval=4", "eval.sweep.enabled=false", "eval.final=false", f"optim.optimizer_mode={optimizer}",
                  "logger.validation_interval=4"]
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16, loss="fql") + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8, loss="fql") + overrides))
