@@ -45,7 +45,12 @@ from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
-from torchrl_sorl.trainer.config_schema import SORLLossSettings, UpdateSettings, check_settings, default_of
+from torchrl_sorl.trainer.config_schema import (
+    SORLLossSettings,
+    UpdateSettings,
+    check_settings,
+    default_of,
+)
 from torchrl_sorl.trainer.update import SORLUpdater
 
 __all__ = [
