@@ -7,7 +7,7 @@
 import hydra
 from torchrl.trainers.algorithms.configs import instantiate_trainer
 
-import torchrl_sorl.algorithms.configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
+import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")

@@ -124,7 +124,7 @@ def test_a_loss_without_plain_tensor_form_falls_back_and_says_so(caplog):
     encoder = TensorDictModule(torch.nn.Linear(OBS_DIM, OBS_DIM), in_keys=["raw"], out_keys=["observation"])
     loss = SORLLoss(TensorDictSequential(encoder, actor), make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
     loss.make_value_estimator(gamma=0.99)
-    with caplog.at_level("WARNING", logger="torchrl_sorl.trainer.update"):
+    with caplog.at_level("WARNING", logger="torchrl_sorl.update"):
         assert not SORLUpdater(loss).fused
     assert "encoder" in caplog.text and "module path" in caplog.text
     with pytest.raises(ValueError, match="fused path cannot run this loss: the actor has an encoder"):

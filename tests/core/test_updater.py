@@ -9,7 +9,7 @@ from torchrl.objectives import SoftUpdate
 from tests.core.helpers import ACTION_DIM, OBS_DIM, make_batch
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
-from torchrl_sorl.trainer.update import clip_global_norm_
+from torchrl_sorl.update import clip_global_norm_
 
 LR, TAU, BETAS, ADAM_EPS = 1e-2, 0.1, (0.9, 0.999), 1e-8
 

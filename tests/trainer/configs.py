@@ -75,7 +75,7 @@ def conf_initialized(overrides: list[str]) -> Iterator[None]:
 def _store_groups_hidden(names: set[str]) -> Iterator[None]:
     """Hide Hydra ConfigStore groups named like plain config keys or like ``conf/``'s own groups while composing.
 
-    Once a test imported ``torchrl_sorl.algorithms.configs``, TorchRL's groups (``checkpoint``, ``env``, ``loss``,
+    Once a test imported ``torchrl_sorl.trainer.torchrl_configs``, TorchRL's groups (``checkpoint``, ``env``, ``loss``,
     ...) are in this process's ConfigStore: ``checkpoint=<path>`` (``conf/evaluate.yaml``'s key) would be read as
     a group choice, and ``conf/loss/sorl.yaml`` would be merged with the stored ``loss/sorl`` dataclass as its
     schema. The scripts run in their own processes, where that cannot happen (they never import those configs).

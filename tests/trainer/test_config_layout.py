@@ -95,7 +95,7 @@ def test_every_setting_is_declared_once_and_yaml_only_changes_values():
     """conf/'s defaults are the declarations' (SORLLoss's / SORLUpdater's signatures); loss/sorl.yaml sets none."""
     from torchrl_sorl import SORLLoss
     from torchrl_sorl.trainer.config_schema import LOSSES, TRAIN, SORLLossSettings, default_of
-    from torchrl_sorl.trainer.update import SORLUpdater
+    from torchrl_sorl.update import SORLUpdater
 
     assert "discount:" not in (CONF / "loss/sorl.yaml").read_text()
     cfg = compose_cfg(["ogbench=pointmaze-medium-navigate", "output_dir=/x"])

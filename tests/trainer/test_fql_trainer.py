@@ -46,7 +46,7 @@ def test_loss_fql_composes_the_fql_defaults_and_each_environment_s_alpha():
 
 
 def test_loss_fql_resolves_to_this_project_s_config_after_torchrl_s_configs_are_registered():
-    import torchrl_sorl.algorithms.configs  # noqa: F401  (puts TorchRL's loss=fql dataclass in the ConfigStore)
+    import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (puts TorchRL's loss=fql dataclass in the ConfigStore)
 
     assert compose_cfg(["loss=fql", "output_dir=/x"])["loss"]["name"] == "fql"
     assert compose_cfg(["output_dir=/x"])["loss"]["name"] == "sorl"

@@ -16,12 +16,12 @@ from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, CheckpointError
 from torchrl.trainers.algorithms.configs import instantiate_trainer
 
-import torchrl_sorl.algorithms.configs  # noqa: F401  (registers the configs)
+import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers the configs)
 from tests.trainer.configs import ROOT, SCRIPT_ENV
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.algorithms import SORLTrainer
 from torchrl_sorl.data.arrays import buffer_from_tensordict
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
 SCRIPT = ROOT / "examples/torchrl_native/train_sorl.py"
 CONFIG_DIR = ROOT / "examples/torchrl_native/config"
@@ -152,8 +152,8 @@ def _compose(overrides: list[str], config_name: str = "config"):
 
 def test_sorl_configs_compose_with_torchrl_groups(tmp_path):
     cfg = _compose([*_tiny(tmp_path, tmp_path / "run", 3), "optimizer=adamw", "logger=tensorboard"])
-    assert cfg.trainer._target_ == "torchrl_sorl.algorithms.configs.make_sorl_trainer"
-    assert cfg.loss._target_ == "torchrl_sorl.algorithms.configs.make_sorl_loss"
+    assert cfg.trainer._target_ == "torchrl_sorl.trainer.torchrl_configs.make_sorl_trainer"
+    assert cfg.loss._target_ == "torchrl_sorl.trainer.torchrl_configs.make_sorl_loss"
     assert cfg.optimizer._target_ == "torch.optim.AdamW" and "TensorboardLogger" in cfg.logger._target_
     cfg = _compose(_tiny(tmp_path, tmp_path / "run", 3))
     assert cfg.checkpoint._target_ == "torchrl.checkpoint.Checkpoint" and cfg.collector._target_.endswith("Collector")

@@ -1,5 +1,5 @@
 """SORL as a TorchRL trainer: ``SORLTrainer`` on TorchRL's offline-to-online trainer, its optimisation stepper
-and hooks. ``import torchrl_sorl.algorithms.configs`` registers the Hydra configs (``loss=sorl trainer=sorl``).
+and hooks. ``import torchrl_sorl.trainer.torchrl_configs`` registers the Hydra configs (``loss=sorl trainer=sorl``).
 
 Mirrors ``torchrl.trainers.algorithms``; our own Hydra loop (``examples/sorl/train.py``) is ``torchrl_sorl.trainer``.
 Espinosa-Dice et al., arXiv 2505.22866.

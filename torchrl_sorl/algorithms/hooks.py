@@ -19,8 +19,8 @@ from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger
 from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
-from torchrl_sorl.trainer.acting import evaluate_steps
-from torchrl_sorl.trainer.validation import validation_losses
+from torchrl_sorl.acting import evaluate_steps
+from torchrl_sorl.validation import validation_losses
 
 __all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook", "SORLValidationHook"]
 
@@ -114,7 +114,7 @@ class SORLEvaluationHook(TrainerHookBase):
 class SORLValidationHook(TrainerHookBase):
     """Log SORL's loss terms on a batch of the held-out ``-val`` split every ``interval`` updates, as the reference.
 
-    :func:`~torchrl_sorl.trainer.validation.validation_losses` (``validation/critic/*``, ``validation/actor/*``,
+    :func:`~torchrl_sorl.validation.validation_losses` (``validation/critic/*``, ``validation/actor/*``,
     no update, the training run's random stream untouched) at the update count; the latest values are in
     ``last``. Registered at ``post_optim_complete_log``.
 

@@ -30,7 +30,7 @@ from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
 from torchrl_sorl.checkpoint import CheckpointMismatchError, dataset_fingerprint
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["DatasetIdentity", "SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
 

@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 from torchrl.trainers.trainers import OptimizationStepper, Trainer
 
 from torchrl_sorl.checkpoint import check_finite
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["SORLOptimizationStepper"]
 

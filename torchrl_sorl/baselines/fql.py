@@ -20,7 +20,7 @@ from torchrl.objectives import FQLLoss, SoftUpdate
 from torchrl_sorl.modules.actors import select_best
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 from torchrl_sorl.modules.networks import MLP, make_sorl_critic
-from torchrl_sorl.trainer.update import (
+from torchrl_sorl.update import (
     OPTIMIZER_MODES,
     OptimizerStates,
     _trainable,

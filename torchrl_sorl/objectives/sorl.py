@@ -565,7 +565,7 @@ class SORLNetworks:
     ``velocity`` / ``target_velocity``: ``(observation, x, t, log2_steps) -> velocity`` of the live and the target
     actor; ``q`` / ``target_q`` / ``policy_q``: ``(states, action, k) -> [E, N]`` of the live critic, the target
     critic and the (detached) critic the actor's Q term reads. :meth:`SORLLoss.module_networks` gives the TorchRL
-    modules' form, :func:`~torchrl_sorl.trainer.update.plain_tensor_networks` the fused update's.
+    modules' form, :func:`~torchrl_sorl.update.plain_tensor_networks` the fused update's.
     """
 
     velocity: Callable[..., torch.Tensor]

@@ -2,6 +2,6 @@
 
 from __future__ import annotations
 
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["SORLUpdater"]

@@ -5,7 +5,7 @@ Each setting is one dataclass field (:func:`setting`: name, type, default, a one
 ``make_fql_loss``, the networks) the field reads it from the signature (:func:`default_of`). The dataclasses'
 defaults are stored in Hydra's ConfigStore (group ``torchrl_sorl``: ``train``, ``evaluate``, ``loss_sorl``,
 ``loss_fql``) as plain values that ``conf/`` lists in its defaults, so its YAML holds only what an environment
-or a method changes; the TorchRL-native configs (:mod:`torchrl_sorl.algorithms.configs`) inherit the same
+or a method changes; the TorchRL-native configs (:mod:`torchrl_sorl.trainer.torchrl_configs`) inherit the same
 dataclasses. Values are not type-checked by OmegaConf while composing (it stops at the first bad value): the
 rules below check every key and report all problems together.
 
@@ -40,7 +40,7 @@ from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.methods import method_name
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
            "default_of", "flatten", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
@@ -177,7 +177,7 @@ class SORLLossSettings:
     """``loss=sorl``: :class:`~torchrl_sorl.SORLLoss`'s settings (its signature's defaults) and the TD discount.
 
     Both entry paths read this one declaration (``conf/`` through the stored ``torchrl_sorl/loss_sorl`` and
-    ``loss=sorl`` of the TorchRL-native path through :class:`~torchrl_sorl.algorithms.configs.SORLLossConfig`)."""
+    ``loss=sorl`` of the TorchRL-native path through :class:`~torchrl_sorl.trainer.torchrl_configs.SORLLossConfig`)."""
 
     discount: float = setting(0.99, number(0, 1), "the TD target's discount (the TD(0) estimator's gamma)")
     q_agg: str = setting(default_of(SORLLoss, "q_agg"), choice("mean", "min"), "the TD target's aggregation")

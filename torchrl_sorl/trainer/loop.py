@@ -2,7 +2,7 @@
 
 dataset -> replay buffer -> loss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation. What depends on
 the method (loss, updater, acting policy) comes from :mod:`torchrl_sorl.trainer.methods` and
-:mod:`torchrl_sorl.trainer.acting`. The updates
+:mod:`torchrl_sorl.acting`. The updates
 run in :class:`~torchrl_sorl.algorithms.SORLTrainer` (TorchRL's offline-to-online trainer) with SORL's hooks
 (validation losses, evaluation at every M) and this module's own around it: whole-config validation, the run
 directory, checkpoints with identity checks and exact resume, the M x N sweep. Espinosa-Dice et al., arXiv 2505.22866.
@@ -20,6 +20,7 @@ from torchrl.objectives.common import LossModule
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
+from torchrl_sorl.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.algorithms import SORLEvaluationHook, SORLTrainer, SORLValidationHook
 from torchrl_sorl.checkpoint import (
     CheckpointError,
@@ -34,7 +35,6 @@ from torchrl_sorl.checkpoint import (
 from torchrl_sorl.evaluation import make_ogbench_env, record_video
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
-from torchrl_sorl.trainer.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
     load_task_dataset,

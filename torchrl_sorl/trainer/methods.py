@@ -2,7 +2,7 @@
 
 What the loop builds that depends on the method comes from here: the loss and its updater, the loss terms that
 validation logs, and the sweep report's columns; the acting policy (M steps, best-of-N; FQL: its one-step policy,
-M = 1 only) is :mod:`torchrl_sorl.trainer.acting`'s.
+M = 1 only) is :mod:`torchrl_sorl.acting`'s.
 """
 
 from __future__ import annotations
@@ -10,17 +10,15 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import torch
-from tensordict import TensorDictBase
 from torchrl.data import TensorSpec
 from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, make_fql_loss
+from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.trainer.builders import build_loss
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["build_method_loss", "build_updater", "loss_terms", "method_name", "sweep_extra"]
+__all__ = ["build_method_loss", "build_updater", "method_name", "sweep_extra"]
 
 
 def method_name(loss_cfg: Mapping[str, Any]) -> str:
@@ -62,19 +60,6 @@ def build_updater(loss: LossModule, optim: Mapping[str, Any], compile_cfg: Mappi
         fused=compile_cfg.get("fused", False), precision=compile_cfg.get("precision", "fp32"),
         cudagraph=bool(compile_cfg.get("cudagraph", False)),
     )
-
-
-def loss_terms(loss: LossModule, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-    """Every loss term and diagnostic on ``batch`` without an update, named as the updater's metrics."""
-    if isinstance(loss, FQLLoss):
-        return fql_loss_terms(loss, batch)
-    critic_loss, critic_info = loss.qvalue_loss(batch)
-    actor_loss, actor_info = loss.actor_loss(batch)
-    critic_info.pop("td_error")
-    terms = {"critic/loss": critic_loss, "actor/loss": actor_loss}
-    terms.update({f"critic/{k}": v for k, v in critic_info.items()})
-    terms.update({f"actor/{k}": v for k, v in actor_info.items()})
-    return terms
 
 
 def sweep_extra(loss_cfg: Mapping[str, Any]) -> dict[str, Any]:

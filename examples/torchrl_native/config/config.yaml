@@ -1,6 +1,6 @@
 # SORL through TorchRL's own trainer and config groups (examples/torchrl_native/train_sorl.py).
 # The groups marked "torchrl" are TorchRL's; loss=sorl, trainer=sorl, model=sorl_*, replay_buffer=ogbench and
-# env=ogbench are registered by `import torchrl_sorl.algorithms.configs`. The values below are the embedded
+# env=ogbench are registered by `import torchrl_sorl.trainer.torchrl_configs`. The values below are the embedded
 # default of examples/sorl/train.py (pointmaze-medium task 3, 300 generated episodes, 3 x 128 networks,
 # lr 1e-3, tau 0.02, 15k updates); online fine-tuning is off (trainer.total_frames=0). SORL's settings have the
 # names of examples/sorl/train.py (loss.discount, trainer.optimizer_mode, trainer.gradient_steps, ...), declared

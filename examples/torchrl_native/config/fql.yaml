@@ -1,7 +1,7 @@
 # FQL (TorchRL's FQLLoss and FQLTrainer, Park et al., arXiv 2502.02538) through TorchRL's own configs on the
 # same data and evaluation as SORL: python examples/torchrl_native/train_sorl.py --config-name fql
 # loss=fql and trainer=fql are TorchRL's (FQLLossConfig, FQLTrainerConfig); model=fql_*, replay_buffer=ogbench,
-# env=ogbench and the evaluation hook come from `import torchrl_sorl.algorithms.configs`. The values below are the
+# env=ogbench and the evaluation hook come from `import torchrl_sorl.trainer.torchrl_configs`. The values below are the
 # embedded default's budget (pointmaze-medium task 3, 300 generated episodes, 3 x 128 networks, lr 1e-3, tau 0.02,
 # 15k updates) with FQL's own settings (alpha 10, 10 flow steps, no gradient clipping, one Adam over all networks).
 # TorchRL's FQLTrainer averages the target critic towards the updated critic (the FQL reference: the pre-step one;

@@ -9,17 +9,32 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
+from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.trainer.methods import loss_terms
+from torchrl_sorl.baselines import fql_loss_terms
 
-__all__ = ["validation_losses"]
+__all__ = ["loss_terms", "validation_losses"]
+
+
+def loss_terms(loss: LossModule, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Every loss term and diagnostic on ``batch`` without an update, named as the updater's metrics."""
+    if isinstance(loss, FQLLoss):
+        return fql_loss_terms(loss, batch)
+    critic_loss, critic_info = loss.qvalue_loss(batch)
+    actor_loss, actor_info = loss.actor_loss(batch)
+    critic_info.pop("td_error")
+    terms = {"critic/loss": critic_loss, "actor/loss": actor_loss}
+    terms.update({f"critic/{k}": v for k, v in critic_info.items()})
+    terms.update({f"actor/{k}": v for k, v in actor_info.items()})
+    return terms
 
 
 def validation_losses(loss: LossModule, buffer: ReplayBuffer, *, seed: int, step: int) -> dict[str, float]:
     """``validation/critic/*``, ``validation/actor/*`` (FQL: also ``validation/flow/*``): the loss terms and
-    diagnostics on one sampled batch (:func:`~torchrl_sorl.trainer.methods.loss_terms`).
+    diagnostics on one sampled batch (:func:`loss_terms`).
 
     The batch, the step counts ``k`` and the flow noise are drawn from torch's generators re-seeded from
     ``(seed, step)`` inside :func:`torch.random.fork_rng`: a validation is reproducible and leaves the training

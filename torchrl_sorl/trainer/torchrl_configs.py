@@ -51,7 +51,7 @@ from torchrl_sorl.trainer.config_schema import (
     check_settings,
     default_of,
 )
-from torchrl_sorl.trainer.update import SORLUpdater
+from torchrl_sorl.update import SORLUpdater
 
 __all__ = [
     "FQLNetworkConfig",
@@ -84,7 +84,7 @@ class ShortcutActorConfig(ConfigBase):
     layer_norm: bool = False
     num_steps: int = 8
     deterministic: str = "zero_noise"
-    _target_: str = "torchrl_sorl.algorithms.configs.make_shortcut_actor"
+    _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_shortcut_actor"
     _partial_: bool = True
 
     def __post_init__(self) -> None:
@@ -120,7 +120,7 @@ class SORLLossConfig(SORLLossSettings, LossConfig):
     actor_network: Any = field(default_factory=ShortcutActorConfig)
     qvalue_network: Any = field(default_factory=SORLCriticConfig)
     _partial_: bool = True
-    _target_: str = "torchrl_sorl.algorithms.configs.make_sorl_loss"
+    _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_sorl_loss"
     _convert_: str = "object"
 
 
@@ -145,7 +145,7 @@ class OGBenchDatasetConfig(ConfigBase):
     generate_max_episode_steps: int | None = None
     generate_seed: int = 0
     generate_workers: int = 1
-    _target_: str = "torchrl_sorl.algorithms.configs.make_ogbench_dataset"
+    _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_ogbench_dataset"
 
     def __post_init__(self) -> None:
         """Nothing to check before instantiation."""
@@ -161,7 +161,7 @@ class OGBenchEnvConfig(ConfigBase):
     seed: int | None = None
     max_episode_steps: int | None = None
     device: str | None = None
-    _target_: str = "torchrl_sorl.algorithms.configs.make_ogbench_training_env"
+    _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_ogbench_training_env"
 
     def __post_init__(self) -> None:
         """Nothing to check before instantiation."""
@@ -218,7 +218,7 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     enable_logging: bool = False
     log_timings: bool = False
     hooks: list[Any] | None = None
-    _target_: str = "torchrl_sorl.algorithms.configs.make_sorl_trainer"
+    _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_sorl_trainer"
 
 
 def make_shortcut_actor(
@@ -394,7 +394,7 @@ class FQLNetworkConfig(ConfigBase):
     num_steps: int | None = None
     num_qvalue_nets: int | None = None
     seed: int | None = None
-    _target_: str = "torchrl_sorl.algorithms.configs.make_fql_network"
+    _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_fql_network"
 
     def __post_init__(self) -> None:
         """Nothing to check before instantiation."""
