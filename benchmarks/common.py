@@ -20,6 +20,16 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--markdown", default=None, help="append the result table to this file")
+    parser.add_argument("--parse-only", action="store_true",
+                        help="check the arguments, print them and exit without building or timing anything "
+                             "(benchmarks/gpu_check.sh --dry-run)")
+
+
+def exit_if_parse_only(args: argparse.Namespace) -> None:
+    """With ``--parse-only``: print the parsed arguments and exit 0 (call it after the script's own checks)."""
+    if args.parse_only:
+        print(f"arguments parse: {vars(args)}")
+        raise SystemExit(0)
 
 
 def apply_threads(args: argparse.Namespace) -> torch.device:

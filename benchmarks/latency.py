@@ -25,7 +25,14 @@ from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_cri
 from torchrl_sorl.modules.fast import FastPolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_common_arguments, apply_threads, machine, report, synchronize  # noqa: E402  (not a package)
+from common import (  # noqa: E402  (not a package)
+    add_common_arguments,
+    apply_threads,
+    exit_if_parse_only,
+    machine,
+    report,
+    synchronize,
+)
 
 CASES = (("ShortcutActor M=1", 1, None), ("ShortcutActor M=8", 8, None), ("BestOfNActor M=8, N=32", 8, 32))
 
@@ -58,10 +65,12 @@ def main() -> None:
     add_common_arguments(parser)
     parser.add_argument("--repeats", type=int, default=50, help="calls per timed round (batch 256: a fifth)")
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--mode", default=None, help="torch.compile mode of the compiled path")
+    parser.add_argument("--mode", default=None, help="torch.compile mode of the compiled path",
+                        choices=("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"))
     parser.add_argument("--check-observations", action="store_true", help="keep the actors' NaN check (a sync)")
     args = parser.parse_args()
     device = apply_threads(args)
+    exit_if_parse_only(args)
     paths = ("plain", "fast", "compiled", "compiled bf16")
     header = " | ".join(f"{p} b{b}" for b in (1, 256) for p in paths)
     lines = [

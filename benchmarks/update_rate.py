@@ -28,7 +28,14 @@ from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_common_arguments, apply_threads, machine, report, synchronize  # noqa: E402
+from common import (  # noqa: E402
+    add_common_arguments,
+    apply_threads,
+    exit_if_parse_only,
+    machine,
+    report,
+    synchronize,
+)
 from yardstick import YardstickUpdate, random_tensors  # noqa: E402  (benchmarks/ is not a package)
 
 JAX_PER_YARDSTICK = 0.62  # authors' JAX SORL / yardstick, measured once on one CPU (issue 8); an estimate elsewhere
@@ -114,6 +121,7 @@ def main() -> None:
     device = apply_threads(args)
     if args.cudagraph and device.type != "cuda":
         parser.error("--cudagraph needs --device cuda")
+    exit_if_parse_only(args)
 
     runners = {"yardstick (plain PyTorch eager, fp32)": make_yardstick(args, device, False),
                "yardstick under bf16 autocast": make_yardstick(args, device, True)}

@@ -1,0 +1,126 @@
+"""The section that ``benchmarks/gpu_check.sh`` appends to ``benchmarks/RESULTS.md``: its steps and figures.
+
+Reads the check's log folder (``steps.tsv``: one line per step, name / outcome / seconds / log; the benchmarks'
+``update_rate.md`` and ``latency.md``) and the ``+sweep=paper_gpu`` job's directory (its overrides, its ``time/``
+metrics and its scaling report), and appends one dated section: the date, the GPU (``nvidia-smi``), torch and CUDA, the CPU
+model and flags, the outcome and time of each step, then the figures of every step that wrote some.
+
+    python benchmarks/gpu_check_report.py runs/gpu_check/<time> --job <job dir> --results benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+import torch
+import yaml
+
+
+def gpu_name() -> str:
+    """``nvidia-smi``'s name, driver and memory of each GPU, or why there is none."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
+                              "--format=csv,noheader"], capture_output=True, text=True, timeout=30, check=True)
+    except (OSError, subprocess.SubprocessError) as err:
+        return f"no GPU ({type(err).__name__}: nvidia-smi)"
+    rows = [", ".join(cell.strip() for cell in line.split(",")) for line in out.stdout.strip().splitlines()]
+    return "; ".join(f"{r} (name, driver, memory)" for r in rows) or "no GPU listed by nvidia-smi"
+
+
+def cpu_model() -> str:
+    """The CPU's model name, its logical cores and whether it has AMX / AVX-512 bf16 units."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    units = [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"{model}, {os.cpu_count()} logical cores, flags: {' '.join(units) or 'none of avx512f/avx512_bf16/amx_bf16'}"
+
+
+def read_steps(logs: Path) -> list[list[str]]:
+    path = logs / "steps.tsv"
+    return [line.split("\t") for line in path.read_text().splitlines() if line] if path.is_file() else []
+
+
+def sweep_metrics(job: Path) -> dict[str, str]:
+    """Every ``time/*`` metric in the job's CSV logs (``<logs>/<exp>/scalars/time/<name>.csv``: step, value)."""
+    found: dict[str, str] = {}
+    for path in sorted(job.glob("logs/*/scalars/time/*.csv")):
+        with path.open() as f:
+            rows = [r for r in csv.reader(f) if len(r) == 2]
+        if rows:
+            found[f"time/{path.stem}"] = ", ".join(f"{float(value):.4g} (step {step})" for step, value in rows)
+    return found
+
+
+def job_overrides(job: Path) -> str:
+    path = job / ".hydra" / "overrides.yaml"
+    return " ".join(yaml.safe_load(path.read_text())) if path.is_file() else "?"
+
+
+def demoted(markdown: str) -> str:
+    """``markdown`` with its headings four levels deep, below the section's own."""
+    return "\n".join("#### " + line.lstrip("#").strip() if line.startswith("#") else line
+                     for line in markdown.strip().splitlines())
+
+
+def section(logs: Path, job: Path, dry_run: bool) -> str:
+    steps = read_steps(logs)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    lines = [
+        f"## GPU check, {now:%Y-%m-%d %H:%M} UTC (`bash benchmarks/gpu_check.sh`{' --dry-run' if dry_run else ''})",
+        "",
+        f"GPU: {gpu_name()}. torch {torch.__version__} (CUDA {torch.version.cuda}), Python "
+        f"{platform.python_version()}. CPU: {cpu_model()}. Logs: `{logs}`.",
+        "",
+        "| step | outcome | seconds |",
+        "|---|---|---|",
+        *(f"| {s[0]} | {s[1]} | {s[2]} |" for s in steps),
+    ]
+    for title, name in (("Update rate (`benchmarks/update_rate.py`)", "update_rate.md"),
+                        ("Action latency (`benchmarks/latency.py`)", "latency.md")):
+        path = logs / name
+        if path.is_file():
+            lines += ["", f"**{title}**", "", path.read_text().strip()]
+    metrics = sweep_metrics(job)
+    report = job / "scaling" / "scaling.md"
+    if metrics or report.is_file():
+        sweep_s = next((s[2] for s in steps if s[0] == "sweep"), "?")
+        lines += ["", f"**One `+sweep=paper_gpu` job**, {sweep_s} s in all (data generation, updates, the M x N "
+                      f"grid); its overrides: `{job_overrides(job)}`", ""]
+        lines += [f"- `{metric}` as logged: {values}" for metric, values in metrics.items()]
+        if report.is_file():
+            lines += ["", demoted(report.read_text())]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("logs", type=Path, help="the check's log folder (holds steps.tsv)")
+    parser.add_argument("--job", type=Path, required=True, help="the +sweep=paper_gpu job's output directory")
+    parser.add_argument("--results", type=Path, required=True, help="append the section to this file")
+    parser.add_argument("--dry-run", action="store_true", help="say in the heading that nothing ran")
+    args = parser.parse_args()
+    if not (args.logs / "steps.tsv").is_file():
+        parser.error(f"{args.logs / 'steps.tsv'} does not exist: not a gpu_check log folder")
+    text = section(args.logs, args.job, args.dry_run)
+    print(text)
+    with args.results.open("a") as f:
+        f.write("\n" + text)
+
+
+if __name__ == "__main__":
+    main()
