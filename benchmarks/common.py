@@ -6,7 +6,9 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import platform
+from collections.abc import Callable, Iterable
 
 import torch
 
@@ -25,9 +27,12 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                              "(benchmarks/gpu_check.sh --dry-run)")
 
 
-def exit_if_parse_only(args: argparse.Namespace) -> None:
-    """With ``--parse-only``: print the parsed arguments and exit 0 (call it after the script's own checks)."""
+def exit_if_parse_only(args: argparse.Namespace, calls: Iterable[tuple[Callable, dict]] = ()) -> None:
+    """With ``--parse-only``: check that each ``(callable, options)`` of ``calls`` takes those keyword options
+    (without calling it), print the parsed arguments and exit 0. Call it after the script's own checks."""
     if args.parse_only:
+        for target, options in calls:
+            inspect.signature(target).bind_partial(**options)  # TypeError for an option it does not take
         print(f"arguments parse: {vars(args)}")
         raise SystemExit(0)
 

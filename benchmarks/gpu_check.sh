@@ -115,7 +115,7 @@ elif [ -x .venv/bin/python ] && has_packages .venv/bin/python && { [ "$DRY_RUN" 
 else
     PY=python3
     if ! has_packages "$PY" && compgen -G ".whl/*.whl" > /dev/null; then
-        step wheels "$T_WHEELS" "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
+        step wheels "$T_WHEELS" "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
             --target "$LOGS/site" .whl/*.whl
         export PYTHONPATH="$LOGS/site:$PYTHONPATH"
     fi
@@ -126,14 +126,18 @@ tensordict.__version__, 'hydra', hydra.__version__)")
 
 if [ "$DRY_RUN" = 1 ]; then
     # The exact commands, checked without running them: pytest collects the node ids (exit 4 or 5 when one is
-    # missing), the benchmarks parse their arguments and exit (--parse-only), Hydra composes the job (--cfg job).
+    # missing), the benchmarks parse their arguments and exit (--parse-only), Hydra composes the job (--cfg all)
+    # and it is one job.
     # Side by side, as none depends on another; then the report, into the log folder.
     step python 120 "${PYTHON_CHECK[@]}" &
     step cuda-tests 120 "$PY" "${PYTEST_ARGS[@]}" --collect-only &
     step update-rate 120 "$PY" "${UPDATE_RATE[@]}" --parse-only &
     step latency 120 "$PY" "${LATENCY[@]}" --parse-only &
-    step sweep 120 "$PY" "${SWEEP[@]}" --cfg job &
+    step sweep 120 "$PY" "${SWEEP[@]}" --cfg all &
     wait
+    # the composed config, hydra's included, is what the sweep records in multirun.yaml: it must make one job
+    tail -n +2 "$LOGS/sweep.log" > "$LOGS/sweep-multirun.yaml"
+    step sweep-jobs 120 "$PY" benchmarks/gpu_check_report.py --one-job "$LOGS/sweep-multirun.yaml"
     step report 120 "$PY" benchmarks/gpu_check_report.py "$LOGS" --job "$SWEEP_JOB" --results "$LOGS/RESULTS.md" --dry-run
 else
     if ! "$PY" -c "import torch; assert torch.cuda.is_available()" 2> /dev/null; then

@@ -6,6 +6,7 @@ metrics and its scaling report), and appends one dated section: the date, the GP
 model and flags, the outcome and time of each step, then the figures of every step that wrote some.
 
     python benchmarks/gpu_check_report.py runs/gpu_check/<time> --job <job dir> --results benchmarks/RESULTS.md
+    python benchmarks/gpu_check_report.py --one-job composed.yaml   # the dry run: the sweep is one job
 """
 
 from __future__ import annotations
@@ -90,11 +91,14 @@ def section(logs: Path, job: Path, dry_run: bool) -> str:
         "|---|---|---|",
         *(f"| {s[0]} | {s[1]} | {s[2]} |" for s in steps),
     ]
-    for title, name in (("Update rate (`benchmarks/update_rate.py`)", "update_rate.md"),
-                        ("Action latency (`benchmarks/latency.py`)", "latency.md")):
-        path = logs / name
+    for title, name, step in (("Update rate (`benchmarks/update_rate.py`)", "update_rate.md", "update-rate"),
+                              ("Action latency (`benchmarks/latency.py`)", "latency.md", "latency")):
+        path, log = logs / name, logs / f"{step}.log"
         if path.is_file():
             lines += ["", f"**{title}**", "", path.read_text().strip()]
+        elif log.is_file() and (printed := [ln for ln in log.read_text().splitlines() if ln.startswith(("| ", "warm: "))]):
+            lines += ["", f"**{title}**: the step ended before its table; what it printed:", "", "```",
+                      *printed, "```"]
     metrics = sweep_metrics(job)
     report = job / "scaling" / "scaling.md"
     if metrics or report.is_file():
@@ -107,13 +111,28 @@ def section(logs: Path, job: Path, dry_run: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
+def sweep_jobs(multirun_yaml: Path) -> list[tuple[str, ...]]:
+    """The jobs that a sweep's composed config (``--cfg all``, or its ``multirun.yaml``) launches."""
+    from torchrl_sorl.results.runs import expected_jobs
+
+    return expected_jobs(multirun_yaml)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("logs", type=Path, help="the check's log folder (holds steps.tsv)")
-    parser.add_argument("--job", type=Path, required=True, help="the +sweep=paper_gpu job's output directory")
-    parser.add_argument("--results", type=Path, required=True, help="append the section to this file")
+    parser.add_argument("logs", type=Path, nargs="?", help="the check's log folder (holds steps.tsv)")
+    parser.add_argument("--job", type=Path, help="the +sweep=paper_gpu job's output directory")
+    parser.add_argument("--results", type=Path, help="append the section to this file")
     parser.add_argument("--dry-run", action="store_true", help="say in the heading that nothing ran")
+    parser.add_argument("--one-job", type=Path, metavar="YAML",
+                        help="only check that the sweep composed in YAML (--cfg all) is exactly one job, and exit")
     args = parser.parse_args()
+    if args.one_job is not None:
+        jobs = sweep_jobs(args.one_job)
+        print(f"{args.one_job}: {len(jobs)} job(s): {jobs}")
+        raise SystemExit(0 if len(jobs) == 1 else f"the GPU check's sweep must be one job, not {len(jobs)}")
+    if args.logs is None or args.job is None or args.results is None:
+        parser.error("LOGS, --job and --results are needed (or --one-job)")
     if not (args.logs / "steps.tsv").is_file():
         parser.error(f"{args.logs / 'steps.tsv'} does not exist: not a gpu_check log folder")
     text = section(args.logs, args.job, args.dry_run)

@@ -70,7 +70,7 @@ def main() -> None:
     parser.add_argument("--check-observations", action="store_true", help="keep the actors' NaN check (a sync)")
     args = parser.parse_args()
     device = apply_threads(args)
-    exit_if_parse_only(args)
+    exit_if_parse_only(args, [(FastPolicy, {"compile": True, "mode": args.mode, "precision": "bf16"})])
     paths = ("plain", "fast", "compiled", "compiled bf16")
     header = " | ".join(f"{p} b{b}" for b in (1, 256) for p in paths)
     lines = [

@@ -121,7 +121,8 @@ def main() -> None:
     device = apply_threads(args)
     if args.cudagraph and device.type != "cuda":
         parser.error("--cudagraph needs --device cuda")
-    exit_if_parse_only(args)
+    exit_if_parse_only(args, [(SORLUpdater, {k: v for k, v in options.items() if k != "detach"})
+                              for _, options in configurations(args)])
 
     runners = {"yardstick (plain PyTorch eager, fp32)": make_yardstick(args, device, False),
                "yardstick under bf16 autocast": make_yardstick(args, device, True)}

@@ -12,7 +12,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "gpu_check.sh"
-STEPS = ("python", "cuda-tests", "update-rate", "latency", "sweep", "report")
+STEPS = ("python", "cuda-tests", "update-rate", "latency", "sweep", "sweep-jobs", "report")
 
 
 def dry_run(script: Path, logs: Path) -> subprocess.CompletedProcess:
@@ -60,8 +60,9 @@ def test_dry_run_fails_on_a_wrong_command(tmp_path):
     done = dry_run(repo / "benchmarks" / "gpu_check.sh", tmp_path / "logs")
     assert done.returncode == 1, done.stdout + done.stderr
     got = outcomes(tmp_path / "logs")
-    assert {name for name, outcome in got.items() if outcome != "passed"} == set(broken), got
-    assert f"{len(broken)} step(s) did not pass" in done.stdout
+    # sweep-jobs reads what the sweep step composed, so it fails with it
+    assert {name for name, outcome in got.items() if outcome != "passed"} == {*broken, "sweep-jobs"}, got
+    assert f"{len(broken) + 1} step(s) did not pass" in done.stdout
 
 
 def test_an_unknown_argument_is_refused():
@@ -84,3 +85,15 @@ def test_every_test_that_skips_without_cuda_is_in_the_check():
                 cuda_only.add(f"{path.relative_to(ROOT).as_posix()}::{node.name}")
     assert cuda_only, "no CUDA-only test found: the scan is broken"
     assert cuda_only <= listed, f"not in benchmarks/gpu_check.sh's CUDA_TESTS: {sorted(cuda_only - listed)}"
+
+
+def test_the_sweep_must_be_one_job(tmp_path):
+    """The check behind the dry run's sweep-jobs step, on the config a sweep records (the --cfg all output)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from gpu_check_report import sweep_jobs
+
+    sweeper = "{_target_: hydra._internal.core_plugins.basic_sweeper.BasicSweeper, params: {seed: 'range(8)'}}"
+    for task, count in ((["seed=0", "task_id=3"], 1), (["seed=0,1", "task_id=3"], 2)):
+        path = tmp_path / f"{count}.yaml"
+        path.write_text(f"hydra: {{sweeper: {sweeper}, overrides: {{task: {task}}}}}")
+        assert len(sweep_jobs(path)) == count
