@@ -25,7 +25,7 @@ DRY_RUN=0
 for arg in "$@"; do
     case "$arg" in
         --dry-run) DRY_RUN=1 ;;
-        -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,/^set /p' "$0" | grep '^#' | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "gpu_check.sh: unknown argument '$arg' (allowed: --dry-run, --help)" >&2; exit 2 ;;
     esac
 done
@@ -40,8 +40,7 @@ STEPS="$LOGS/steps.tsv"
 START=$SECONDS
 WORKERS="$(nproc)"
 
-# Time limits (seconds) of the steps on the GPU machine, at most 30 + 20 + 60 + 80 + 100 + 170 + 10 = 470 s
-# (7 min 50 s) in all; each step is killed at its limit and the next one runs.
+# Time limits (seconds) of the steps on the GPU machine; each step is killed at its limit and the next one runs.
 T_WHEELS=30
 T_PYTHON=20
 T_TESTS=60
@@ -49,7 +48,7 @@ T_UPDATE_RATE=80
 T_LATENCY=100
 T_SWEEP=170
 T_REPORT=10
-BUDGET=460   # and a step never runs past this many seconds from the start: the whole check ends within 8 min
+BUDGET=460   # and no step runs past this many seconds from the start (the report's 10 s kept for it): 7 min 40 s
 [ "$DRY_RUN" = 0 ] || BUDGET=100000
 
 # --- the commands: the real run and the dry run use these very arrays -----------------------------------------
@@ -77,9 +76,11 @@ SWEEP_JOB="$LOGS/sweep/pointmaze-medium-navigate-singletask-task3-v0/seed0"
 # --- helpers -----------------------------------------------------------------------------------------------
 # step NAME LIMIT CMD...: run CMD under `timeout`, its output in $LOGS/NAME.log, the outcome in steps.tsv.
 step() {
-    local name="$1" limit="$2" t0=$SECONDS rc status left
+    local name="$1" limit="$2" t0=$SECONDS rc status left reserve
     shift 2
-    left=$((BUDGET - (SECONDS - START)))
+    reserve=$T_REPORT
+    [ "$name" != report ] || reserve=0
+    left=$((BUDGET - reserve - (SECONDS - START)))
     [ "$left" -ge "$limit" ] || limit=$left
     if [ "$limit" -lt 5 ]; then
         printf '%s\t%s\t0\t-\n' "$name" "skipped (the 8-minute budget is spent)" >> "$STEPS"
@@ -103,8 +104,8 @@ NEEDED="import torch, torchrl, tensordict, hydra, omegaconf, ogbench, mujoco, gy
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 export TORCHRL_SORL_CACHE="$LOGS/cache"   # the converted dataset stays in the log folder
-has_packages() { "$1" -c "$NEEDED" > /dev/null 2>&1; }
-has_cuda() { "$1" -c "import torch; assert torch.cuda.is_available()" > /dev/null 2>&1; }
+has_packages() { timeout 60 "$1" -c "$NEEDED" > /dev/null 2>&1; }
+has_cuda() { timeout 60 "$1" -c "import torch; assert torch.cuda.is_available()" > /dev/null 2>&1; }
 
 # --- the run -------------------------------------------------------------------------------------------------
 echo "gpu_check: $([ "$DRY_RUN" = 1 ] && echo "dry run" || echo "run"), logs in $LOGS"
@@ -140,11 +141,11 @@ if [ "$DRY_RUN" = 1 ]; then
     step sweep-jobs 120 "$PY" benchmarks/gpu_check_report.py --one-job "$LOGS/sweep-multirun.yaml"
     step report 120 "$PY" benchmarks/gpu_check_report.py "$LOGS" --job "$SWEEP_JOB" --results "$LOGS/RESULTS.md" --dry-run
 else
-    if ! "$PY" -c "import torch; assert torch.cuda.is_available()" 2> /dev/null; then
+    if ! timeout 60 "$PY" -c "import torch; assert torch.cuda.is_available()" 2> /dev/null; then
         echo "gpu_check: $PY sees no CUDA device (on a machine without a GPU run: bash $0 --dry-run)" >&2
         printf 'cuda\tfailed (no CUDA device)\t0\t-\n' >> "$STEPS"
     else
-        nvidia-smi > "$LOGS/nvidia-smi.txt" 2>&1
+        timeout 20 nvidia-smi > "$LOGS/nvidia-smi.txt" 2>&1
         step python "$T_PYTHON" "${PYTHON_CHECK[@]}"
         step cuda-tests "$T_TESTS" "$PY" "${PYTEST_ARGS[@]}"
         step update-rate "$T_UPDATE_RATE" "$PY" "${UPDATE_RATE[@]}"
