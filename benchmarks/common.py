@@ -6,7 +6,9 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import platform
+from collections.abc import Callable, Iterable
 
 import torch
 
@@ -20,6 +22,19 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--markdown", default=None, help="append the result table to this file")
+    parser.add_argument("--parse-only", action="store_true",
+                        help="check the arguments, print them and exit without building or timing anything "
+                             "(benchmarks/gpu_check.sh --dry-run)")
+
+
+def exit_if_parse_only(args: argparse.Namespace, calls: Iterable[tuple[Callable, dict]] = ()) -> None:
+    """With ``--parse-only``: check that each ``(callable, options)`` of ``calls`` takes those keyword options
+    (without calling it), print the parsed arguments and exit 0. Call it after the script's own checks."""
+    if args.parse_only:
+        for target, options in calls:
+            inspect.signature(target).bind_partial(**options)  # TypeError for an option it does not take
+        print(f"arguments parse: {vars(args)}")
+        raise SystemExit(0)
 
 
 def apply_threads(args: argparse.Namespace) -> torch.device:

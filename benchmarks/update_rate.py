@@ -28,7 +28,14 @@ from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_common_arguments, apply_threads, machine, report, synchronize  # noqa: E402
+from common import (  # noqa: E402
+    add_common_arguments,
+    apply_threads,
+    exit_if_parse_only,
+    machine,
+    report,
+    synchronize,
+)
 from yardstick import YardstickUpdate, random_tensors  # noqa: E402  (benchmarks/ is not a package)
 
 JAX_PER_YARDSTICK = 0.62  # authors' JAX SORL / yardstick, measured once on one CPU (issue 8); an estimate elsewhere
@@ -63,9 +70,12 @@ def configurations(args) -> list[tuple[str, dict]]:
     for optimizer, detach, math in (("separate", True, "default (separate, detached)"),
                                     ("reference", False, "reference math (reference, leaked TD gradient)")):
         base = {"optimizer": optimizer, "detach": detach}
-        variants = [("plain", {}), ("fused", {"fused": True}), ("fused bf16", {"fused": True, "precision": "bf16"})]
+        # "plain": through the TorchRL modules (fused=False); "fused": on plain tensors (the default, fused="auto")
+        variants = [("plain", {"fused": False}), ("fused", {"fused": True}),
+                    ("fused bf16", {"fused": True, "precision": "bf16"})]
         if not args.skip_compile:
-            variants += [("plain compile", {"compile": True}), ("fused compile", {"fused": True, "compile": True}),
+            variants += [("plain compile", {"fused": False, "compile": True}),
+                         ("fused compile", {"fused": True, "compile": True}),
                          ("fused bf16 compile", {"fused": True, "compile": True, "precision": "bf16"})]
         if args.cudagraph:
             variants += [("fused cudagraph", {"fused": True, "cudagraph": True}),
@@ -114,6 +124,8 @@ def main() -> None:
     device = apply_threads(args)
     if args.cudagraph and device.type != "cuda":
         parser.error("--cudagraph needs --device cuda")
+    exit_if_parse_only(args, [(SORLUpdater, {k: v for k, v in options.items() if k != "detach"})
+                              for _, options in configurations(args)])
 
     runners = {"yardstick (plain PyTorch eager, fp32)": make_yardstick(args, device, False),
                "yardstick under bf16 autocast": make_yardstick(args, device, True)}
