@@ -67,6 +67,22 @@ def test_compiled_fused_update_equals_the_plain_update(optimizer, detach_next_ac
     assert_same_state(plain, fused)
 
 
+@pytest.mark.slow  # compiles the losses with the reduction inputs (a TensorDict) passed into the graphs
+def test_compiled_fused_update_weights_and_masks_as_the_plain_update():
+    def weighted(step):
+        batch = make_batch(n=12, seed=step)
+        batch.set("priority_weight", torch.rand(12, generator=torch.Generator().manual_seed(step)) + 0.5)
+        batch.set("shifted_valid", (torch.arange(12) % 4 != 0).unsqueeze(-1))
+        return batch
+
+    plain, compiled = make_updater("separate"), make_updater("separate", fused=True, compile=True)
+    for updater in (plain, compiled):
+        for step in range(4):
+            torch.manual_seed(100 + step)
+            updater.step(weighted(step))
+    assert_same_state(plain, compiled, atol=1e-4)
+
+
 @pytest.mark.parametrize("optimizer", ["reference", "separate"])
 def test_bf16_update_runs_and_stays_close_to_fp32(optimizer):
     fp32 = make_updater(optimizer, fused=True)
