@@ -190,6 +190,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
             updater with the same interface (``step(batch) -> metrics``, ``target_updater``, ``state_dict``) works:
             ``examples/sorl/train.py loss=fql`` passes TorchRL's ``FQLLoss`` with a
             :class:`~torchrl_sorl.baselines.FQLUpdater`.
+        start_step (int): updates already made, e.g. restored from one of our checkpoints (``examples/sorl/train.py
+            resume=true``): training goes on from there to ``offline_steps``. TorchRL's trainer has no public
+            setter for its update count (its own ``load_state_dict`` restores it); this is the one place that sets it.
         stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
         enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase). Off by
             default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
@@ -231,6 +234,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
         fused: bool | Literal["auto"] = "auto",
         precision: Literal["fp32", "bf16"] = "fp32",
         updater: SORLUpdater | None = None,
+        start_step: int = 0,
         stop_on_nonfinite: bool = True,
         collector: BaseCollector | Callable[[], BaseCollector] | None = None,
         total_frames: int = 0,
@@ -304,6 +308,9 @@ class SORLTrainer(OfflineToOnlineTrainer):
             if not isinstance(getattr(op, "__wrapped__", op), TargetNetUpdaterHook)
         ]
         self.updater = updater
+        if start_step < 0:
+            raise ValueError(f"start_step must be >= 0, got {start_step}.")
+        self._optim_count = int(start_step)  # TorchRL's update counter (completed_steps)
         self._last_update_log: int | None = None  # the update count at the last log (set at the first update)
         self._log_clock = time.perf_counter()
         self._updates_bar = None

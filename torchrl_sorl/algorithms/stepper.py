@@ -47,7 +47,7 @@ class SORLOptimizationStepper(OptimizationStepper):
         metrics = self.updater.step(sub_batch)
         if self.stop_on_nonfinite:
             losses = {k: v for k, v in metrics.items() if k.endswith("loss") or "/loss_" in k}
-            check_finite(losses, step=int(getattr(trainer, "_optim_count", 0)))
+            check_finite(losses, step=trainer.completed_steps)
         return metrics
 
     def state_dict(self) -> dict[str, Any]:

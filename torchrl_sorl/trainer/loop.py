@@ -145,8 +145,8 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     trainer = SORLTrainer(
         loss_module=loss, replay_buffer=buffer, offline_steps=total, updater=updater, device=device, logger=logger,
         log_interval=int(cfg["logger"]["log_interval"]), progress_bar=bool(cfg["logger"].get("progress", True)),
+        start_step=start_step,  # resumed: the updates the checkpoint already holds
     )
-    trainer._optim_count = start_step  # resumed: the updates the checkpoint already holds (TorchRL's counter)
     validation = None
     if val_buffer is not None:
         validation = SORLValidationHook(val_buffer, interval=val_every, seed=seed)
