@@ -21,7 +21,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_sorl.compiling import allow_compiled_graphs
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.objectives.sorl import SORLNetworks
+from torchrl_sorl.objectives.sorl import SORLNetworks, summed_actor_terms
 
 __all__ = ["OPTIMIZER_MODES", "PRECISIONS", "OptimizerStates", "SORLUpdater", "adam_options", "clip_global_norm_",
            "plain_tensor_networks"]
@@ -269,14 +269,14 @@ class SORLUpdater(OptimizerStates):
 
         def critic_forward(inputs: dict, num_steps: int) -> tuple[torch.Tensor, dict]:
             with autocast():
-                squared_error, info = loss.critic_terms(nets["live"], inputs["critic"], inputs["critic_noise"], num_steps)
-                return loss._reduce(squared_error.mean(0), inputs["critic"]["reduction"]), info
+                value, info = loss.critic_terms(nets["live"], inputs["critic"], inputs["critic_noise"], num_steps)
+            info.pop("td_error")
+            return value, info
 
         def actor_forward(inputs: dict, num_steps: int, qvalue: str) -> tuple[torch.Tensor, dict]:
             with autocast():
-                terms = loss.actor_terms(nets[qvalue], inputs["actor"], inputs["actor_noise"], num_steps)
-            value = terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"]
-            return value, {key: v.detach() for key, v in terms.items()}
+                return summed_actor_terms(loss.actor_terms(nets[qvalue], inputs["actor"], inputs["actor_noise"],
+                                                           num_steps))
 
         return critic_forward, actor_forward
 
@@ -286,9 +286,8 @@ class SORLUpdater(OptimizerStates):
             return batch
         loss = self.loss
         flat = batch.reshape(-1)
-        key = loss.shortcut_actor.in_keys[0]
-        observation = flat.get(key)
-        critic = loss.critic_batch(flat, flat.get(("next", *(key if isinstance(key, tuple) else (key,)))))
+        observation = loss._actor_observation(flat)  # no encoder on this path: the batch's own entries
+        critic = loss.critic_batch(flat, loss._actor_observation(flat, ("next",)))
         actor = loss.actor_batch(flat, observation, observation)
         return {"critic": critic, "actor": actor, "critic_noise": loss.draw_critic_noise(critic["action"]),
                 "actor_noise": loss.draw_actor_noise(actor["action"])}

@@ -25,7 +25,7 @@ from torchrl_sorl.modules.actors import ShortcutActor, euler_sample, validate_nu
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 from torchrl_sorl.modules.inputs import require_keys
 
-__all__ = ["SORLLoss", "SORLNetworks", "consistency_target", "flow_path"]
+__all__ = ["SORLLoss", "SORLNetworks", "consistency_target", "flow_path", "summed_actor_terms"]
 
 
 def _scalar(x: torch.Tensor) -> torch.Tensor:
@@ -420,7 +420,10 @@ class SORLLoss(LossModule):
 
     # -- the two losses on tensors (one definition, called by the TorchRL methods and the fused update) ------
     def critic_terms(self, nets: SORLNetworks, batch: dict, noise: dict, k: int) -> tuple[torch.Tensor, dict]:
-        """Per-sample squared TD errors ``[E, N]`` of the Q ensemble at step count ``k``, and diagnostics."""
+        """The reduced TD loss of the Q ensemble at step count ``k``, and diagnostics.
+
+        The metadata's ``td_error`` is the per-sample squared TD error ``[N]`` (max over members, the priority).
+        """
         grad = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
         with grad:
             next_x = euler_sample(nets.velocity, batch["next_observation"], noise["next_x0"], k)
@@ -436,7 +439,9 @@ class SORLLoss(LossModule):
             "q_data_mean": _scalar(current), "target_value_mean": _scalar(target), "td_error_mean": d.mean(),
             "td_error_std": d.std() if d.numel() > 1 else d.sum() * 0, "critic_num_steps": torch.tensor(float(k)),
         }
-        return td_error.pow(2), info
+        squared_error = td_error.pow(2)
+        info["td_error"] = squared_error.detach().amax(0)
+        return self._reduce(squared_error.mean(0), batch["reduction"]), info
 
     def actor_terms(self, nets: SORLNetworks, batch: dict, noise: dict, k: int) -> dict[str, torch.Tensor]:
         """Flow matching, self-consistency and the Q term through ``k`` Euler steps, reduced; and diagnostics.
@@ -499,12 +504,11 @@ class SORLLoss(LossModule):
             with grad:
                 next_observation = self._actor_observation(flat, ("next",))
             batch = self.critic_batch(flat, next_observation)
-            squared_error, info = self.critic_terms(
-                self.module_networks(), batch, self.draw_critic_noise(batch["action"]), k)
-        loss = self._reduce(squared_error.mean(0), batch["reduction"])
+            loss, info = self.critic_terms(self.module_networks(), batch, self.draw_critic_noise(batch["action"]), k)
         if self.reduction == "none":
             loss = loss.reshape(tensordict.batch_size)
-        return loss, {"td_error": squared_error.detach().amax(0).reshape(tensordict.batch_size), **info}
+        info["td_error"] = info["td_error"].reshape(tensordict.batch_size)
+        return loss, info
 
     def _actor_loss_terms(
         self, tensordict: TensorDictBase, num_steps: int | None, qvalue_params: TensorDictBase | None = None
@@ -540,10 +544,7 @@ class SORLLoss(LossModule):
         The metadata holds the three weighted terms (``loss_flow``, ``loss_consistency``, ``loss_q``, detached)
         and the diagnostics.
         """
-        terms = self._actor_loss_terms(tensordict, num_steps, qvalue_params)
-        loss = terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"]
-        metadata = {key: value.detach() for key, value in terms.items()}
-        return loss, metadata
+        return summed_actor_terms(self._actor_loss_terms(tensordict, num_steps, qvalue_params))
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -573,6 +574,17 @@ class SORLNetworks:
     q: Callable[..., torch.Tensor]
     target_q: Callable[..., torch.Tensor]
     policy_q: Callable[..., torch.Tensor]
+
+
+def summed_actor_terms(terms: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The actor loss ``loss_flow + loss_consistency + loss_q`` of :meth:`SORLLoss.actor_terms`, and every term detached.
+
+    Examples:
+        >>> summed_actor_terms({"loss_flow": torch.tensor(1.0), "loss_consistency": torch.tensor(2.0),
+        ...                     "loss_q": torch.tensor(-1.0)})[0]
+        tensor(2.)
+    """
+    return terms["loss_flow"] + terms["loss_consistency"] + terms["loss_q"], {k: v.detach() for k, v in terms.items()}
 
 
 def flow_path(action: torch.Tensor, t: torch.Tensor, x0: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
