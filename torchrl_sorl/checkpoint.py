@@ -1,20 +1,22 @@
-"""Safe, atomic training checkpoints: full state, every RNG, and refusal to resume a different run.
+"""SORL's checkpoints: TorchRL's format (:mod:`torchrl.checkpoint`) with a content digest, the dataset's identity
+and errors that name the problem.
 
-A checkpoint is a plain nested ``dict`` of tensors, numbers, strings, lists and dicts, written with
-:func:`torch.save` and read back with ``torch.load(weights_only=True)``, so loading a file can never run code.
-Module and optimiser ``state_dict()``s already have this form; configs should be stored as plain dicts (e.g.
-``OmegaConf.to_container(cfg, resolve=True)``) and RNG states through :func:`capture_rng_state`.
+Both entry scripts (``examples/sorl/train.py`` and ``examples/torchrl_native/train_sorl.py``) write the same
+format through :class:`~torchrl_sorl.algorithms.SORLTrainer`: one directory per checkpoint in a
+:class:`~torchrl.checkpoint.CheckpointRotation` (``checkpoint-<step>/manifest.json`` + components), published
+atomically by TorchRL, tensors stored without pickle. What TorchRL's format does not check, this module adds:
+the manifest carries a SHA-256 of every component's content (:func:`content_digest`), so a truncated or edited
+file is refused (:func:`read_checkpoint`) instead of read as garbage; :class:`DatasetIdentity` refuses a resume on
+another dataset. Espinosa-Dice et al., arXiv 2505.22866 (the reference saves flax pickles, unchecked).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
-import random
-import re
-import tempfile
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,28 +24,28 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.checkpoint import Checkpoint, CheckpointRotation, resolve_checkpoint_path
 
 __all__ = [
+    "DIGEST_KEY",
     "CheckpointError",
     "CheckpointMismatchError",
+    "DatasetIdentity",
     "NonFiniteLossError",
-    "capture_rng_state",
     "check_finite",
-    "checkpoint_path",
+    "content_digest",
     "dataset_fingerprint",
-    "latest_checkpoint",
-    "load_checkpoint",
     "parameter_shapes",
-    "restore_rng_state",
-    "rotate_checkpoints",
-    "save_checkpoint",
-    "step_checkpoints",
+    "read_checkpoint",
+    "resolve_checkpoint",
+    "saved_steps",
+    "verify_checkpoint",
 ]
 
 logger = logging.getLogger(__name__)
 
-_STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
-_TMP_GLOB = ".*.pt.*.tmp"
+#: The manifest metadata entry holding :func:`content_digest` of the saved components.
+DIGEST_KEY = "sorl_content_sha256"
 
 
 class CheckpointError(RuntimeError):
@@ -83,64 +85,104 @@ def check_finite(values: Mapping[str, torch.Tensor], *, step: int) -> None:
     raise NonFiniteLossError(f"non-finite loss at step {step}: {', '.join(bad)}")
 
 
-def _fsync_dir(directory: Path) -> None:
-    """Persist a rename (POSIX); a no-op where directories cannot be opened (Windows)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _feed(digest: Any, path: str, value: Any) -> None:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().contiguous()
+        digest.update(f"{path}|{value.dtype}|{tuple(value.shape)}|".encode())
+        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(value, Mapping):
+        for key in sorted(value, key=str):
+            _feed(digest, f"{path}.{key}", value[key])
+    elif isinstance(value, (list, tuple)):
+        for index, item in enumerate(value):
+            _feed(digest, f"{path}[{index}]", item)
+    else:
+        digest.update(f"{path}={json.dumps(value)}".encode())
 
 
-def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
-    """Atomically write ``state`` to ``path``: a temp file in the same directory, fsync, then ``os.replace``.
+def content_digest(components: Mapping[str, Any]) -> str:
+    """SHA-256 of checkpoint components: each one's ``state_dict()`` (or the value itself, for a JSON component).
 
-    A crash at any point leaves either the previous file or the new one, never a partial one. The temp file is
-    read back with ``weights_only=True`` before it replaces ``path``, so a state that could not be loaded safely
-    (an arbitrary Python object) is refused here rather than at resume time.
+    Live objects and their read-back state give the same digest (keys compared as strings, tuples as lists),
+    so the digest written in the manifest at save time checks the files at load time.
 
-    >>> import tempfile, torch
-    >>> d = tempfile.mkdtemp()
-    >>> p = save_checkpoint(f"{d}/step_0000000010.pt", {"step": 10, "w": torch.zeros(2)})
-    >>> load_checkpoint(p)["step"]
-    10
+    >>> content_digest({"w": {"a": torch.ones(2)}}) == content_digest({"w": {"a": torch.ones(2)}})
+    True
+    >>> content_digest({"w": {"a": torch.ones(2)}}) == content_digest({"w": {"a": torch.zeros(2)}})
+    False
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as file:
-            torch.save(dict(state), file)
-            file.flush()
-            os.fsync(file.fileno())
-        _safe_load(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-    logger.info("saved checkpoint %s", path)
-    return path
+    digest = hashlib.sha256()
+    for name in sorted(components):
+        component = components[name]
+        _feed(digest, name, component.state_dict() if hasattr(component, "state_dict") else component)
+    return digest.hexdigest()
 
 
-def _safe_load(path: Path, map_location: torch.device | str | None = "cpu") -> dict[str, Any]:
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """The checkpoint at ``path``, or the newest one of a checkpoint directory (:class:`CheckpointRotation`).
+
+    >>> import tempfile
+    >>> resolve_checkpoint(tempfile.mkdtemp())
+    Traceback (most recent call last):
+    ...
+    torchrl_sorl.checkpoint.CheckpointError: no checkpoint at ...
+    """
+    path = Path(path).expanduser()
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}: the path does not exist")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        return resolve_checkpoint_path(path)
     except FileNotFoundError:
-        raise
-    # torch raises UnpicklingError, RuntimeError or EOFError, depending on the damage
-    except Exception as err:
         raise CheckpointError(
-            f"cannot load {path} safely (weights_only=True): it is truncated, corrupt, or holds objects "
-            f"other than tensors and plain containers ({type(err).__name__}: {err})"
-        ) from err
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path} holds a {type(state).__name__}, expected a dict checkpoint")
-    return state
+            f"no checkpoint at {path}: expected a torchrl.checkpoint checkpoint (a directory with manifest.json, "
+            "as SORLTrainer writes them: <run>/checkpoints/checkpoint-<step>) or a directory of them"
+        ) from None
+
+
+def saved_steps(directory: str | os.PathLike) -> dict[int, Path]:
+    """The checkpoints of a checkpoint directory by update count (TorchRL's manifest entry ``optim_steps``).
+
+    >>> import tempfile
+    >>> saved_steps(tempfile.mkdtemp())
+    {}
+    """
+    if not Path(directory).is_dir():
+        return {}
+    found = CheckpointRotation(directory, keep_last=1).checkpoints()
+    return dict(sorted((int(Checkpoint.manifest(path)["metadata"]["optim_steps"]), path) for path in found))
+
+
+def read_checkpoint(path: str | os.PathLike, components: Collection[str] | None = None) -> dict[str, Any]:
+    """The stored state of a checkpoint's ``components`` (all by default), checked against the manifest's digest.
+
+    ``path`` is a checkpoint or a checkpoint directory (its newest, :func:`resolve_checkpoint`). Every component
+    is read (without pickle) to check the digest, so a truncated, edited or partly missing checkpoint raises
+    :class:`CheckpointError`; a checkpoint written without a digest (by TorchRL's own trainers) is read unchecked,
+    only ``components``, with a log line.
+
+    >>> # state = read_checkpoint("outputs/<task>/seed0/checkpoints", ["config", "loss_module"])
+    """
+    path = resolve_checkpoint(path)
+    try:
+        manifest = Checkpoint.manifest(path)
+        expected = manifest.get("metadata", {}).get(DIGEST_KEY)
+        names = set(manifest["components"])
+        missing = set(components or ()) - names
+        if missing:
+            raise CheckpointError(f"{path} has no component(s) {sorted(missing)} (it holds {sorted(names)})")
+        read = names if expected is not None or components is None else set(components)
+        stored = {name: Checkpoint.read_component(path, name) for name in sorted(read)}
+    except CheckpointError:
+        raise
+    except Exception as err:  # torchrl raises its CheckpointError, OSError, ValueError or KeyError, by the damage
+        raise CheckpointError(f"cannot read {path}: it is damaged or incomplete ({type(err).__name__}: {err})") from err
+    if expected is None:
+        logger.warning("%s has no %s in its manifest (not written by SORLTrainer): its content is not verified",
+                       path, DIGEST_KEY)
+    elif content_digest(stored) != expected:
+        raise CheckpointError(f"refusing {path}: its content does not match the digest in its manifest (a file was "
+                              "truncated, edited or replaced after it was saved)")
+    return stored if components is None else {name: stored[name] for name in components}
 
 
 def _mismatches(expected: Any, found: Any, field: str) -> list[str]:
@@ -166,32 +208,6 @@ def _mismatches(expected: Any, found: Any, field: str) -> list[str]:
     return [f"{field} is {found!r} in the checkpoint but {expected!r} in the current run"]
 
 
-def load_checkpoint(
-    path: str | os.PathLike,
-    *,
-    expected: Mapping[str, Any] | None = None,
-    map_location: torch.device | str | None = "cpu",
-) -> dict[str, Any]:
-    """Load a checkpoint with ``torch.load(weights_only=True)`` and check it belongs to the current run.
-
-    Every entry of ``expected`` (e.g. ``{"task": ..., "dataset_fingerprint": ..., "parameter_shapes": ...}``)
-    must equal the checkpoint's entry of the same name, nested dicts compared field by field; otherwise a
-    :class:`CheckpointMismatchError` names each differing field with both values.
-
-    >>> import tempfile
-    >>> p = save_checkpoint(f"{tempfile.mkdtemp()}/c.pt", {"task": "cube-single-play-singletask-task2-v0"})
-    >>> load_checkpoint(p, expected={"task": "scene-play-singletask-task2-v0"})
-    Traceback (most recent call last):
-    ...
-    torchrl_sorl.checkpoint.CheckpointMismatchError: ...
-    """
-    path = Path(path)
-    state = _safe_load(path, map_location)
-    if expected:
-        verify_checkpoint(state, expected, source=path)
-    return state
-
-
 def verify_checkpoint(state: Mapping[str, Any], expected: Mapping[str, Any], *, source: Any = "checkpoint") -> None:
     """Raise :class:`CheckpointMismatchError` unless every entry of ``expected`` equals ``state``'s.
 
@@ -205,68 +221,6 @@ def verify_checkpoint(state: Mapping[str, Any], expected: Mapping[str, Any], *, 
         raise CheckpointMismatchError(
             f"refusing to use {source}: it was written by a different run:\n  {shown}{more}"
         )
-
-
-def capture_rng_state() -> dict[str, Any]:
-    """Every global RNG (python ``random``, numpy's legacy global, torch CPU and each CUDA device) as tensors.
-
-    Explicit ``torch.Generator`` objects are not global: save their ``get_state()`` alongside.
-
-    >>> import random
-    >>> state = capture_rng_state()
-    >>> a = random.random()
-    >>> restore_rng_state(state)
-    >>> random.random() == a
-    True
-    """
-    version, internal, gauss_next = random.getstate()
-    kind, keys, pos, has_gauss, cached_gaussian = np.random.get_state()  # noqa: NPY002 (the global one)
-    state: dict[str, Any] = {
-        "python": {
-            "version": version,
-            "state": torch.tensor(internal, dtype=torch.int64),
-            "gauss_next": gauss_next,
-        },
-        "numpy": {
-            "kind": kind,
-            "keys": torch.from_numpy(keys.astype(np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached_gaussian": float(cached_gaussian),
-        },
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng_state(state: Mapping[str, Any]) -> None:
-    """Restore the RNGs captured by :func:`capture_rng_state` (CUDA only where both runs have it).
-
-    >>> state = capture_rng_state()
-    >>> a = torch.rand(2)
-    >>> restore_rng_state(state)
-    >>> torch.equal(torch.rand(2), a)
-    True
-    """
-    py = state["python"]
-    random.setstate((py["version"], tuple(py["state"].tolist()), py["gauss_next"]))
-    npy = state["numpy"]
-    np.random.set_state(  # noqa: NPY002 (restoring the global RNG is the point)
-        (
-            npy["kind"],
-            npy["keys"].numpy().astype(np.uint32),
-            npy["pos"],
-            npy["has_gauss"],
-            npy["cached_gaussian"],
-        )
-    )
-    torch.set_rng_state(state["torch"].cpu())
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
-    elif "cuda" in state:
-        logger.warning("checkpoint holds CUDA RNG states but CUDA is not available: not restored")
 
 
 def _leaves(data: TensorDictBase | Mapping[str, Any]) -> list[tuple[str, torch.Tensor]]:
@@ -312,8 +266,8 @@ def dataset_fingerprint(
     return digest.hexdigest()
 
 
-def parameter_shapes(modules: Mapping[str, nn.Module]) -> dict[str, list[int]]:
-    """The shape of every tensor in each module's ``state_dict``, as ``{"name.key": [sizes]}``.
+def parameter_shapes(modules: Mapping[str, nn.Module | Mapping[str, Any]]) -> dict[str, list[int]]:
+    """The shape of every tensor in each module's ``state_dict`` (or in a stored one), as ``{"name.key": [sizes]}``.
 
     >>> parameter_shapes({"actor": torch.nn.Linear(3, 2)})
     {'actor.weight': [2, 3], 'actor.bias': [2]}
@@ -321,65 +275,40 @@ def parameter_shapes(modules: Mapping[str, nn.Module]) -> dict[str, list[int]]:
     return {
         f"{name}.{key}": list(value.shape)
         for name, module in modules.items()
-        for key, value in module.state_dict().items()
+        for key, value in (module.state_dict() if isinstance(module, nn.Module) else module).items()
         if isinstance(value, torch.Tensor)
     }
 
 
-def checkpoint_path(directory: str | os.PathLike, step: int) -> Path:
-    """The file name used for the checkpoint of a given step (sortable: zero-padded).
+class DatasetIdentity:
+    """A checkpoint component that records which dataset a run trains on and refuses to resume on another.
 
-    >>> checkpoint_path("ckpt", 1200).name
-    'step_0000001200.pt'
+    Saved instead of the dataset itself (which TorchRL's trainer would otherwise copy into every checkpoint):
+    its size and :func:`dataset_fingerprint` (of ``sample_rows`` evenly spaced rows, every row by default),
+    computed once.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> ident = DatasetIdentity(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))
+        >>> ident.load_state_dict(ident.state_dict())
+        >>> other = DatasetIdentity(TensorDict(observation=torch.ones(4, 2), batch_size=[4]))
+        >>> other.load_state_dict(ident.state_dict())
+        Traceback (most recent call last):
+        ...
+        torchrl_sorl.checkpoint.CheckpointMismatchError: the checkpoint was trained on another dataset: ...
     """
-    return Path(directory) / f"step_{step:010d}.pt"
 
+    def __init__(self, data: TensorDictBase, *, sample_rows: int | None = None) -> None:
+        self.identity = {"num_transitions": int(data.shape[0]),
+                         "fingerprint": dataset_fingerprint(data.exclude("index"), sample_rows=sample_rows)}
 
-def _step_files(directory: Path) -> list[tuple[int, Path]]:
-    if not directory.is_dir():
-        return []
-    found = ((_STEP_FILE.match(p.name), p) for p in directory.iterdir())
-    return sorted((int(match.group(1)), p) for match, p in found if match)
+    def state_dict(self) -> dict[str, Any]:
+        return dict(self.identity)
 
-
-def step_checkpoints(directory: str | os.PathLike) -> list[Path]:
-    """The step checkpoints in ``directory``, lowest step first (temp files of interrupted writes are ignored).
-
-    >>> import tempfile
-    >>> step_checkpoints(tempfile.mkdtemp())
-    []
-    """
-    return [p for _, p in _step_files(Path(directory))]
-
-
-def latest_checkpoint(directory: str | os.PathLike) -> Path | None:
-    """The checkpoint with the highest step in ``directory`` (temp files of interrupted writes are ignored).
-
-    >>> import tempfile
-    >>> latest_checkpoint(tempfile.mkdtemp()) is None
-    True
-    """
-    files = _step_files(Path(directory))
-    return files[-1][1] if files else None
-
-
-def rotate_checkpoints(directory: str | os.PathLike, keep_last: int) -> list[Path]:
-    """Delete all but the ``keep_last`` most recent step checkpoints, and temp files of interrupted writes.
-
-    Assumes one writer per directory. Returns the deleted paths.
-
-    >>> import tempfile
-    >>> d = tempfile.mkdtemp()
-    >>> for step in (1, 2, 3):
-    ...     _ = save_checkpoint(checkpoint_path(d, step), {"step": step})
-    >>> [p.name for p in rotate_checkpoints(d, keep_last=2)]
-    ['step_0000000001.pt']
-    """
-    if keep_last < 1:
-        raise ValueError(f"keep_last must be >= 1, got {keep_last}")
-    directory = Path(directory)
-    files = _step_files(directory)
-    doomed = [p for _, p in files[:-keep_last]] + sorted(directory.glob(_TMP_GLOB))
-    for p in doomed:
-        p.unlink(missing_ok=True)
-    return doomed
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        saved = {k: state_dict[k] for k in self.identity}
+        saved["num_transitions"] = int(saved["num_transitions"])
+        if saved != self.identity:
+            raise CheckpointMismatchError(
+                f"the checkpoint was trained on another dataset: saved {saved}, this run's dataset {self.identity}"
+            )

@@ -1,6 +1,6 @@
 """Evaluate a SORL checkpoint: the steps x best-of-N test-time scaling sweep, table and plots.
 
-    python examples/sorl/evaluate.py checkpoint=outputs/<task>/seed0/checkpoints/step_0000020000.pt
+    python examples/sorl/evaluate.py checkpoint=outputs/<task>/seed0/checkpoints/checkpoint-000000020000   # or .../checkpoints: the newest
     python examples/sorl/evaluate.py checkpoint=... sweep.num_steps=[1,2,4,8,16,32] sweep.num_samples=[1,8]
 
 Espinosa-Dice et al., arXiv 2505.22866.

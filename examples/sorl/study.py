@@ -32,6 +32,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from torchrl_sorl.checkpoint import saved_steps
 from torchrl_sorl.seeds import aggregate_seeds, write_seed_report
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -190,10 +191,13 @@ def baselines(args: argparse.Namespace) -> None:
 
 def checkpoints(args: argparse.Namespace) -> None:
     jobs, rows = [], []
+    saved = saved_steps(args.run / "checkpoints")
     for step in args.steps:
-        ckpt = args.run / "checkpoints" / f"step_{step:010d}.pt"
+        ckpt = saved.get(step)
         out = args.run / f"eval_step{step}"
-        if not (out / "scaling.csv").is_file() and not args.report_only:
+        if ckpt is None:
+            print(f"no checkpoint of step {step} in {args.run / 'checkpoints'} (it holds {sorted(saved)})")
+        elif not (out / "scaling.csv").is_file() and not args.report_only:
             command = [sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}",
                        *[g.replace("eval.sweep.", "sweep.").replace("eval.", "") for g in _grid(args.num_samples)], f"hydra.run.dir={out.resolve()}"]
             jobs.append((command, out / "evaluate.log"))

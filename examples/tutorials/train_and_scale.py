@@ -77,8 +77,11 @@ def main(argv: list[str] | None = None) -> None:
     if run.returncode != 0:
         raise RuntimeError(f"train.py failed ({run.returncode}):\n{run.stderr[-3000:]}")
     print(f"trained and swept in {time.perf_counter() - start:.0f} s; the run wrote:")
-    for path in sorted(p for p in run_dir.rglob("*") if p.is_file() and ".hydra" not in p.parts and "logs" not in p.parts):
+    skipped = {".hydra", "logs", "checkpoints"}
+    for path in sorted(p for p in run_dir.rglob("*") if p.is_file() and not skipped & set(p.parts)):
         print(f"    {path.relative_to(run_dir)}")
+    for path in sorted((run_dir / "checkpoints").glob("checkpoint-*")):  # TorchRL's format: one directory each
+        print(f"    {path.relative_to(run_dir)}/ (manifest.json + {len(list(path.glob('components/*')))} components)")
     print(f"    logs/ ({sum(1 for _ in (run_dir / 'logs').rglob('*.csv'))} CSV scalars: critic/*, actor/*, time/*)")
 
     # 3. The report. scaling.md is the table the trainer prints; scaling.csv has one row per (M, N) cell.

@@ -30,7 +30,7 @@ TINY = {  # arguments, and lines the output must contain
     "train_and_scale": (
         ["--episodes", "2", "--episode-steps", "60", "--updates", "50", "--hidden", "16", "--batch-size", "32",
          "--eval-episodes", "1", "--sweep-steps", "1", "--sweep-samples", "1,2"],
-        ["optim.gradient_steps=50", "checkpoints/step_0000000050.pt", "| M | num_samples=1 | num_samples=2 |",
+        ["optim.gradient_steps=50", "checkpoints/checkpoint-000000000050/ (manifest.json + ", "| M | num_samples=1 | num_samples=2 |",
          "best cell: M=1", "scaling_success_vs_latency.png"],
     ),
 }

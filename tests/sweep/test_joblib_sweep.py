@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from tests.trainer.configs import ROOT, SCRIPT_ENV, tiny_overrides
-from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint
+from torchrl_sorl.checkpoint import read_checkpoint, saved_steps
 from torchrl_sorl.results import write_sweep_report
 from torchrl_sorl.seeds import t_interval
 
@@ -40,14 +40,14 @@ def _kill_after_first_checkpoint(command: list[str], ckpt_dir: Path, log: Path) 
     with log.open("w") as output:
         job = subprocess.Popen(command, cwd=ROOT, env=ENV, stdout=output, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 120
-    while not (ckpt_dir.is_dir() and latest_checkpoint(ckpt_dir)):
+    while not saved_steps(ckpt_dir):
         assert job.poll() is None, f"the job ended before its first checkpoint: {log.read_text()[-3000:]}"
         assert time.monotonic() < deadline, "no checkpoint within 120 s"
         time.sleep(0.01)
     job.send_signal(signal.SIGKILL)
     assert job.wait(timeout=60) == -signal.SIGKILL
     assert not (ckpt_dir.parent / "scaling" / "scaling.csv").exists(), "the job finished before it was killed"
-    return int(latest_checkpoint(ckpt_dir).stem.removeprefix("step_"))
+    return max(saved_steps(ckpt_dir))
 
 
 def _log_span(log: Path) -> tuple[datetime.datetime, datetime.datetime]:
@@ -78,9 +78,9 @@ def test_joblib_sweep_runs_in_parallel_resumes_a_killed_job_and_aggregates(tmp_p
     assert sweep.returncode == 1 and "seed=-1: allowed: an integer >= 0" in sweep.stderr, sweep.stderr[-3000:]
     jobs = {(task, seed): sweep_dir / TASK.format(task) / f"seed{seed}" for task in (1, 2) for seed in (0, 1)}
     for (task, seed), job in jobs.items():
-        state = load_checkpoint(latest_checkpoint(job / "checkpoints"))
-        assert state["step"] == STEPS
-        resumes = [r["step"] for r in state["resumes"]]
+        state = read_checkpoint(job / "checkpoints", ["trainer_state", "run"])
+        assert state["trainer_state"]["_optim_count"] == STEPS
+        resumes = [r["step"] for r in state["run"]["resumes"]]
         assert resumes == ([step] if job == killed else []), (task, seed)  # the killed job went on from its step
         if job != killed:  # resume=true in a directory without checkpoints: a fresh start
             assert "resume=true but no checkpoint" in (job / "train.log").read_text()

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
 from torchrl_sorl.results import find_runs, published_success, write_sweep_report
 from torchrl_sorl.results.runs import expected_jobs
@@ -47,13 +48,18 @@ def _finished(sweep: Path, task: int, seed: int) -> None:
             writer.writerow([steps, samples, value, -1.0])
 
 
+def _checkpoint(directory: Path, step: int) -> None:
+    """A checkpoint of ``step`` updates, as SORLTrainer's rotation names and describes it."""
+    CheckpointRotation(directory, keep_last=1).save(Checkpoint(run={"step": step}), step=step,
+                                                   metadata={"optim_steps": step})
+
+
 @pytest.fixture
 def sweep(tmp_path) -> Path:
     root = tmp_path / "sweep"
     for task, seed in SUCCESS:
         _finished(root, task, seed)
-    (_job(root, 2, 2) / "checkpoints").mkdir()
-    (root / f"{ENV}-singletask-task2-v0" / "seed2" / "checkpoints" / "step_0000000500.pt").write_bytes(b"")
+    _checkpoint(_job(root, 2, 2) / "checkpoints", 500)
     _job(root, 1, 3)  # started, then failed: no checkpoint, no report
     multirun = {"hydra": {"sweeper": {"_target_": "hydra._internal.core_plugins.basic_sweeper.BasicSweeper",
                                       "params": {"ogbench": ENV, "task_id": "1,2", "seed": "range(4)"}},
@@ -74,8 +80,7 @@ def test_runs_are_classified_and_the_never_started_job_is_found(sweep):
 def test_a_finished_job_relaunched_for_more_updates_is_unfinished_until_it_ends(tmp_path):
     _finished(tmp_path, 1, 0)
     job = tmp_path / f"{ENV}-singletask-task1-v0" / "seed0"
-    (job / "checkpoints").mkdir()
-    (job / "checkpoints" / "step_0000000100.pt").write_bytes(b"")
+    _checkpoint(job / "checkpoints", 100)
     config = job / ".hydra" / "config.yaml"
     config.write_text(config.read_text() + "optim: {gradient_steps: 100}\n")
     assert [(r.status, r.step) for r in find_runs(tmp_path)] == [("finished", 100)]

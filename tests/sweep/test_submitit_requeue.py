@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from tests.trainer.configs import ROOT, SCRIPT_ENV, tiny_overrides
-from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint
+from torchrl_sorl.checkpoint import read_checkpoint, saved_steps
 
 pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="needs hydra-submitit-launcher (.[slurm])")
 
@@ -31,7 +31,7 @@ def _job_pid(job_dir: Path, process: subprocess.Popen, log: Path) -> int:
         assert time.monotonic() < deadline, "no checkpoint within 120 s"
         lock = job_dir / ".lock"
         owner = re.match(r"pid (\d+) ", lock.read_text()) if lock.is_file() else None
-        if owner and latest_checkpoint(job_dir / "checkpoints"):
+        if owner and saved_steps(job_dir / "checkpoints"):
             return int(owner.group(1))
         time.sleep(0.01)
 
@@ -49,9 +49,9 @@ def test_a_preempted_submitit_job_is_requeued_and_resumes_from_its_checkpoint(tm
     os.kill(_job_pid(job_dir, sweep, log), signal.SIGUSR2)  # what SLURM sends signal_delay_s before the end
     assert sweep.wait(timeout=600) == 0, log.read_text()[-3000:]
 
-    state = load_checkpoint(latest_checkpoint(job_dir / "checkpoints"))
-    assert state["step"] == STEPS and (job_dir / "scaling" / "scaling.csv").is_file()
-    (resume,) = state["resumes"]  # the requeued job went on from the checkpoint the signalled one left
+    state = read_checkpoint(job_dir / "checkpoints", ["trainer_state", "run"])
+    assert state["trainer_state"]["_optim_count"] == STEPS and (job_dir / "scaling" / "scaling.csv").is_file()
+    (resume,) = state["run"]["resumes"]  # the requeued job went on from the checkpoint the signalled one left
     assert 0 < resume["step"] < STEPS and resume["step"] % 50 == 0
     submitit_log = "".join(p.read_text() for p in (sweep_dir / ".submitit").rglob("*_log.out"))
     for line in ("this job is preempted", "Calling checkpoint method", "Requeued job"):

@@ -143,7 +143,7 @@ def test_evaluate_config_is_validated(tmp_path):
     with pytest.raises(ConfigError, match=r"sweep.num_steps=\[3\]") as err:
         validate_evaluate_config(cfg)
     cfg["sweep"]["num_steps"] = [1]
-    with pytest.raises(ConfigError, match=r"checkpoint=.*missing.pt': allowed: an existing checkpoint file") as err:
+    with pytest.raises(ConfigError, match=r"checkpoint=.*missing.pt': allowed: an existing checkpoint \(a checkpoint-") as err:
         validate_evaluate_config(cfg)
     assert "sweep" not in str(err.value)
 

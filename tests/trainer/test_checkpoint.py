@@ -1,5 +1,9 @@
+"""SORL's checkpoint format (TorchRL's :mod:`torchrl.checkpoint` + a content digest), written by SORLTrainer: what
+it holds, exact resume, refusal of damaged, foreign and other runs' checkpoints, and kills during a write."""
+
 from __future__ import annotations
 
+import json
 import os
 import random
 import subprocess
@@ -12,132 +16,113 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
+from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+from torchrl_sorl.algorithms import SORLTrainer
 from torchrl_sorl.checkpoint import (
+    DIGEST_KEY,
     CheckpointError,
     CheckpointMismatchError,
     NonFiniteLossError,
-    capture_rng_state,
     check_finite,
-    checkpoint_path,
     dataset_fingerprint,
-    latest_checkpoint,
-    load_checkpoint,
     parameter_shapes,
-    restore_rng_state,
-    rotate_checkpoints,
-    save_checkpoint,
+    read_checkpoint,
+    saved_steps,
+    verify_checkpoint,
 )
+from torchrl_sorl.data.arrays import buffer_from_tensordict
+from torchrl_sorl.trainer.run_dir import own_output_dir
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _draws() -> tuple[float, float, list[float], torch.Tensor]:
-    return random.random(), random.gauss(0, 1), np.random.rand(3).tolist(), torch.randn(4)  # noqa: NPY002
+def _data(n: int = 32) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    nxt = TensorDict(observation=torch.randn(n, 3, generator=g), reward=-torch.rand(n, 1, generator=g),
+                     done=torch.zeros(n, 1, dtype=torch.bool), terminated=torch.zeros(n, 1, dtype=torch.bool),
+                     batch_size=[n])
+    return TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
+                      next=nxt, batch_size=[n])
 
 
-def _run_state(net: nn.Module, opt: torch.optim.Optimizer, step: int) -> dict:
-    return {
-        "step": step,
-        "task": "cube-single-play-singletask-task2-v0",
-        "networks": {"net": net.state_dict()},
-        "optimizers": {"net": opt.state_dict()},
-        "rng": capture_rng_state(),
-        "config": {"lr": 1e-3, "hidden": [8, 8], "name": "tiny"},
-        "parameter_shapes": parameter_shapes({"net": net}),
-    }
-
-
-def _train(net: nn.Module, opt: torch.optim.Optimizer, steps: int) -> None:
-    for _ in range(steps):
-        x = torch.randn(16, 3)
-        noise = torch.from_numpy(np.random.normal(size=(16, 1))).float()  # noqa: NPY002
-        loss = (net(x) - x.sum(-1, keepdim=True) + noise * random.random()).pow(2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-
-def _tiny(seed: int) -> tuple[nn.Module, torch.optim.Optimizer]:
+def _trainer(directory: Path, steps: int, *, seed: int = 0, interval: int = 2) -> SORLTrainer:
     torch.manual_seed(seed)
-    net = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 1))
-    return net, torch.optim.Adam(net.parameters(), lr=1e-2)
+    loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+    loss.make_value_estimator(gamma=0.99)
+    return SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(_data(), batch_size=8),
+                       offline_steps=steps, lr=1e-2, checkpoint=Checkpoint(),
+                       checkpoint_rotation=CheckpointRotation(directory, keep_last=2), save_trainer_interval=interval)
 
 
-def test_round_trip_and_rng_restore(tmp_path):
-    net, opt = _tiny(0)
-    _train(net, opt, 3)
-    random.seed(1)
-    np.random.seed(2)  # noqa: NPY002
-    random.gauss(0, 1)  # leaves a cached gaussian in python's state
-    path = save_checkpoint(tmp_path / "c.pt", _run_state(net, opt, 3))
-    expected = _draws()
-    loaded = load_checkpoint(path)
-    assert loaded["step"] == 3 and loaded["config"] == {
-        "lr": 1e-3,
-        "hidden": [8, 8],
-        "name": "tiny",
-    }
-    for key, value in net.state_dict().items():
-        assert torch.equal(loaded["networks"]["net"][key], value)
-    restore_rng_state(loaded["rng"])
-    again = _draws()
-    assert again[:3] == expected[:3] and torch.equal(again[3], expected[3])
+def _params(trainer: SORLTrainer) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in trainer.loss_module.state_dict().items()}
 
 
-def test_exact_resume_matches_uninterrupted_run(tmp_path):
-    steps = 5
-    net, opt = _tiny(0)
-    _train(net, opt, steps)
-    save_checkpoint(checkpoint_path(tmp_path, steps), _run_state(net, opt, steps))
-    _train(net, opt, steps)
-    uninterrupted = {k: v.clone() for k, v in net.state_dict().items()}
-
-    torch.manual_seed(99)  # the resumed process starts from another RNG state
-    resumed, resumed_opt = _tiny(1)
-    state = load_checkpoint(
-        latest_checkpoint(tmp_path),
-        expected={"parameter_shapes": parameter_shapes({"net": resumed})},
-    )
-    resumed.load_state_dict(state["networks"]["net"])
-    resumed_opt.load_state_dict(state["optimizers"]["net"])
-    restore_rng_state(state["rng"])
-    _train(resumed, resumed_opt, steps)
-    for key, value in resumed.state_dict().items():
-        assert torch.equal(value, uninterrupted[key]), key
+def test_a_checkpoint_holds_the_whole_state_and_its_digest(tmp_path):
+    trainer = _trainer(tmp_path, 6)
+    trainer.train()
+    assert list(saved_steps(tmp_path)) == [4, 6]  # every 2 updates and at the end, the newest 2 kept
+    state = read_checkpoint(tmp_path)  # the newest
+    assert {"loss_module", "trainer_module.optimization_stepper", "trainer_state", "rng", "replay_buffer"} <= set(state)
+    assert state["trainer_state"]["_optim_count"] == 6
+    assert state["replay_buffer"]["num_transitions"] == 32  # the dataset's identity, not a copy of it
+    for key, value in trainer.loss_module.state_dict().items():
+        assert torch.equal(state["loss_module"][key], value), key
+    assert len(Checkpoint.manifest(saved_steps(tmp_path)[6])["metadata"][DIGEST_KEY]) == 64
 
 
-def test_mismatch_names_field_and_both_values(tmp_path):
-    net, opt = _tiny(0)
-    state = _run_state(net, opt, 0)
-    state["dataset_fingerprint"] = "aaaa"
-    path = save_checkpoint(tmp_path / "c.pt", state)
-    with pytest.raises(
-        CheckpointMismatchError,
-        match=r"task is 'cube-single-play-singletask-task2-v0' in the checkpoint but 'scene-play-singletask-task2-v0'",
-    ):
-        load_checkpoint(path, expected={"task": "scene-play-singletask-task2-v0"})
-    with pytest.raises(
-        CheckpointMismatchError, match=r"dataset_fingerprint is 'aaaa' in the checkpoint but 'bbbb'"
-    ):
-        load_checkpoint(path, expected={"dataset_fingerprint": "bbbb"})
-    wider = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 1))
-    with pytest.raises(
-        CheckpointMismatchError,
-        match=r"parameter_shapes.net.0.weight is \[8, 3\] in the checkpoint but \[16, 3\]",
-    ):
-        load_checkpoint(path, expected={"parameter_shapes": parameter_shapes({"net": wider})})
-    with pytest.raises(CheckpointMismatchError, match=r"seed is missing from the checkpoint"):
-        load_checkpoint(path, expected={"seed": 0})
-    matching = {
-        "task": state["task"],
-        "dataset_fingerprint": "aaaa",
-        "parameter_shapes": parameter_shapes({"net": net}),
-    }
-    assert load_checkpoint(path, expected=matching)["step"] == 0
+def test_resume_continues_exactly_with_every_global_generator(tmp_path):
+    """3 updates, a new process state (other seeds everywhere), restore, 3 more == 6 straight, and the draws of
+    python's, numpy's and torch's global generators after the restore are the saved ones."""
+    straight = _trainer(tmp_path / "straight", 6, interval=3)
+    straight.train()
+    first = _trainer(tmp_path / "resumed", 3, interval=3)
+    first.train()
+    draws = random.random(), np.random.rand(), torch.rand(1)  # noqa: NPY002
+    random.seed(5), np.random.seed(5), torch.manual_seed(5)  # noqa: NPY002
+    resumed = _trainer(tmp_path / "resumed", 6, seed=1, interval=3).load_from_file(tmp_path / "resumed")
+    assert resumed.completed_steps == 3
+    restored = random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
+    again = random.random(), np.random.rand(), torch.rand(1)  # noqa: NPY002
+    assert again[:2] == draws[:2] and torch.equal(again[2], draws[2])
+    random.setstate(restored[0]), np.random.set_state(restored[1]), torch.set_rng_state(restored[2])  # noqa: NPY002
+    resumed.train()
+    for key, value in _params(straight).items():
+        assert torch.equal(resumed.loss_module.state_dict()[key], value), key
 
 
-def test_pickle_with_code_is_refused(tmp_path):
+@pytest.mark.parametrize("damage", ["truncate a tensor file", "edit a tensor file", "edit the counters",
+                                    "delete a component"])
+def test_a_damaged_checkpoint_is_refused_before_anything_is_restored(tmp_path, damage):
+    _trainer(tmp_path, 4).train()
+    path = saved_steps(tmp_path)[4]
+    tensors = sorted(path.glob("components/*-loss_module/state/tensor_*.memmap"), key=lambda p: p.stat().st_size)
+    if damage == "truncate a tensor file":  # TorchRL's own reader returns whatever the short file holds
+        os.truncate(tensors[-1], tensors[-1].stat().st_size // 2)
+    elif damage == "edit a tensor file":
+        data = bytearray(tensors[-1].read_bytes())
+        data[0] ^= 0xFF
+        tensors[-1].write_bytes(bytes(data))
+    elif damage == "edit the counters":
+        (state_file,) = path.glob("components/*-trainer_state/state.json")
+        state_file.write_text(state_file.read_text().replace("4", "40"))
+    else:
+        manifest = json.loads((path / "manifest.json").read_text())
+        del manifest["components"]["rng"]
+        (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="digest"):
+        read_checkpoint(path)
+    fresh = _trainer(tmp_path / "other", 8, seed=3)
+    before = _params(fresh)
+    with pytest.raises(CheckpointError, match="digest"):
+        fresh.load_from_file(path)
+    assert fresh.completed_steps == 0
+    assert all(torch.equal(v, before[k]) for k, v in fresh.loss_module.state_dict().items())
+
+
+def test_a_foreign_file_is_refused_and_never_unpickled(tmp_path):
     marker = tmp_path / "pwned"
 
     class Exploit:
@@ -146,72 +131,61 @@ def test_pickle_with_code_is_refused(tmp_path):
 
     path = tmp_path / "evil.pt"
     torch.save({"step": 1, "payload": Exploit()}, path)
-    with pytest.raises(CheckpointError, match="weights_only"):
-        load_checkpoint(path)
-    assert not marker.exists()
-    with pytest.raises(CheckpointError, match="weights_only"):
-        save_checkpoint(tmp_path / "unsafe.pt", {"payload": Exploit()})
-    assert not (tmp_path / "unsafe.pt").exists() and not list(tmp_path.glob(".*.tmp"))
-
-
-def test_truncated_file_is_refused(tmp_path):
-    path = save_checkpoint(tmp_path / "c.pt", {"w": torch.randn(1000)})
-    data = path.read_bytes()
-    path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="truncated"):
-        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="no checkpoint at .*evil.pt: expected a torchrl.checkpoint"):
+        read_checkpoint(path)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        read_checkpoint(tmp_path)  # a directory without checkpoints
     with pytest.raises(FileNotFoundError):
-        load_checkpoint(tmp_path / "absent.pt")
+        read_checkpoint(tmp_path / "absent")
+    assert not marker.exists()
 
 
-@pytest.mark.parametrize("die_in", ["torch.save", "os.fsync", "os.replace"])
+def test_mismatch_names_field_and_both_values():
+    net = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 1))
+    record = {"task": "cube-single-play-singletask-task2-v0", "dataset_fingerprint": "aaaa",
+              "parameter_shapes": parameter_shapes({"net": net})}
+    with pytest.raises(CheckpointMismatchError, match=r"task is 'cube-single-play-singletask-task2-v0' in the "
+                                                      r"checkpoint but 'scene-play-singletask-task2-v0'"):
+        verify_checkpoint(record, {"task": "scene-play-singletask-task2-v0"})
+    with pytest.raises(CheckpointMismatchError, match=r"dataset_fingerprint is 'aaaa' in the checkpoint but 'bbbb'"):
+        verify_checkpoint(record, {"dataset_fingerprint": "bbbb"})
+    wider = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 1))
+    with pytest.raises(CheckpointMismatchError,
+                       match=r"parameter_shapes.net.0.weight is \[8, 3\] in the checkpoint but \[16, 3\]"):
+        verify_checkpoint(record, {"parameter_shapes": parameter_shapes({"net": wider})})
+    with pytest.raises(CheckpointMismatchError, match=r"seed is missing from the checkpoint"):
+        verify_checkpoint(record, {"seed": 0})
+    verify_checkpoint(record, dict(record))
+    assert parameter_shapes({"net": net.state_dict()}) == parameter_shapes({"net": net})
+
+
+@pytest.mark.parametrize("die_in", ["a component", "the publishing rename"])
 def test_kill_during_write_keeps_previous_checkpoint(tmp_path, die_in):
-    """A process killed (os._exit: no cleanup, no flush) at each stage of a write leaves the old file intact."""
+    """A process killed (os._exit: no cleanup) while TorchRL writes a checkpoint leaves the previous one intact; the
+    next run in that directory removes the interrupted write's staging directory."""
     script = textwrap.dedent(
         f"""
         import os, torch
-        from torchrl_sorl.checkpoint import checkpoint_path, save_checkpoint
-        d = {str(tmp_path)!r}
-        save_checkpoint(checkpoint_path(d, 1), {{"step": 1, "w": torch.ones(3)}})
-        if {die_in!r} == "torch.save":
-            real_save = torch.save
-            def dying_save(obj, f, *a, **k):
-                f.write(b"PK\\x03\\x04 half a checkpoint")
-                os._exit(9)
-            torch.save = dying_save
-        elif {die_in!r} == "os.fsync":
-            os.fsync = lambda fd: os._exit(9)
+        from torchrl.checkpoint import Checkpoint, CheckpointRotation, StateDictCheckpointAdapter
+        rotation, net = CheckpointRotation({str(tmp_path / "checkpoints")!r}, keep_last=2), torch.nn.Linear(2, 2)
+        rotation.save(Checkpoint(net=net), step=1, metadata={{"optim_steps": 1}})
+        if {die_in!r} == "a component":
+            StateDictCheckpointAdapter.save = lambda *args, **kwargs: os._exit(9)
         else:
             os.replace = lambda src, dst: os._exit(9)
-        save_checkpoint(checkpoint_path(d, 1), {{"step": 2, "w": torch.zeros(3)}})
+        with torch.no_grad():
+            net.weight.zero_()
+        rotation.save(Checkpoint(net=net), step=2, metadata={{"optim_steps": 2}})
         """
     )
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.run(
-        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120
-    )
+    proc = subprocess.run([sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": str(REPO)},
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 9, proc.stderr
-    assert list(tmp_path.glob(".*.tmp")), "the interrupted write should have left its temp file"
-    assert latest_checkpoint(tmp_path) == checkpoint_path(tmp_path, 1)
-    state = load_checkpoint(checkpoint_path(tmp_path, 1))
-    assert state["step"] == 1 and torch.equal(state["w"], torch.ones(3))
-    assert rotate_checkpoints(tmp_path, keep_last=1) and not list(tmp_path.glob(".*.tmp"))
-
-
-def test_latest_and_rotation(tmp_path):
-    assert latest_checkpoint(tmp_path / "missing") is None
-    for step in (5, 10, 100, 20):
-        save_checkpoint(checkpoint_path(tmp_path, step), {"step": step})
-    (tmp_path / "notes.txt").write_text("not a checkpoint")
-    assert latest_checkpoint(tmp_path) == checkpoint_path(tmp_path, 100)
-    removed = rotate_checkpoints(tmp_path, keep_last=2)
-    assert sorted(p.name for p in removed) == [checkpoint_path(tmp_path, s).name for s in (5, 10)]
-    assert sorted(p.name for p in tmp_path.glob("step_*.pt")) == [
-        checkpoint_path(tmp_path, s).name for s in (20, 100)
-    ]
-    assert (tmp_path / "notes.txt").exists()
-    with pytest.raises(ValueError):
-        rotate_checkpoints(tmp_path, keep_last=0)
+    assert list((tmp_path / "checkpoints").glob(".checkpoint-*")), "the interrupted write should have left its stage"
+    assert list(saved_steps(tmp_path / "checkpoints")) == [1]
+    assert read_checkpoint(tmp_path / "checkpoints", ["net"])["net"]["weight"].abs().sum() > 0
+    with own_output_dir(tmp_path, resume=True, overwrite=False):
+        assert not list((tmp_path / "checkpoints").glob(".checkpoint-*"))
 
 
 def test_dataset_fingerprint():
@@ -239,57 +213,6 @@ def test_dataset_fingerprint():
     assert dataset_fingerprint(changed, sample_rows=6) == sampled
     changed["observation"][0, 0] += 1.0
     assert dataset_fingerprint(changed, sample_rows=6) != sampled
-
-
-def _td3bc(seed: int):
-    from torchrl.data import Bounded
-    from torchrl.modules import MLP, Actor, ValueOperator
-    from torchrl.objectives import SoftUpdate, TD3BCLoss
-
-    torch.manual_seed(seed)
-    spec = Bounded(-1, 1, (2,))
-    actor = Actor(MLP(in_features=3, out_features=2, num_cells=[8]), spec=spec)
-    qvalue = ValueOperator(
-        MLP(in_features=5, out_features=1, num_cells=[8]), in_keys=["observation", "action"]
-    )
-    loss = TD3BCLoss(actor, qvalue, action_spec=spec)
-    # Built eagerly: a lazily built estimator adds a buffer (gamma) to the state_dict at the first forward.
-    loss.make_value_estimator(gamma=0.99)
-    SoftUpdate(loss, tau=0.005)
-    return loss, torch.optim.Adam(loss.parameters(), lr=1e-3)
-
-
-def test_torchrl_loss_module_state_is_weights_only_safe(tmp_path):
-    loss, opt = _td3bc(0)
-    batch = TensorDict(
-        {
-            "observation": torch.randn(4, 3),
-            "action": torch.rand(4, 2) * 2 - 1,
-            "next": {
-                "observation": torch.randn(4, 3),
-                "reward": torch.randn(4, 1),
-                "done": torch.zeros(4, 1, dtype=torch.bool),
-                "terminated": torch.zeros(4, 1, dtype=torch.bool),
-            },
-        },
-        [4],
-    )
-    out = loss(batch)
-    opt.zero_grad()
-    (out["loss_actor"] + out["loss_qvalue"]).backward()
-    opt.step()
-    shapes = parameter_shapes({"loss": loss})
-    assert shapes["loss.actor_network_params.module.0.weight"] == [8, 3]
-    path = save_checkpoint(
-        tmp_path / "c.pt",
-        {"loss": loss.state_dict(), "opt": opt.state_dict(), "parameter_shapes": shapes},
-    )
-    fresh, fresh_opt = _td3bc(1)
-    state = load_checkpoint(path, expected={"parameter_shapes": parameter_shapes({"loss": fresh})})
-    fresh.load_state_dict(state["loss"])
-    fresh_opt.load_state_dict(state["opt"])
-    for key, value in loss.state_dict().items():
-        assert torch.equal(fresh.state_dict()[key], value), key
 
 
 def test_check_finite_names_term_and_step():

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.trainer.configs import CONF, ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
-from torchrl_sorl.checkpoint import CheckpointMismatchError, latest_checkpoint, load_checkpoint
+from torchrl_sorl.checkpoint import CheckpointMismatchError, read_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 from torchrl_sorl.trainer.loop import train
 
@@ -58,9 +58,10 @@ def test_fql_run_evaluates_the_one_step_policy_and_its_best_of_n(data_dir, tmp_p
     assert [(r["num_steps"], r["num_samples"], r["alpha"]) for r in summary["sweep"]] == [(1, 1, 10.0), (1, 2, 10.0)]
     assert {"validation/flow/loss", "validation/actor/distillation_loss", "validation/critic/loss"} <= set(
         summary["validation"])
-    state = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
-    assert state["step"] == 12 and set(state["optimizers"]) == {"optimizer"}
-    assert any(key.startswith("flow_policy_params") for key in state["loss"])
+    state = read_checkpoint(tmp_path / "checkpoints")
+    assert state["trainer_state"]["_optim_count"] == 12
+    assert set(state["trainer_module.optimization_stepper"]["optimizers"]) == {"optimizer"}
+    assert any(key.startswith("flow_policy_params") for key in state["loss_module"])
 
 
 @pytest.mark.parametrize("optimizer", ["reference", "separate"])
@@ -71,11 +72,11 @@ def test_fql_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path, 
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16, loss="fql") + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8, loss="fql") + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=16, loss="fql") + overrides + ["resume=true"]))
-    a = load_checkpoint(latest_checkpoint(straight / "checkpoints"))
-    b = load_checkpoint(latest_checkpoint(resumed / "checkpoints"))
-    assert a["step"] == b["step"] == 16 and a["loss"].keys() == b["loss"].keys()
-    for key in a["loss"]:
-        assert torch.equal(a["loss"][key], b["loss"][key]), key
+    a, b = read_checkpoint(straight / "checkpoints"), read_checkpoint(resumed / "checkpoints")
+    assert a["trainer_state"]["_optim_count"] == b["trainer_state"]["_optim_count"] == 16
+    assert a["loss_module"].keys() == b["loss_module"].keys()
+    for key in a["loss_module"]:
+        assert torch.equal(a["loss_module"][key], b["loss_module"][key]), key
 
 
 def test_resume_refuses_to_switch_the_loss(data_dir, tmp_path):
@@ -92,7 +93,7 @@ def test_fql_checkpoint_is_evaluated_by_the_script_and_m_other_than_1_is_refused
                          capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "FQL on pointmaze-medium-navigate-singletask-task3-v0" in run.stdout
-    checkpoint = latest_checkpoint(out / "checkpoints")
+    checkpoint = out / "checkpoints"  # its newest
     evaluate = [sys.executable, str(ROOT / "examples/sorl/evaluate.py"), f"checkpoint={checkpoint}",
                 f"output_dir={tmp_path / 'eval'}", f"hydra.run.dir={tmp_path / 'eval'}", "num_envs=1",
                 "sweep.num_samples=[1,3]", "sweep.num_episodes=1"]

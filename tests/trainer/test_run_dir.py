@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.trainer.configs import ROOT, compose_cfg, tiny_overrides
-from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint, step_checkpoints
+from torchrl_sorl.checkpoint import read_checkpoint, saved_steps
 from torchrl_sorl.trainer.config_schema import ConfigError
 from torchrl_sorl.trainer.loop import train
 from torchrl_sorl.trainer.resume import ResumeError
@@ -29,18 +29,18 @@ def run(data_dir: Path, out_dir: Path, steps: int, *extra: str) -> dict:
 
 
 def _snapshot(directory: Path) -> dict[str, int]:
-    return {p.name: p.stat().st_mtime_ns for p in step_checkpoints(directory)}
+    return {p.name: (p / "manifest.json").stat().st_mtime_ns for p in saved_steps(directory).values()}
 
 
 def test_a_fresh_run_refuses_a_directory_with_another_runs_checkpoints(data_dir, tmp_path):
     run(data_dir, tmp_path, 8)
     before = _snapshot(tmp_path / "checkpoints")
-    assert list(before) == ["step_0000000004.pt", "step_0000000008.pt"]
-    with pytest.raises(OutputDirectoryError, match="holds 2 checkpoint.*latest: step_0000000008.pt.*resume=true"):
+    assert list(before) == ["checkpoint-000000000004", "checkpoint-000000000008"]
+    with pytest.raises(OutputDirectoryError, match="holds 2 checkpoint.*latest: checkpoint-000000000008.*resume=true"):
         run(data_dir, tmp_path, 4)
     assert _snapshot(tmp_path / "checkpoints") == before  # nothing deleted, nothing written
     run(data_dir, tmp_path, 4, "overwrite=true")
-    assert list(_snapshot(tmp_path / "checkpoints")) == ["step_0000000004.pt"]
+    assert list(_snapshot(tmp_path / "checkpoints")) == ["checkpoint-000000000004"]
 
 
 def test_an_uncreatable_checkpoint_directory_fails_before_any_data_is_made(tmp_path):
@@ -72,13 +72,14 @@ def test_resume_applies_and_records_changed_settings(data_dir, tmp_path, caplog)
     run(data_dir, tmp_path, 4, "optim.lr=1e-3")
     with caplog.at_level(logging.INFO, logger="torchrl_sorl.trainer.resume"):
         run(data_dir, tmp_path, 8, "resume=true", "optim.lr=1e-2", "loss.discount=0.9")
-    state = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))
-    assert state["step"] == 8
-    groups = [g for opt in state["optimizers"].values() for g in opt["param_groups"]]
+    state = read_checkpoint(tmp_path / "checkpoints")
+    assert state["trainer_state"]["_optim_count"] == 8
+    optimizers = state["trainer_module.optimization_stepper"]["optimizers"]
+    groups = [g for opt in optimizers.values() for g in opt["param_groups"]]
     assert groups and all(g["lr"] == 1e-2 for g in groups)  # not the checkpoint's 1e-3
-    assert float(state["loss"]["_value_estimator.gamma"]) == pytest.approx(0.9)
-    assert state["resumes"] == [{
-        "step": 4, "checkpoint": "step_0000000004.pt",
+    assert float(state["loss_module"]["_value_estimator.gamma"]) == pytest.approx(0.9)
+    assert state["run"]["resumes"] == [{
+        "step": 4, "checkpoint": "checkpoint-000000000004",
         "changes": {"loss.discount": [0.99, 0.9], "optim.gradient_steps": [4, 8], "optim.lr": [1e-3, 1e-2]},
     }]
     assert "resume: optim.lr changed from 0.001 to 0.01: the optimisers' learning rate is set" in caplog.text

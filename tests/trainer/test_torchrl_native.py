@@ -187,6 +187,20 @@ def _loss_params(checkpoint: Path) -> dict:
     return Checkpoint.read_component(checkpoint, "loss_module")
 
 
+def _evaluated(checkpoints: Path, out: Path, **sweep: list[int]) -> list[dict]:
+    """``examples/sorl/evaluate.py``'s run on this script's newest checkpoint (the networks rebuilt from its saved
+    config, shapes checked, weights loaded strictly)."""
+    from tests.trainer.configs import compose_cfg
+    from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
+
+    grid = [f"sweep.{key}=[{','.join(map(str, values))}]" for key, values in sweep.items()]
+    cfg = compose_cfg([f"checkpoint={checkpoints}", f"output_dir={out}", "num_envs=1", "sweep.num_episodes=1", *grid],
+                      config_name="evaluate")
+    rows, report = evaluate_checkpoint(cfg)
+    assert report["csv"].is_file()
+    return rows
+
+
 def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     """The ten-line script runs 4 updates; resuming its checkpoints to 8 == 8 updates straight (bit-identical)."""
     data, resumed, straight = tmp_path / "data", tmp_path / "resumed", tmp_path / "straight"
@@ -207,6 +221,8 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     assert expected.keys() == found.keys()
     for key in expected:
         assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+    rows = _evaluated(resumed / "checkpoints", tmp_path / "eval", num_steps=[1, 2], num_samples=[1, 2])
+    assert sorted((r["num_steps"], r["num_samples"]) for r in rows) == [(1, 1), (1, 2), (2, 1), (2, 2)]
 
 
 # TorchRL 0.15's own FQLTrainer warns at construction (its base class names SACTrainer as experimental, its
@@ -260,6 +276,8 @@ def test_fql_script_trains_evaluates_and_its_run_resumes_exactly(tmp_path):
     assert expected.keys() == found.keys()
     for key in expected:
         assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+    rows = _evaluated(resumed / "checkpoints", tmp_path / "eval", num_steps=[1], num_samples=[1, 2])
+    assert sorted((r["num_steps"], r["num_samples"], r["alpha"]) for r in rows) == [(1, 1, 10.0), (1, 2, 10.0)]
 
 
 def test_resume_on_another_dataset_is_refused(tmp_path):

@@ -10,12 +10,7 @@ import pytest
 import torch
 
 from tests.trainer.configs import CONF, ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
-from torchrl_sorl.checkpoint import (
-    CheckpointMismatchError,
-    NonFiniteLossError,
-    latest_checkpoint,
-    load_checkpoint,
-)
+from torchrl_sorl.checkpoint import CheckpointMismatchError, NonFiniteLossError, read_checkpoint, saved_steps
 from torchrl_sorl.trainer.loop import train
 
 ENVIRONMENTS = sorted(p.stem for p in (CONF / "ogbench").glob("*.yaml") if p.stem != "default")
@@ -59,10 +54,11 @@ def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_
     summary = train(compose_cfg(tiny_overrides(data_dir, tmp_path) + ["eval.video=true", "eval.video_max_steps=5"]))
     assert summary["video"].is_file() and summary["video"].suffix == ".gif"
     assert summary["step"] == 12
-    checkpoints = sorted((tmp_path / "checkpoints").glob("step_*.pt"))
-    assert [p.name for p in checkpoints] == ["step_0000000008.pt", "step_0000000012.pt"]  # keep_last=2
-    state = load_checkpoint(checkpoints[-1])
-    assert state["step"] == 12 and state["task"] == "pointmaze-medium-navigate-singletask-task3-v0"
+    checkpoints = saved_steps(tmp_path / "checkpoints")
+    assert list(checkpoints) == [8, 12]  # keep_last=2
+    state = read_checkpoint(checkpoints[12], ["run", "trainer_state", "config"])
+    assert state["trainer_state"]["_optim_count"] == 12
+    assert state["run"]["task"] == state["config"]["task"]["name"] == "pointmaze-medium-navigate-singletask-task3-v0"
     for m in (1, 2, 4, 8):
         assert 0.0 <= summary["eval"][f"eval/M{m}/success_rate"] <= 1.0
     assert len(summary["sweep"]) == 4
@@ -73,8 +69,8 @@ def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_
     assert {"critic_loss", "actor_loss_q", "time_updates_per_s"} <= names or any("critic" in n for n in names)
 
 
-def _params(path: Path) -> dict[str, torch.Tensor]:
-    return load_checkpoint(path)["loss"]
+def _params(directory: Path) -> dict[str, torch.Tensor]:
+    return read_checkpoint(directory, ["loss_module"])["loss_module"]
 
 
 def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
@@ -83,8 +79,8 @@ def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=16) + overrides + ["resume=true"]))
-    a, b = _params(latest_checkpoint(straight / "checkpoints")), _params(latest_checkpoint(resumed / "checkpoints"))
-    assert latest_checkpoint(straight / "checkpoints").name == "step_0000000016.pt"
+    a, b = _params(straight / "checkpoints"), _params(resumed / "checkpoints")
+    assert max(saved_steps(straight / "checkpoints")) == max(saved_steps(resumed / "checkpoints")) == 16
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
@@ -105,10 +101,9 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_
     ]
     with pytest.raises(NonFiniteLossError, match=r"non-finite loss at step 9: .*actor/loss"):
         train(compose_cfg(exploding))
-    last = latest_checkpoint(tmp_path / "checkpoints")
-    state = load_checkpoint(last)
-    assert state["step"] == 8
-    assert all(torch.isfinite(v).all() for v in state["loss"].values() if v.is_floating_point())
+    assert max(saved_steps(tmp_path / "checkpoints")) == 8
+    params = _params(tmp_path / "checkpoints")
+    assert all(torch.isfinite(v).all() for v in params.values() if v.is_floating_point())
 
 
 def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
@@ -120,7 +115,7 @@ def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
     )
     assert train_run.returncode == 0, train_run.stderr[-3000:]
     assert "success" in train_run.stdout
-    checkpoint = latest_checkpoint(out / "checkpoints")
+    checkpoint = out / "checkpoints"  # its newest
     evaluate_run = subprocess.run(
         [
             sys.executable, str(ROOT / "examples/sorl/evaluate.py"), f"checkpoint={checkpoint}",

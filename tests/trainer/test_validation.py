@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.trainer.configs import compose_cfg, tiny_overrides
-from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint
+from torchrl_sorl.checkpoint import read_checkpoint
 from torchrl_sorl.trainer.loop import train
 
 QUIET = ["eval.sweep.enabled=false", "eval.final=false"]
@@ -22,7 +22,7 @@ def data_dir(tmp_path_factory) -> Path:
 
 
 def _final_params(out_dir: Path) -> dict[str, torch.Tensor]:
-    return load_checkpoint(latest_checkpoint(out_dir / "checkpoints"))["loss"]
+    return read_checkpoint(out_dir / "checkpoints", ["loss_module"])["loss_module"]
 
 
 def test_validation_losses_are_logged_and_leave_training_unchanged(data_dir, tmp_path):

@@ -20,19 +20,19 @@ from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.collectors import BaseCollector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.offline_to_online import OfflineToOnlineReplayBuffer
+from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer
 from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
-from torchrl.trainers.trainers import TargetNetUpdaterHook
 from tqdm import tqdm
 
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
-from torchrl_sorl.checkpoint import CheckpointMismatchError, dataset_fingerprint
+from torchrl_sorl.checkpoint import DIGEST_KEY, DatasetIdentity, content_digest, read_checkpoint, resolve_checkpoint
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["DatasetIdentity", "SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
+__all__ = ["SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
 
 _ADAM_DEFAULTS = {"weight_decay": 0.0, "amsgrad": False, "maximize": False, "decoupled_weight_decay": False}
 
@@ -106,39 +106,21 @@ def online_replay_buffer(
     return union
 
 
-class DatasetIdentity:
-    """A checkpoint component that records which dataset a run trains on and refuses to resume on another.
+class _TargetsUpdatedInTheStep(SoftUpdate):
+    """The target updater SORLTrainer gives TorchRL's trainer (which requires one and steps it after each
+    update): stepping it does nothing, because the updater (``SORLUpdater``, ``FQLUpdater``) updates both targets
+    inside its own step, towards the pre-step parameters in the reference mode, which a post-update hook cannot see."""
 
-    Saved instead of the dataset itself (which TorchRL's trainer would otherwise copy into every checkpoint):
-    its size and :func:`~torchrl_sorl.checkpoint.dataset_fingerprint` (of ``sample_rows`` evenly spaced rows,
-    every row by default), computed once.
+    def step(self) -> None:
+        """Nothing: the update step has already updated the targets."""
 
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> ident = DatasetIdentity(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))
-        >>> ident.load_state_dict(ident.state_dict())
-        >>> other = DatasetIdentity(TensorDict(observation=torch.ones(4, 2), batch_size=[4]))
-        >>> other.load_state_dict(ident.state_dict())
-        Traceback (most recent call last):
-        ...
-        torchrl_sorl.checkpoint.CheckpointMismatchError: the checkpoint was trained on another dataset: ...
-    """
 
-    def __init__(self, data: TensorDictBase, *, sample_rows: int | None = None) -> None:
-        self.identity = {"num_transitions": int(data.shape[0]),
-                         "fingerprint": dataset_fingerprint(data.exclude("index"), sample_rows=sample_rows)}
-
-    def state_dict(self) -> dict[str, Any]:
-        return dict(self.identity)
-
-    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        saved = {k: state_dict[k] for k in self.identity}
-        saved["num_transitions"] = int(saved["num_transitions"])
-        if saved != self.identity:
-            raise CheckpointMismatchError(
-                f"the checkpoint was trained on another dataset: saved {saved}, this run's dataset {self.identity}"
-            )
+def _with_digest(metadata: Callable[[Trainer], Mapping[str, Any]] | None) -> Callable[[Trainer], dict[str, Any]]:
+    """``metadata`` plus the digest of the components about to be saved (TorchRL computes the metadata first)."""
+    def with_digest(trainer: Trainer) -> dict[str, Any]:
+        return {**(metadata(trainer) if metadata is not None else {}),
+                DIGEST_KEY: content_digest(trainer.checkpoint.components)}
+    return with_digest
 
 
 def _check_prebuilt_updater(updater: SORLUpdater, loss_module: SORLLoss, **arguments: Any) -> None:
@@ -160,15 +142,17 @@ class SORLTrainer(OfflineToOnlineTrainer):
     is SORL's (:class:`SORLOptimizationStepper` over :class:`~torchrl_sorl.trainer.SORLUpdater`): critic step,
     actor step, then both target updates, with ``optimizer_mode`` ``"separate"`` (one Adam per network) or
     ``"reference"`` (the authors' joint Adam; exact with ``SORLLoss(detach_next_action=False)``). The updater
-    owns the target updates, so the target hook of TorchRL's base trainer is not registered.
+    owns the target updates, so the target updater TorchRL's base trainer steps after each update is a no-op.
 
     ``collector`` (a :class:`~torchrl.collectors.BaseCollector` or a factory, created after the offline phase)
     acts with ``loss_module.actor_network`` for ``total_frames`` online frames; ``replay_buffer`` then should
     have room for them (:func:`online_replay_buffer`). Checkpoints (``checkpoint`` + ``checkpoint_rotation``,
-    :mod:`torchrl.checkpoint`) hold the loss, the optimiser state, the counters, the online replay and the
-    global RNG, and the dataset's identity (:class:`DatasetIdentity`: a run does not resume on another dataset;
-    an offline-only run does not copy the dataset into its checkpoints);
-    :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` resumes from them.
+    :mod:`torchrl.checkpoint`, the one format of both entry scripts) hold the loss, the optimiser state, the
+    counters, the online replay and the global RNG, the dataset's identity
+    (:class:`~torchrl_sorl.checkpoint.DatasetIdentity`: a run does not resume on another dataset; an offline-only
+    run does not copy the dataset into its checkpoints) and, in the manifest, a digest of their content
+    (:func:`~torchrl_sorl.checkpoint.content_digest`), which :meth:`load_from_file` checks before restoring
+    anything; :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` resumes from them.
 
     Args:
         loss_module (SORLLoss): actor, critic ensemble and their targets.
@@ -190,9 +174,6 @@ class SORLTrainer(OfflineToOnlineTrainer):
             updater with the same interface (``step(batch) -> metrics``, ``target_updater``, ``state_dict``) works:
             ``examples/sorl/train.py loss=fql`` passes TorchRL's ``FQLLoss`` with a
             :class:`~torchrl_sorl.baselines.FQLUpdater`.
-        start_step (int): updates already made, e.g. restored from one of our checkpoints (``examples/sorl/train.py
-            resume=true``): training goes on from there to ``offline_steps``. TorchRL's trainer has no public
-            setter for its update count (its own ``load_state_dict`` restores it); this is the one place that sets it.
         stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
         enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase). Off by
             default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
@@ -234,7 +215,6 @@ class SORLTrainer(OfflineToOnlineTrainer):
         fused: bool | Literal["auto"] = "auto",
         precision: Literal["fp32", "bf16"] = "fp32",
         updater: SORLUpdater | None = None,
-        start_step: int = 0,
         stop_on_nonfinite: bool = True,
         collector: BaseCollector | Callable[[], BaseCollector] | None = None,
         total_frames: int = 0,
@@ -272,6 +252,8 @@ class SORLTrainer(OfflineToOnlineTrainer):
             offline_only = total_frames == 0 and not isinstance(replay_buffer, OfflineToOnlineReplayBuffer)
             offline = getattr(replay_buffer, "offline_buffer", replay_buffer)
             checkpoint.register("replay_buffer" if offline_only else "dataset", DatasetIdentity(offline[:]))
+        if checkpoint_rotation is not None:  # TorchRL takes manifest metadata from rotated checkpoints only
+            checkpoint_metadata = _with_digest(checkpoint_metadata)
         with warnings.catch_warnings():
             # the base class is TorchRL's SACTrainer, whose prototype notice names SAC; this class's note says it
             warnings.filterwarnings("ignore", message="SACTrainer is an experimental", category=UserWarning)
@@ -279,7 +261,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 loss_module=loss_module,
                 replay_buffer=replay_buffer,
                 offline_steps=offline_steps,
-                target_net_updater=updater.target_updater,
+                target_net_updater=_TargetsUpdatedInTheStep(loss_module, eps=float(updater.target_updater.eps)),
                 collector=collector,
                 total_frames=total_frames,
                 optim_steps_per_batch=optim_steps_per_batch,
@@ -302,15 +284,8 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 auto_log_optim_steps=False,
                 episode_reward_key="episode_reward",  # TorchRL's RewardSum default, as env=ogbench writes it
             )
-        # SORLUpdater performs both target updates inside the step (see SORLOptimizationStepper)
-        self._post_optim_ops = [
-            (op, kwargs) for op, kwargs in self._post_optim_ops
-            if not isinstance(getattr(op, "__wrapped__", op), TargetNetUpdaterHook)
-        ]
         self.updater = updater
-        if start_step < 0:
-            raise ValueError(f"start_step must be >= 0, got {start_step}.")
-        self._optim_count = int(start_step)  # TorchRL's update counter (completed_steps)
+        self._saved_step: int | None = None  # the update count the newest checkpoint holds (ours, not TorchRL's)
         self._last_update_log: int | None = None  # the update count at the last log (set at the first update)
         self._log_clock = time.perf_counter()
         self._updates_bar = None
@@ -325,6 +300,25 @@ class SORLTrainer(OfflineToOnlineTrainer):
         (:func:`interrupts_kept`)."""
         with interrupts_kept():
             return super().train()
+
+    def load_from_file(self, file: str | pathlib.Path, **kwargs: Any) -> SORLTrainer:
+        """TorchRL's restore (``file``: a checkpoint or a checkpoint directory, its newest), after checking the
+        checkpoint's content against the digest in its manifest (:func:`~torchrl_sorl.checkpoint.read_checkpoint`):
+        a truncated or edited checkpoint is refused before anything is restored."""
+        path = resolve_checkpoint(file)
+        read_checkpoint(path)
+        super().load_from_file(path, **kwargs)
+        self._saved_step = self.completed_steps
+        return self
+
+    def save_trainer(self, force_save: bool = False) -> None:
+        """TorchRL's save; a forced save of the update count the newest checkpoint already holds is skipped (a
+        finished run resumed to evaluate does not rewrite its checkpoint)."""
+        if force_save and self.completed_steps == self._saved_step:
+            return
+        super().save_trainer(force_save=force_save)
+        if force_save:
+            self._saved_step = self.completed_steps
 
     def record_update(self, step: int, losses: TensorDictBase) -> None:
         """Log the update metrics and ``time/updates_per_s`` at every multiple of ``log_interval`` updates and at

@@ -18,7 +18,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from torchrl_sorl.checkpoint import latest_checkpoint
+from torchrl_sorl.checkpoint import saved_steps
 
 __all__ = ["FAILED", "FINISHED", "MISSING", "UNFINISHED", "Run", "expected_jobs", "find_runs"]
 
@@ -104,12 +104,12 @@ def expected_jobs(multirun_yaml: str | Path) -> list[tuple[str, ...]]:
 def _job(directory: Path) -> Run:
     config = OmegaConf.load(directory / ".hydra" / "config.yaml")
     overrides = tuple(OmegaConf.load(directory / ".hydra" / "overrides.yaml"))
-    latest = latest_checkpoint(directory / "checkpoints")
-    step = None if latest is None else int(latest.stem.removeprefix("step_"))
+    steps = saved_steps(directory / "checkpoints")
+    step = max(steps) if steps else None
     total = OmegaConf.select(config, "optim.gradient_steps", default=None)
     if (directory / SCALING_CSV).is_file() and (step is None or total is None or step == total):
         return Run(overrides, FINISHED, directory, config, step=step)
-    return Run(overrides, FAILED if latest is None else UNFINISHED, directory, config, step=step)
+    return Run(overrides, FAILED if step is None else UNFINISHED, directory, config, step=step)
 
 
 def find_runs(sweep_dir: str | Path) -> list[Run]:

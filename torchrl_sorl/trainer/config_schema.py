@@ -340,7 +340,7 @@ class TrainSettings:
 class EvaluateSettings:
     """``examples/sorl/evaluate.py``'s config (``conf/evaluate.yaml``)."""
 
-    checkpoint: str = setting(MISSING, STRING, "a step_*.pt checkpoint")
+    checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>) or a run's checkpoints directory (its newest)")
     seed: int = setting(0, integer(0), "the sweep's seed")
     device: str = setting("cpu", STRING, "a torch device")
     output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "where the report goes")
@@ -556,8 +556,9 @@ def validate_evaluate_config(cfg: Mapping[str, Any]) -> None:
     if problems:
         _raise(problems, "evaluation")
     problems = [p for p in [_device_problem(cfg["device"])] if p]
-    if not Path(cfg["checkpoint"]).expanduser().is_file():
-        problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint file (step_*.pt)")
+    if not Path(cfg["checkpoint"]).expanduser().is_dir():
+        problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint (a checkpoint-<step> "
+                        "directory) or a run's checkpoints directory")
     problems += _output_problems("output_dir", Path(cfg["output_dir"]), [])
     _raise(problems, "evaluation")
 

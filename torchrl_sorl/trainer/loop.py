@@ -11,27 +11,20 @@ directory, checkpoints with identity checks and exact resume, the M x N sweep. E
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+import random
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.objectives.common import LossModule
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
-from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
 from torchrl_sorl.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.algorithms import SORLEvaluationHook, SORLTrainer, SORLValidationHook
-from torchrl_sorl.checkpoint import (
-    CheckpointError,
-    CheckpointMismatchError,
-    capture_rng_state,
-    checkpoint_path,
-    dataset_fingerprint,
-    parameter_shapes,
-    rotate_checkpoints,
-    save_checkpoint,
-)
+from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError, dataset_fingerprint, parameter_shapes
 from torchrl_sorl.evaluation import make_ogbench_env, record_video
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
@@ -41,7 +34,7 @@ from torchrl_sorl.trainer.builders import (
     load_validation_dataset,
 )
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
-from torchrl_sorl.trainer.methods import build_method_loss, build_updater, method_name, sweep_extra
+from torchrl_sorl.trainer.methods import build_method_loss, build_updater, method_name, method_of, sweep_extra
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
@@ -73,28 +66,6 @@ def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
     return get_logger(backend, logger_name=str(out_dir / "logs"), experiment_name=exp_name, **kwargs)
 
 
-def _state(step: int, loss: LossModule, updater: Any, cfg: Mapping, record: Mapping) -> dict[str, Any]:
-    return {"step": step, "loss": loss.state_dict(), "optimizers": updater.state_dict(), "rng": capture_rng_state(),
-            "config": dict(cfg), **record}
-
-
-class _CheckpointHook(TrainerHookBase):
-    """Save ``state(step)`` atomically every ``interval`` updates and at ``final_step``, keeping ``keep_last``."""
-
-    def __init__(self, directory: Path, state: Callable[[int], dict[str, Any]], *, interval: int, keep_last: int,
-                 final_step: int) -> None:
-        self.directory, self.state = directory, state
-        self.interval, self.keep_last, self.final_step = interval, keep_last, final_step
-
-    def __call__(self, step: int, losses: Any = None) -> None:
-        if step == self.final_step or (self.interval > 0 and step % self.interval == 0):
-            save_checkpoint(checkpoint_path(self.directory, step), self.state(step))
-            rotate_checkpoints(self.directory, self.keep_last)
-
-    def register(self, trainer: Trainer, name: str = "run_checkpoint") -> None:
-        trainer.register_op("post_optim_complete_log", self)
-
-
 def _eval_settings(cfg_eval: Mapping[str, Any]) -> dict[str, Any]:
     return {"num_steps": [int(m) for m in as_list(cfg_eval["num_steps"])], "num_samples": int(cfg_eval["num_samples"]),
             "num_episodes": int(cfg_eval["num_episodes"])}
@@ -116,6 +87,8 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
 def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, Any]:
     seed = int(cfg["seed"])
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (the global generators, saved in every checkpoint)
     torch.manual_seed(seed)
     device = torch.device(cfg["device"])
     optim = cfg["optim"]
@@ -137,16 +110,20 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     loss = build_method_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
     updater = build_updater(loss, optim, cfg["compile"])
     identity = run_identity(cfg, loss, fingerprint)
-    start_step, resumes = resume_run(ckpt_dir, cfg, loss, updater, identity) if cfg["resume"] else (0, [])
-    record = {**identity, "resumes": resumes}
 
     logger = _make_logger(cfg, out_dir)
     total = int(optim["gradient_steps"])
+    checkpoint, interval = Checkpoint(), int(cfg["checkpoint"]["interval"])
     trainer = SORLTrainer(
         loss_module=loss, replay_buffer=buffer, offline_steps=total, updater=updater, device=device, logger=logger,
         log_interval=int(cfg["logger"]["log_interval"]), progress_bar=bool(cfg["logger"].get("progress", True)),
-        start_step=start_step,  # resumed: the updates the checkpoint already holds
+        checkpoint=checkpoint, checkpoint_rotation=CheckpointRotation(ckpt_dir, keep_last=int(cfg["checkpoint"]["keep_last"])),
+        save_trainer_interval=interval if interval > 0 else total + 1,  # and always at the last update
     )
+    resumes = resume_run(trainer, ckpt_dir, cfg, identity) if cfg["resume"] else []
+    # registered after the restore, which would otherwise read the checkpoint's config into them
+    checkpoint.register("config", dict(cfg))
+    checkpoint.register("run", {**identity, "resumes": resumes})
     validation = None
     if val_buffer is not None:
         validation = SORLValidationHook(val_buffer, interval=val_every, seed=seed)
@@ -154,10 +131,6 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     evaluation = SORLEvaluationHook(env, interval=int(cfg["eval"]["interval"]), final=bool(cfg["eval"]["final"]),
                                     seed=seed, **_eval_settings(cfg["eval"]))
     evaluation.register(trainer)
-    _CheckpointHook(
-        ckpt_dir, lambda step: _state(step, loss, updater, cfg, record), interval=int(cfg["checkpoint"]["interval"]),
-        keep_last=int(cfg["checkpoint"]["keep_last"]), final_step=total,
-    ).register(trainer)
     trainer.train()  # a finished run resumed: no update, the final evaluation only
     summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir), "eval": evaluation.last,
                                "validation": {} if validation is None else validation.last}
@@ -165,7 +138,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
         summary["video"] = _video(loss, cfg, out_dir / "videos" / f"step_{total}.gif", seed)
     sweep = cfg["eval"]["sweep"]
     if sweep["enabled"]:
-        summary["sweep"], summary["report"] = scaling_sweep(loss, env, sweep, seed, out_dir / "scaling", cfg)
+        summary["sweep"], summary["report"] = scaling_sweep(loss, env, sweep, seed, out_dir / "scaling", cfg["task"]["name"])
     env.close()
     return summary
 
@@ -181,13 +154,13 @@ def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> P
 
 
 def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
-                  cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
-    """Steps x best-of-N sweep of the trained policy; CSV, markdown table and plots in ``out_dir``."""
+                  task: str) -> tuple[list[dict], dict[str, Path]]:
+    """Steps x best-of-N sweep of the trained policy on ``task``; CSV, markdown table and plots in ``out_dir``."""
     with policy_maker(loss) as make:  # a SORL actor's training step count is restored after the sweep
         rows = run_scaling_sweep(
             make, env,
             num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
-            num_episodes=int(sweep["num_episodes"]), seed=seed, extra=sweep_extra(cfg["loss"]),
+            num_episodes=int(sweep["num_episodes"]), seed=seed, extra=sweep_extra(loss),
         )
-    report = write_scaling_report(rows, out_dir, title=f"{method_name(cfg['loss']).upper()} on {cfg['task']['name']}")
+    report = write_scaling_report(rows, out_dir, title=f"{method_of(loss).upper()} on {task}")
     return rows, report

@@ -18,7 +18,7 @@ from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.trainer.builders import build_loss
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["build_method_loss", "build_updater", "method_name", "sweep_extra"]
+__all__ = ["build_method_loss", "build_updater", "method_name", "method_of", "sweep_extra"]
 
 
 def method_name(loss_cfg: Mapping[str, Any]) -> str:
@@ -62,13 +62,24 @@ def build_updater(loss: LossModule, optim: Mapping[str, Any], compile_cfg: Mappi
     )
 
 
-def sweep_extra(loss_cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """The settings copied into every row of the scaling sweep: the method's main coefficients.
+def method_of(loss: LossModule) -> str:
+    """``"fql"`` for TorchRL's ``FQLLoss``, else ``"sorl"``: the name a report gives the trained loss.
 
-    >>> sweep_extra({"name": "fql", "alpha": 10.0})
+    >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+    >>> method_of(SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,))))
+    'sorl'
+    """
+    return "fql" if isinstance(loss, FQLLoss) else "sorl"
+
+
+def sweep_extra(loss: LossModule) -> dict[str, Any]:
+    """The settings copied into every row of the scaling sweep: the trained loss's main coefficients.
+
+    >>> from torchrl.data import Bounded
+    >>> net = {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False, "critic_layer_norm": True}
+    >>> sweep_extra(build_method_loss(3, Bounded(-1, 1, shape=(2,)), net, {"name": "fql", "alpha": 10.0}))
     {'alpha': 10.0}
     """
-    if method_name(loss_cfg) == "fql":
-        return {"alpha": float(loss_cfg["alpha"])}
-    return {"max_k_backprop": int(loss_cfg["max_k_backprop"]),
-            "q_loss_coef": float(loss_cfg["q_loss_coef"])}
+    if isinstance(loss, FQLLoss):
+        return {"alpha": float(loss.alpha)}
+    return {"max_k_backprop": int(loss.max_k_backprop), "q_loss_coef": float(loss.q_loss_coef)}

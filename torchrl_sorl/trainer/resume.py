@@ -1,4 +1,5 @@
-"""Resume a run from its latest checkpoint, saying what was restored and what changed.
+"""Resume a run from its latest checkpoint (TorchRL's format, :mod:`torchrl_sorl.checkpoint`), saying what was
+restored and what changed.
 
 Every setting that differs from the checkpoint's config is either refused (it defines what the checkpoint
 learned: :data:`FIXED`) or applied from now on and recorded: logged as a warning and appended to the
@@ -16,7 +17,8 @@ from typing import Any
 
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state
+from torchrl_sorl.algorithms import SORLTrainer
+from torchrl_sorl.checkpoint import read_checkpoint, saved_steps, verify_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
 from torchrl_sorl.trainer.task_override import RENAMED
 
@@ -98,28 +100,32 @@ def _config_buffers(loss: LossModule) -> dict[str, Any]:
     return {key: value for key, value in loss.state_dict().items() if key.startswith("_value_estimator.")}
 
 
-def resume_run(ckpt_dir: Path, cfg: Mapping[str, Any], loss: LossModule, updater: Any,
-               identity: Mapping[str, Any]) -> tuple[int, list[dict]]:
-    """Restore the latest checkpoint of ``ckpt_dir`` into ``loss``, ``updater`` and the global RNGs.
+def resume_run(trainer: SORLTrainer, ckpt_dir: Path, cfg: Mapping[str, Any], identity: Mapping[str, Any]) -> list[dict]:
+    """Restore the latest checkpoint of ``ckpt_dir`` into ``trainer`` (networks, targets, optimiser states,
+    update count and global RNGs, :meth:`SORLTrainer.load_from_file`), after checking it is this run's.
 
-    Returns the restored step and the resume history to store in later checkpoints; ``(0, [])`` without a
-    checkpoint. Raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError` for another run's checkpoint
-    and :class:`ResumeError` for a refused change.
+    Returns the resume history to store in later checkpoints; ``[]`` without a checkpoint. Raises
+    :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError` for another run's checkpoint,
+    :class:`~torchrl_sorl.checkpoint.CheckpointError` for a damaged one and :class:`ResumeError` for a refused
+    change.
 
     Examples:
-        >>> # start_step, resumes = resume_run(out_dir / "checkpoints", cfg, loss, updater, identity)
+        >>> # resumes = resume_run(trainer, out_dir / "checkpoints", cfg, identity)
     """
-    latest = latest_checkpoint(ckpt_dir)
-    if latest is None:
+    steps = saved_steps(ckpt_dir)
+    if not steps:
         log.warning("resume=true but no checkpoint in %s: starting from scratch", ckpt_dir)
-        return 0, []
-    state = load_checkpoint(latest, expected=identity)
-    step = int(state["step"])
+        return []
+    step, latest = max(steps.items())
+    state = read_checkpoint(latest, ["config", "run"])
+    verify_checkpoint(state["run"], identity, source=latest)
     changes = config_changes(state["config"], cfg)
     _check(changes, step, int(cfg["optim"]["gradient_steps"]), latest)
-    loss.load_state_dict({**state["loss"], **_config_buffers(loss)})
-    updater.load_state_dict(with_learning_rate(state["optimizers"], float(cfg["optim"]["lr"])))
-    restore_rng_state(state["rng"])
+    loss, updater = trainer.loss_module, trainer.updater
+    settings = {key: value.clone() for key, value in _config_buffers(loss).items()}
+    trainer.load_from_file(latest)
+    loss.load_state_dict(settings, strict=False)
+    updater.load_state_dict(with_learning_rate(updater.state_dict(), float(cfg["optim"]["lr"])))
     for key, (old, new) in changes.items():
         log.warning("resume: %s changed from %r to %r: %s", key, old, new, _NOTES.get(key, "used from now on"))
     log.info("resumed from %s at step %d: restored networks, target networks, optimiser states and RNG states; "
@@ -127,4 +133,4 @@ def resume_run(ckpt_dir: Path, cfg: Mapping[str, Any], loss: LossModule, updater
     if step == int(cfg["optim"]["gradient_steps"]):
         log.info("the checkpoint is already at optim.gradient_steps=%d: no training, evaluation only", step)
     record = {"step": step, "checkpoint": latest.name, "changes": {k: list(v) for k, v in changes.items()}}
-    return step, [*state.get("resumes", []), record]
+    return [*state["run"].get("resumes", []), record]

@@ -1,8 +1,9 @@
 """A run owns its output directory: a lock against a second trainer, and no silent reuse of another run's files.
 
 ``<output_dir>/.lock`` is held with ``flock`` for the whole run (the kernel releases it when the process dies,
-so a killed run never leaves a stale lock). A directory that already holds step checkpoints is refused unless
-the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first).
+so a killed run never leaves a stale lock). A directory that already holds checkpoints is refused unless
+the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first). The
+staging directories of a write that a kill interrupted are removed.
 """
 
 from __future__ import annotations
@@ -11,12 +12,13 @@ import contextlib
 import datetime
 import logging
 import os
+import shutil
 import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from torchrl_sorl.checkpoint import latest_checkpoint, step_checkpoints
+from torchrl_sorl.checkpoint import saved_steps
 from torchrl_sorl.trainer.config_schema import ConfigError
 
 try:
@@ -65,19 +67,21 @@ def _locked(out_dir: Path) -> Iterator[None]:
 
 
 def _claim_checkpoints(ckpt_dir: Path, *, resume: bool, overwrite: bool) -> None:
-    existing = step_checkpoints(ckpt_dir)
+    existing = list(saved_steps(ckpt_dir).values())
     if existing and not resume:
         if not overwrite:
             raise OutputDirectoryError(
                 f"output_dir={str(ckpt_dir.parent)!r} holds {len(existing)} checkpoint(s) of another run (latest: "
-                f"{latest_checkpoint(ckpt_dir).name}); set resume=true to continue that run, overwrite=true to "
+                f"{existing[-1].name}); set resume=true to continue that run, overwrite=true to "
                 "delete them and start over, or choose another output_dir"
             )
         log.warning("overwrite=true: deleting %d checkpoint(s) of the previous run in %s: %s",
                     len(existing), ckpt_dir, ", ".join(p.name for p in existing))
         for path in existing:
-            path.unlink()
+            shutil.rmtree(path)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
+    for stage in ckpt_dir.glob(".checkpoint-*"):  # TorchRL's staging (or deleting) of an interrupted write
+        shutil.rmtree(stage, ignore_errors=True)
     with tempfile.TemporaryFile(dir=ckpt_dir, prefix=".probe-"):
         pass  # the checkpoint directory takes files now, not only at the first save
 
