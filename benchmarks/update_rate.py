@@ -9,6 +9,9 @@ the authors' JAX SORL ran at 0.62x that yardstick on the 2026-12-15 CPU (``issue
     python benchmarks/update_rate.py                                    # reference sizes, CPU
     python benchmarks/update_rate.py --hidden 128 --layers 3 --obs-dim 2 --action-dim 2  # embedded default
     python benchmarks/update_rate.py --device cuda --cudagraph          # GPU, with the CUDA-graph rows
+
+The "unguarded" rows are ``SORLUpdater(check_finite=False)`` (no state copy, no finite check); the line under
+the table gives each guarded path's rate over its unguarded one (the guard's cost).
 """
 
 from __future__ import annotations
@@ -72,14 +75,20 @@ def configurations(args) -> list[tuple[str, dict]]:
         base = {"optimizer": optimizer, "detach": detach}
         # "plain": through the TorchRL modules (fused=False); "fused": on plain tensors (the default, fused="auto")
         variants = [("plain", {"fused": False}), ("fused", {"fused": True}),
-                    ("fused bf16", {"fused": True, "precision": "bf16"})]
+                    ("plain unguarded", {"fused": False, "check_finite": False}),
+                    ("fused unguarded", {"fused": True, "check_finite": False})]
+        if not args.skip_bf16:
+            variants.append(("fused bf16", {"fused": True, "precision": "bf16"}))
         if not args.skip_compile:
             variants += [("plain compile", {"fused": False, "compile": True}),
-                         ("fused compile", {"fused": True, "compile": True}),
-                         ("fused bf16 compile", {"fused": True, "compile": True, "precision": "bf16"})]
+                         ("fused compile", {"fused": True, "compile": True})]
+            variants += [] if args.skip_bf16 else [("fused bf16 compile", {"fused": True, "compile": True,
+                                                                            "precision": "bf16"})]
         if args.cudagraph:
             variants += [("fused cudagraph", {"fused": True, "cudagraph": True}),
-                         ("fused bf16 cudagraph", {"fused": True, "cudagraph": True, "precision": "bf16"})]
+                         ("fused cudagraph unguarded", {"fused": True, "cudagraph": True, "check_finite": False})]
+            variants += [] if args.skip_bf16 else [("fused bf16 cudagraph", {"fused": True, "cudagraph": True,
+                                                                              "precision": "bf16"})]
         rows += [(f"{math}: {name}", {**base, **options}) for name, options in variants]
     return rows
 
@@ -118,6 +127,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median counts")
     parser.add_argument("--warmup", type=int, default=40, help="updates before timing (every k pair, compiled)")
     parser.add_argument("--skip-compile", action="store_true")
+    parser.add_argument("--skip-bf16", action="store_true", help="drop the bf16 rows (slow without bf16 units)")
     parser.add_argument("--cudagraph", action="store_true", help="add the CUDA-graph rows (needs --device cuda)")
     parser.add_argument("--only", default=None, help="run only the rows whose label contains this text")
     args = parser.parse_args()
@@ -127,8 +137,9 @@ def main() -> None:
     exit_if_parse_only(args, [(SORLUpdater, {k: v for k, v in options.items() if k != "detach"})
                               for _, options in configurations(args)])
 
-    runners = {"yardstick (plain PyTorch eager, fp32)": make_yardstick(args, device, False),
-               "yardstick under bf16 autocast": make_yardstick(args, device, True)}
+    runners = {"yardstick (plain PyTorch eager, fp32)": make_yardstick(args, device, False)}
+    if not args.skip_bf16:
+        runners["yardstick under bf16 autocast"] = make_yardstick(args, device, True)
     for label, options in configurations(args):
         if args.only is None or args.only in label:
             runners[label] = make_runner(args, device, options)
@@ -162,6 +173,11 @@ def main() -> None:
         spread = f"{min(rates[label]):.2f}-{max(rates[label]):.2f}"
         ratio = rate / yardstick
         lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / JAX_PER_YARDSTICK:.2f} | {warmup_s[label]:.0f} |")
+    guard = [f"{label}: {median[label] / median[label + ' unguarded']:.3f}" for label in median
+             if label + " unguarded" in median]
+    if guard:
+        lines += ["", "Guarded / unguarded updates per second (the finite-update guard's cost, check_finite=True vs "
+                  "False, same rounds): " + "; ".join(guard) + "."]
     report(lines, args.markdown)
 
 

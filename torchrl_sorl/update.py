@@ -5,6 +5,10 @@ critic target update, actor step, actor target update; Adam with global-norm cli
 written once (:meth:`SORLUpdater._reference_update`, :meth:`SORLUpdater._separate_update`); the losses are the
 loss's own :meth:`~torchrl_sorl.SORLLoss.critic_terms` / :meth:`~torchrl_sorl.SORLLoss.actor_terms`, called
 either through the TorchRL modules or, on the fast path, through the networks' plain-tensor forms.
+
+Both paths first run one batch check (:func:`batch_entries`: keys, widths, dtypes) and, unless
+``check_finite=False``, refuse an update whose batch, losses or gradient norms are non-finite with
+:class:`NonFiniteUpdateError`, leaving parameters, targets and optimiser state as they were.
 """
 
 from __future__ import annotations
@@ -16,19 +20,40 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.objectives import SoftUpdate
 
+from torchrl_sorl.checkpoint import NonFiniteLossError
 from torchrl_sorl.compiling import allow_compiled_graphs
+from torchrl_sorl.modules.inputs import check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.objectives.sorl import SORLNetworks, summed_actor_terms
+from torchrl_sorl.objectives.sorl import SORLNetworks, _next, summed_actor_terms
 
-__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "OptimizerStates", "SORLUpdater", "adam_options", "clip_global_norm_",
-           "plain_tensor_networks"]
+__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "OptimizerStates", "SORLUpdater", "adam_options",
+           "batch_entries", "clip_global_norm_", "global_norm", "plain_tensor_networks"]
 
 OPTIMIZER_MODES = ("reference", "separate")
 PRECISIONS = ("fp32", "bf16")
 _log = logging.getLogger(__name__)
+
+
+class NonFiniteUpdateError(NonFiniteLossError):
+    """An update refused because its batch, a loss or a gradient norm was NaN or infinite.
+
+    Raised by :meth:`SORLUpdater.step` after it has put back the parameters, targets and optimiser states as
+    they were before the call; the message names the key and first bad row (batch) or the term (losses).
+    """
+
+
+def global_norm(grads: list[torch.Tensor]) -> torch.Tensor:
+    """The 2-norm of all of ``grads`` together (NaN or inf when any element is).
+
+    Examples:
+        >>> global_norm([torch.tensor([3.0]), torch.tensor([4.0])])
+        tensor(5.)
+    """
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
 
 
 def clip_global_norm_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
@@ -42,7 +67,7 @@ def clip_global_norm_(grads: list[torch.Tensor], max_norm: float) -> torch.Tenso
         >>> clip_global_norm_(g, 1.0), g
         (tensor(5.), [tensor([0.6000]), tensor([0.8000])])
     """
-    norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    norm = global_norm(grads)
     scale = torch.where(norm < max_norm, torch.ones_like(norm), max_norm / norm)
     torch._foreach_mul_(grads, scale)
     return norm
@@ -92,6 +117,90 @@ def plain_tensor_networks(loss: SORLLoss) -> tuple[FunctionalShortcut, Functiona
     if loss._q_state_keys != [loss.shortcut_actor.in_keys[0]]:
         raise ValueError(f"the Q network reads {loss._q_state_keys}, not only the actor's observation")
     return velocity, critic
+
+
+def batch_entries(loss: SORLLoss, batch: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
+    """The floating-point entries of ``batch`` that an update of ``loss`` reads, by key, once they are checked.
+
+    Refuses (naming the key) a missing key, a floating entry of another dtype than the networks' (a float64
+    batch is refused, not cast), an observation or next observation whose width is not the actor's (when the
+    actor reads the batch directly, without an encoder) and rewards or flags that are not one value per
+    transition. Both update paths call it first (the action width is the loss's own check,
+    ``SORLLoss.critic_batch``), so they refuse the same batches with the same words. Metadata only: no sync.
+
+    Examples:
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, make_sorl_critic
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> batch = TensorDict({"observation": torch.zeros(4, 3), "action": torch.zeros(4, 2),
+        ...                     ("next", "observation"): torch.zeros(4, 3), ("next", "reward"): torch.zeros(4, 1),
+        ...                     ("next", "done"): torch.zeros(4, 1, dtype=torch.bool),
+        ...                     ("next", "terminated"): torch.zeros(4, 1, dtype=torch.bool)}, batch_size=[4])
+        >>> sorted(map(str, batch_entries(loss, batch)))
+        ["('next', 'observation')", "('next', 'reward')", 'action', 'observation']
+    """
+    require_keys(batch, loss.in_keys, caller="SORLUpdater.step")
+    dtype = next(iter(loss.actor_network_params.values(True, True))).dtype
+    keys = list(loss.in_keys)
+    extra = loss._reduction_inputs(batch)  # priority weights and loss masks, where present
+    keys += [] if extra is None else list(extra.keys(True, True))
+    steps_key = loss.value_estimator.tensor_keys.steps_to_next_obs
+    keys += [steps_key] if steps_key in batch.keys(True) else []
+    entries = {}
+    for key in keys:
+        value = batch.get(key)
+        if value.is_floating_point():
+            if value.dtype != dtype:
+                raise ValueError(f"key {key!r} is {value.dtype}, the networks are {dtype}: convert the batch "
+                                 f"(e.g. batch.to({dtype})); it is not cast silently.")
+            entries[key] = value
+    tensor_keys = loss.tensor_keys
+    for key in (_next(tensor_keys.reward), _next(tensor_keys.terminated)):
+        if batch.get(key).numel() != batch.numel():
+            raise ValueError(f"key {key!r} has shape {tuple(batch.get(key).shape)}: one value per transition "
+                             f"expected (batch size {tuple(batch.batch_size)}, shape [*batch, 1]).")
+    obs_dim = getattr(loss.shortcut_actor.network, "obs_dim", None)
+    if loss._actor_encoder is None and obs_dim is not None:
+        observation_key = loss.shortcut_actor.in_keys[0]
+        for key in (observation_key, _next(observation_key)):
+            check_last_dim(f"key {key!r}", batch.get(key), obs_dim)
+    return entries
+
+
+class _StateCopy:
+    """A copy of what an update writes (parameters, buffers, targets, optimiser states), to put back in place.
+
+    ``save`` copies into buffers kept between updates (remade only when the optimisers' state tensors were
+    replaced, e.g. by ``load_state_dict``); ``restore`` copies them back and drops the optimiser states that the
+    update created.
+    """
+
+    def __init__(self, tensors: list[torch.Tensor], optimizers: list[torch.optim.Optimizer]) -> None:
+        self._tensors, self._optimizers = tensors, optimizers
+        self._live: list[torch.Tensor] = []
+        self._copies: list[torch.Tensor] = []
+        self._fresh: list[tuple[torch.optim.Optimizer, torch.Tensor]] = []
+
+    def save(self) -> None:
+        live, self._fresh = list(self._tensors), []
+        for opt in self._optimizers:
+            for group in opt.param_groups:
+                for p in group["params"]:
+                    state = opt.state.get(p)
+                    if state:
+                        live += [state[k] for k in sorted(state) if isinstance(state[k], torch.Tensor)]
+                    else:
+                        self._fresh.append((opt, p))
+        with torch.no_grad():
+            if len(live) == len(self._live) and all(a is b for a, b in zip(live, self._live, strict=True)):
+                torch._foreach_copy_(self._copies, live)
+            else:
+                self._live, self._copies = live, [t.detach().clone() for t in live]
+
+    def restore(self) -> None:
+        with torch.no_grad():
+            torch._foreach_copy_(self._live, self._copies)
+        for opt, p in self._fresh:
+            opt.state.pop(p, None)
 
 
 class OptimizerStates:
@@ -153,6 +262,16 @@ class SORLUpdater(OptimizerStates):
     fp32 weights, Adam state and losses, and ``cudagraph=True`` (CUDA only) captures the whole update in one
     CUDA graph per pair of step counts.
 
+    ``check_finite=True`` (default) guards the weights: before either path, :func:`batch_entries` checks the
+    batch's keys, widths and dtypes; then the update runs on a copy-protected state and one fused check (one
+    host sync, after the update, none inside a compiled or CUDA graph) covers the batch's floating entries,
+    both losses and every gradient norm. If any is NaN or inf, the parameters, targets and optimiser states
+    are put back exactly as before the call and :class:`NonFiniteUpdateError` names the key and first bad row,
+    or the term. The copy is made because the actor's loss is computed after the critic's step; it costs a copy
+    of the parameters, targets and Adam moments per update (``benchmarks/RESULTS.md`` measures guarded against
+    ``check_finite=False``, which skips both the copy and the check but not the batch's key, width and dtype
+    checks).
+
     Examples:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
         >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,)))
@@ -177,6 +296,7 @@ class SORLUpdater(OptimizerStates):
         fused: bool | Literal["auto"] = "auto",
         precision: Literal["fp32", "bf16"] = "fp32",
         cudagraph: bool = False,
+        check_finite: bool = True,
     ) -> None:
         if optimizer not in OPTIMIZER_MODES:
             raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
@@ -222,6 +342,8 @@ class SORLUpdater(OptimizerStates):
             self._critic_forward = torch.compile(self._critic_forward, dynamic=False)
             self._actor_forward = torch.compile(self._actor_forward, dynamic=False)
         self._graphs: dict[tuple[str, int, int], object] = {}
+        self.check_finite = check_finite
+        self._saved = _StateCopy(self._sources + self._targets, list(self.optimizers.values()))
 
     def _adam(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=betas, **self._adam_options)
@@ -310,13 +432,14 @@ class SORLUpdater(OptimizerStates):
             p.grad = self._zeros.get(id(p)) if g is None else g.contiguous()  # fused Adam reads p's layout
 
     def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
+        """Clip ``params``' gradients (unless ``grad_clip_norm=None``); their norm before clipping."""
         if self.grad_clip_norm is None:
-            return torch.zeros(())
+            return global_norm([p.grad for p in params if p.grad is not None])
         return torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
 
     def _joint_step(self) -> torch.Tensor:
         grads = [p.grad for p in self.joint_params]
-        norm = torch.zeros(()) if self.grad_clip_norm is None else clip_global_norm_(grads, self.grad_clip_norm)
+        norm = global_norm(grads) if self.grad_clip_norm is None else clip_global_norm_(grads, self.grad_clip_norm)
         self.optimizers["optimizer"].step()
         return norm
 
@@ -333,7 +456,7 @@ class SORLUpdater(OptimizerStates):
         actor_norm = self._joint_step()
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._pre, self.tau)
-        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm
+        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm, {}
 
     def _separate_update(self, inputs, critic_k: int, actor_k: int) -> tuple:
         """One Adam per network, each clipped on its own; the actor reads the stepped critic."""
@@ -343,8 +466,9 @@ class SORLUpdater(OptimizerStates):
         self._set_grads(critic_loss, self.critic_params + (self.actor_params if leak else []))
         critic_norm = self._clip(self.critic_params)
         critic_opt.step()
+        checked = {}
         if leak:
-            self._clip(self.actor_params)
+            checked["critic/actor_grad_norm"] = self._clip(self.actor_params)  # the TD loss's actor gradient
             actor_opt.step()
         actor_loss, actor_info = self._actor_forward(inputs, actor_k, self._policy_critic(pre=False))
         self._set_grads(actor_loss, self.actor_params)
@@ -352,23 +476,63 @@ class SORLUpdater(OptimizerStates):
         actor_opt.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._sources, 1.0 - self.target_updater.eps)
-        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm
+        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm, checked
 
     def step(self, batch: TensorDictBase) -> TensorDict:
-        """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``)."""
+        """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``).
+
+        Raises :class:`NonFiniteUpdateError` (state unchanged) on a non-finite batch, loss or gradient norm
+        when ``check_finite``; ``ValueError`` / ``KeyError`` naming the key for a batch that does not fit.
+        """
+        entries = batch_entries(self.loss, batch)
         critic_k, actor_k = self.loss.draw_num_steps(), self.loss.draw_num_steps()
         update = self._reference_update if self.mode == "reference" else self._separate_update
         inputs = self._inputs(batch)
+        if self.check_finite:
+            self._saved.save()
         if self.cudagraph:
             out = self._graphed(update, critic_k, actor_k)(_pack(inputs))
         else:
             out = update(inputs, critic_k, actor_k)
-        critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm = out
+        critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm, checked = out
         metrics = {"critic/loss": critic_loss, "critic/grad_norm": critic_norm.detach()}
         metrics.update({f"critic/{k}": v for k, v in critic_info.items()})
         metrics.update({"actor/loss": actor_loss, "actor/grad_norm": actor_norm.detach()})
         metrics.update({f"actor/{k}": v for k, v in actor_info.items()})
+        if self.check_finite:
+            terms = {key: metrics[key] for key in ("critic/loss", "actor/loss", "critic/grad_norm", "actor/grad_norm")}
+            self._refuse_non_finite(batch, entries, {**terms, **checked})
         return TensorDict(metrics, batch_size=[])
+
+    @property
+    def completed_updates(self) -> int:
+        """Updates this updater's optimiser state has taken (restored with it from a checkpoint).
+
+        The critic's Adam (``"separate"``) steps once per update, the joint one (``"reference"``) twice.
+        """
+        name, per_update = ("optimizer", 2) if self.mode == "reference" else ("critic_optimizer", 1)
+        opt = self.optimizers[name]
+        state = opt.state.get(opt.param_groups[0]["params"][0])
+        return int(state["step"]) // per_update if state else 0
+
+    def _refuse_non_finite(self, batch: TensorDictBase, entries: dict, terms: dict[str, torch.Tensor]) -> None:
+        """One fused check (one host sync) of the batch's entries and the update's terms; on failure, the state
+        saved before the update is put back and :class:`NonFiniteUpdateError` raised."""
+        values = [*entries.values(), *terms.values()]
+        if bool(torch.stack([v.isfinite().all() for v in values]).all()):
+            return
+        self._saved.restore()
+        for zero in self._zeros.values():  # the joint clip scaled them in place (NaN * 0)
+            zero.zero_()
+        step = self.completed_updates + 1
+        rows = [_first_bad_row(key, value, batch.batch_size) for key, value in entries.items()
+                if not bool(value.isfinite().all())]
+        undone = ("; the update was undone: parameters, targets and optimiser states are as before it "
+                  "(SORLUpdater(check_finite=False) skips this check)")
+        if rows:
+            raise NonFiniteUpdateError(f"non-finite batch at step {step}: " + ", ".join(rows) + undone)
+        bad = [f"{key}={float(value):g}" for key, value in terms.items() if not bool(value.isfinite().all())]
+        raise NonFiniteUpdateError(f"non-finite loss at step {step}: " + ", ".join(bad) + undone)
 
     def _graphed(self, update, critic_k: int, actor_k: int):
         """One ``CudaGraphModule`` per ``(mode, critic k, actor k)``, built on first use."""
@@ -384,6 +548,15 @@ class SORLUpdater(OptimizerStates):
     def _restorable(self, saved: dict) -> dict:
         # keep this updater's Adam implementation (fused or not) whatever saved it
         return {**saved, "param_groups": [{**group, **self._adam_options} for group in saved["param_groups"]]}
+
+
+def _first_bad_row(key: NestedKey, value: torch.Tensor, batch_size: torch.Size) -> str:
+    """The first transition of ``value`` holding NaN/inf, e.g. ``key 'observation' row 3 holds nan (...)``."""
+    bad = ~value.isfinite().reshape(batch_size.numel(), -1)
+    index = int(bad.any(-1).nonzero()[0, 0])
+    row = index if len(batch_size) == 1 else tuple(int(i) for i in torch.unravel_index(torch.tensor(index), batch_size))
+    first = float(value.reshape(batch_size.numel(), -1)[index][bad[index]][0])
+    return f"key {key!r} row {row} holds {first:g} ({int(bad.sum())} non-finite value(s) of {value.numel()})"
 
 
 def _pack(inputs: dict) -> TensorDict:

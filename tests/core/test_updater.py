@@ -212,3 +212,94 @@ def test_unknown_optimizer_mode_and_non_positive_clip_norm_are_refused():
     for optimizer in ("reference", "separate"):  # 0 would mean "no clipping" to optax, "zero the gradients" to torch
         with pytest.raises(ValueError, match="grad_clip_norm must be > 0"):
             SORLUpdater(make_loss(), optimizer=optimizer, grad_clip_norm=0.0)
+
+
+def _updater_state(updater: SORLUpdater) -> dict:
+    """Every tensor an update may write: parameters, buffers and targets (the loss's state) and optimiser states."""
+    state = {f"loss.{k}": v.detach().clone() for k, v in updater.loss.state_dict().items()}
+    for name, opt in updater.optimizers.items():
+        for index, tensors in opt.state_dict()["state"].items():
+            state.update({f"{name}.{index}.{k}": v.clone() for k, v in tensors.items()})
+    return state
+
+
+def _assert_same_state(before: dict, after: dict) -> None:
+    assert before.keys() == after.keys()
+    for key in before:
+        assert torch.equal(before[key], after[key]), key
+
+
+BAD_ENTRIES = [("observation", float("nan")), (("next", "observation"), float("inf")),
+               (("next", "reward"), float("nan")), ("action", -float("inf"))]
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("optimizer", ["separate", "reference"])
+@pytest.mark.parametrize(("key", "value"), BAD_ENTRIES)
+def test_a_non_finite_batch_row_is_refused_and_the_update_changes_nothing(fused, optimizer, key, value):
+    """One NaN / inf row in the observation, next observation, reward or action: NonFiniteUpdateError naming the key
+    and the row, and parameters, targets and Adam states bit-identical to before; the next update is the one an
+    updater that never saw the batch makes."""
+    from torchrl_sorl.update import NonFiniteUpdateError
+
+    guarded, clean = make_updater(optimizer, fused=fused), make_updater(optimizer, fused=fused)
+    for updater in (guarded, clean):
+        torch.manual_seed(3)
+        updater.step(make_batch(seed=1))
+    before = _updater_state(guarded)
+    bad = make_batch()
+    bad[key][4, -1] = value
+    with pytest.raises(NonFiniteUpdateError, match=rf"non-finite batch at step 2: key {key!r} row 4 holds {value:g}"
+                       .replace("(", r"\(").replace(")", r"\)")):
+        guarded.step(bad)
+    _assert_same_state(before, _updater_state(guarded))
+    for updater in (guarded, clean):
+        torch.manual_seed(4)
+        updater.step(make_batch(seed=2))
+    _assert_same_state(_updater_state(clean), _updater_state(guarded))
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("optimizer", ["separate", "reference"])
+@pytest.mark.parametrize("detach_next_action", [True, False])
+def test_a_non_finite_actor_loss_undoes_the_critic_step_already_taken(fused, optimizer, detach_next_action):
+    """The actor's loss is computed after the critic's step: an inf there (a coefficient that overflows float32)
+    still leaves the state as it was, also on the very first update (no Adam state is left behind)."""
+    from torchrl_sorl.update import NonFiniteUpdateError
+
+    updater = make_updater(optimizer, fused=fused, bc_flow_coef=1e39, detach_next_action=detach_next_action)
+    before = _updater_state(updater)
+    with pytest.raises(NonFiniteUpdateError, match=r"non-finite loss at step 1: actor/loss=inf"):
+        updater.step(make_batch())
+    _assert_same_state(before, _updater_state(updater))
+    assert all(not opt.state for opt in updater.optimizers.values()) and updater.completed_updates == 0
+
+
+def test_check_finite_false_skips_the_guard():
+    updater = SORLUpdater(make_loss(), lr=LR, check_finite=False)
+    bad = make_batch()
+    bad["next", "reward"][0] = float("nan")
+    metrics = updater.step(bad)
+    assert metrics["critic/loss"].isnan() and updater.completed_updates == 1
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_both_paths_refuse_a_batch_that_does_not_fit_with_the_same_words(fused):
+    """One batch check for the plain-tensor and the module path: the key and both widths, float64 not cast."""
+    updater = make_updater(fused=fused)
+    wide = make_batch()
+    wide.set("observation", torch.zeros(6, OBS_DIM + 2))
+    with pytest.raises(ValueError, match=r"key 'observation' has last dimension 5 \(shape \(6, 5\)\), expected 3"):
+        updater.step(wide)
+    wide_next = make_batch()
+    wide_next.set(("next", "observation"), torch.zeros(6, OBS_DIM - 1))
+    with pytest.raises(ValueError, match=r"key \('next', 'observation'\) has last dimension 2"):
+        updater.step(wide_next)
+    double = make_batch().apply(lambda t: t.double() if t.is_floating_point() else t)
+    with pytest.raises(ValueError, match="is torch.float64, the networks are torch.float32"):
+        updater.step(double)
+    rewards = make_batch()
+    rewards.set(("next", "reward"), torch.zeros(6, 2))
+    with pytest.raises(ValueError, match=r"key \('next', 'reward'\) has shape \(6, 2\): one value per transition"):
+        updater.step(rewards)
+    assert updater.completed_updates == 0

@@ -305,6 +305,6 @@ def test_non_finite_loss_stops_before_a_checkpoint_is_written(tmp_path):
                           checkpoint_rotation=CheckpointRotation(tmp_path / "ckpt", keep_last=3))
     hook = SORLEvaluationHook(make_ogbench_env("pointmaze-medium-navigate-singletask-task3-v0"), num_episodes=1)
     hook.register(trainer)
-    with pytest.raises(NonFiniteLossError, match="non-finite loss at step 1: critic/loss=nan"):
+    with pytest.raises(NonFiniteLossError, match=r"non-finite batch at step 1: key \('next', 'reward'\) row 0 holds nan"):
         trainer.train()
     assert not list((tmp_path / "ckpt").glob("checkpoint-*")) and hook.last == {}

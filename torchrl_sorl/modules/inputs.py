@@ -1,4 +1,4 @@
-"""Checks at the TorchRL-module boundary: an input tensordict has the keys a module reads, and finite values.
+"""Checks at the TorchRL-module boundary: an input tensordict has the keys a module reads, widths and finite values.
 
 Both are skipped while ``torch.compile`` traces (they would break the graph); eager calls pay one Python key
 lookup per key and, for :func:`check_finite_observation`, one device sync.
@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["MissingKeyError", "check_finite_observation", "require_keys"]
+__all__ = ["MissingKeyError", "check_finite_observation", "check_last_dim", "require_keys"]
 
 
 class MissingKeyError(KeyError):
@@ -36,6 +36,21 @@ def require_keys(tensordict: TensorDictBase, keys: Sequence[NestedKey], *, calle
     if missing:
         found = sorted(map(str, tensordict.keys(include_nested=True, leaves_only=True)))
         raise MissingKeyError(f"{caller} reads {missing}, missing from its input tensordict (found {found})")
+
+
+def check_last_dim(name: str, tensor: torch.Tensor, expected: int) -> None:
+    """Raise ``ValueError`` naming ``name`` (a key or an argument), its width and the ``expected`` one.
+
+    Examples:
+        >>> check_last_dim("observation", torch.zeros(2, 3), 3)
+        >>> check_last_dim("observation", torch.zeros(2, 5), 3)
+        Traceback (most recent call last):
+        ...
+        ValueError: observation has last dimension 5 (shape (2, 5)), expected 3.
+    """
+    if tensor.shape[-1:] != (expected,):
+        got = tensor.shape[-1] if tensor.dim() else "none (a scalar)"
+        raise ValueError(f"{name} has last dimension {got} (shape {tuple(tensor.shape)}), expected {expected}.")
 
 
 def check_finite_observation(observation: torch.Tensor, key: NestedKey) -> None:

@@ -11,6 +11,8 @@ import torch
 from torch import nn
 from torchrl.modules import ValueOperator
 
+from torchrl_sorl.modules.inputs import check_last_dim
+
 __all__ = ["MLP", "ShortcutNet", "ConcatCritic", "make_sorl_critic", "reference_gelu"]
 
 #: Flax's ``nn.LayerNorm`` default epsilon (torch's default is 1e-5).
@@ -70,14 +72,6 @@ class MLP(nn.Sequential):
         self.apply(_glorot_uniform_)
 
 
-def _check_last_dim(name: str, tensor: torch.Tensor, expected: int) -> None:
-    if tensor.shape[-1] != expected:
-        raise ValueError(
-            f"{name} has last dimension {tensor.shape[-1]} (shape {tuple(tensor.shape)}), "
-            f"expected {expected}."
-        )
-
-
 class ShortcutNet(nn.Module):
     """Shortcut velocity network ``s(observation, x, t, log2_steps) -> velocity``.
 
@@ -109,8 +103,8 @@ class ShortcutNet(nn.Module):
     def forward(
         self, observation: torch.Tensor, x: torch.Tensor, t: torch.Tensor, log2_steps: torch.Tensor
     ) -> torch.Tensor:
-        _check_last_dim("observation", observation, self.obs_dim)
-        _check_last_dim("x (noisy action)", x, self.action_dim)
+        check_last_dim("observation", observation, self.obs_dim)
+        check_last_dim("x (noisy action)", x, self.action_dim)
         return self.mlp(torch.cat([observation, x, t, log2_steps], dim=-1))
 
 
@@ -132,7 +126,7 @@ class ConcatCritic(nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, dim=-1)
-        _check_last_dim("critic input [" + ", ".join(str(i.shape[-1]) for i in inputs) + "]", x, self.in_features)
+        check_last_dim("critic input [" + ", ".join(str(i.shape[-1]) for i in inputs) + "]", x, self.in_features)
         return self.mlp(x)
 
 
