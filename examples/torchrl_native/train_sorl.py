@@ -3,15 +3,30 @@
     python examples/torchrl_native/train_sorl.py trainer.gradient_steps=20000 trainer.total_frames=10000
     python examples/torchrl_native/train_sorl.py --config-name fql     # FQL: TorchRL's loss=fql trainer=fql
                                                  # (TorchRL's names: loss.gamma, trainer.offline_steps)
+
+Every SORL setting is checked before any data is read (``validate_native_config``); a bad one prints all
+problems by key and exits with status 2.
 """
+import sys
+
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from torchrl.trainers.algorithms.configs import instantiate_trainer
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
+from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
 
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")
 def main(cfg) -> None:
+    try:
+        validate_native_config(cfg)
+    except ConfigError as err:
+        if HydraConfig.get().mode == RunMode.MULTIRUN:  # fail this job only
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     trainer = instantiate_trainer(cfg)
     with trainer.stop_on_signal():
         trainer.train()

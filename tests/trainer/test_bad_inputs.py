@@ -29,7 +29,8 @@ BAD_TRAIN = [
     (["optim.batch_size=32.5"], r"optim.batch_size=32.5: allowed: an integer >= 1"),
     (["optim.gradient_steps=0"], r"optim.gradient_steps=0: allowed: an integer >= 1"),
     (["optim.gradient_steps=-5"], r"optim.gradient_steps=-5"),
-    (["optim.lr=0"], r"optim.lr=0: allowed: a number > 0"),
+    (["optim.lr=0"], r"optim.lr=0: allowed: a number in \(0, 1\]"),
+    (["optim.lr=1e39"], r"optim.lr=1e\+39: allowed: a number in \(0, 1\]"),  # finite, then NaN in Adam
     (["optim.grad_clip_norm=-1"], r"optim.grad_clip_norm=-1: allowed: null or a number > 0"),
     (["optim.optimizer_mode=adam"], r"optim.optimizer_mode='adam': allowed: one of 'reference', 'separate'"),
     (["+optim.learning_rate=1e-3"], r"optim.learning_rate: unknown key \(allowed here: .*optim.lr"),

@@ -183,6 +183,50 @@ def test_sorl_settings_have_the_main_path_s_names_defaults_and_checks(tmp_path):
             _compose([old])
 
 
+BAD_NATIVE = [
+    (["loss.discount=1.5"], r"loss.discount=1.5: allowed: a number in \[0, 1\]"),
+    (["loss.discount=-1"], r"loss.discount=-1.0: allowed: a number in \[0, 1\]"),
+    (["loss.actor_network.hidden_sizes=[0]"], r"loss.actor_network.hidden_sizes=\[0\]: allowed: a list, each"),
+    (["loss.qvalue_network.hidden_sizes=[16,-1]"], r"loss.qvalue_network.hidden_sizes=\[16, -1\]"),
+    (["dataset.batch_size=0"], r"dataset.batch_size=0: allowed: an integer >= 1"),
+    (["dataset.batch_size=-5"], r"dataset.batch_size=-5: allowed: an integer >= 1"),
+    (["trainer.tau=2"], r"trainer.tau=2.0: allowed: a number in \(0, 1\]"),
+    (["+trainer.learning_rate=1"], r"trainer.learning_rate: unknown key \(allowed here: .*, trainer\.lr, "),
+    (["+loss.gamma=0.9"], r"loss.gamma: unknown key \(allowed here: .*discount"),
+    (["optimizer.lr=1e39"], r"optimizer.lr=1e\+39: allowed: a number in \(0, 1\]"),
+    (["trainer.eval_num_steps=[1,3]"], r"trainer.eval_num_steps=\[1, 3\]: allowed: a power of two"),
+    (["env.num_envs=0"], r"env.num_envs=0: allowed: an integer >= 1"),
+    (["dataset.generate=false"], r"dataset.dataset_dir=.*does not exist; .*dataset.generate=true"),
+    (["dataset.name=pointmaze-medium-navigate-singletask-task9-v0"], r"dataset.name=.*task9.*OGBench does not register"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "match"), BAD_NATIVE, ids=[" ".join(o) for o, _ in BAD_NATIVE])
+def test_native_config_is_checked_with_the_declared_rules(overrides, match, tmp_path):
+    """The TorchRL-native config against the settings' one declaration, each key by its own name."""
+    from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
+
+    cfg = _compose([*_tiny(tmp_path / "data", tmp_path / "run", 3), *overrides])
+    with pytest.raises(ConfigError, match=match):
+        validate_native_config(cfg)
+    validate_native_config(_compose(_tiny(tmp_path / "data", tmp_path / "run", 3)))  # the tiny config passes
+    validate_native_config(_compose(_tiny_fql(tmp_path / "data", tmp_path / "run", 3), config_name="fql"))
+
+
+def test_native_script_lists_every_problem_before_any_data_and_exits_2(tmp_path):
+    data = tmp_path / "data"
+    bad = ["loss.discount=1.5", "loss.actor_network.hidden_sizes=[0]", "dataset.batch_size=-5", "trainer.tau=2",
+           "+trainer.learning_rate=1"]
+    done = subprocess.run([sys.executable, str(SCRIPT), *_tiny(data, tmp_path / "run", 4), *bad],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=SCRIPT_ENV)
+    assert done.returncode == 2, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr and done.stderr.startswith("error: invalid TorchRL-native training config")
+    for key in ("loss.discount=1.5", "loss.actor_network.hidden_sizes=[0]", "dataset.batch_size=-5",
+                "validation_dataset.batch_size=-5", "trainer.tau=2.0", "trainer.learning_rate: unknown key"):
+        assert key in done.stderr, key
+    assert "(6 problem(s))" in done.stderr and not data.exists()
+
+
 def _loss_params(checkpoint: Path) -> dict:
     return Checkpoint.read_component(checkpoint, "loss_module")
 

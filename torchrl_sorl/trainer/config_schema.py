@@ -30,21 +30,22 @@ from typing import Any
 
 import torch
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.evaluation import ogbench_env_id
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
+from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path, ogbench_task
 from torchrl_sorl.trainer.methods import method_name
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
            "default_of", "flatten", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
-           "validate_train_config", "writable_dir_problem"]
+           "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
 
 class ConfigError(ValueError):
@@ -165,7 +166,8 @@ class UpdateSettings:
 
     optimizer_mode: str = setting(default_of(SORLUpdater, "optimizer"), choice("reference", "separate"),
                                   "separate: one Adam per network; reference: the authors' one Adam over both")
-    lr: float = setting(default_of(SORLUpdater, "lr"), number(0, low_open=True), "Adam's learning rate")
+    lr: float = setting(default_of(SORLUpdater, "lr"), number(0, 1, low_open=True),
+                        "Adam's learning rate; Adam moves each weight by about lr a step, so above 1 is refused")
     grad_clip_norm: float | None = setting(default_of(SORLUpdater, "grad_clip_norm"),
                                            nullable(number(0, low_open=True)), "gradient norm clip; null: none")
     tau: float = setting(default_of(SORLUpdater, "tau"), number(0, 1, low_open=True), "target-network averaging")
@@ -459,27 +461,35 @@ def _output_problems(key: str, out_dir: Path, subdirs: list[str]) -> list[str]:
     return [f"{key}={str(out_dir)!r}: {problem}" for problem in found if problem]
 
 
-def _task_problems(task: Mapping[str, Any]) -> list[str]:
+#: The keys of ``examples/sorl/train.py``'s task block, as its errors name them.
+TASK_KEYS = {"name": "task.name", "dataset_dir": "task.dataset_dir", "download": "task.download",
+             "generate": "task.generate.enabled"}
+
+
+def _task_problems(task: Mapping[str, Any], keys: Mapping[str, str] = TASK_KEYS) -> list[str]:
+    """The task name, its dataset path and how the file will come (there, generated or downloaded); the
+    problems name ``keys`` (the TorchRL-native path's ``dataset.*`` are other names for the same settings)."""
     try:
         dataset = OGBenchName.parse(task["name"]).dataset
         ogbench_env_id(task["name"])
     except ValueError as err:
-        return [f"task.name={task['name']!r}: allowed: an OGBench single-task name ({err})"]
+        return [f"{keys['name']}={task['name']!r}: allowed: an OGBench single-task name ({err})"]
     path = dataset_path(task)
     generate = bool((task.get("generate") or {}).get("enabled", False))
+    where = f"{keys['dataset_dir']}={task['dataset_dir']!r}"
     if path.is_dir():
-        return [f"task.dataset_dir={task['dataset_dir']!r}: the dataset path {path} is a directory, not an .npz file"]
+        return [f"{where}: the dataset path {path} is a directory, not an .npz file"]
     if path.is_file():
         return []
     if generate and not dataset.startswith(GENERATABLE_PREFIXES):
-        return [f"task.generate.enabled=True: {dataset} cannot be generated here (its data comes from trained "
-                f"experts; allowed for {', '.join(GENERATABLE_PREFIXES)}); set task.download=true or put "
+        return [f"{keys['generate']}=True: {dataset} cannot be generated here (its data comes from trained "
+                f"experts; allowed for {', '.join(GENERATABLE_PREFIXES)}); set {keys['download']}=true or put "
                 f"{path.name} in {path.parent}"]
     if not (generate or task["download"]):
-        return [f"task.dataset_dir={task['dataset_dir']!r}: {path} does not exist; put the file there, set "
-                "task.download=true (online) or task.generate.enabled=true"]
+        return [f"{where}: {path} does not exist; put the file there, set {keys['download']}=true (online) or "
+                f"{keys['generate']}=true"]
     problem = writable_dir_problem(path.parent)
-    return [f"task.dataset_dir={task['dataset_dir']!r}: {problem}"] if problem else []
+    return [f"{where}: {problem}"] if problem else []
 
 
 def _raise(problems: list[str], what: str) -> None:
@@ -560,6 +570,108 @@ def validate_evaluate_config(cfg: Mapping[str, Any]) -> None:
         problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint file (step_*.pt)")
     problems += _output_problems("output_dir", Path(cfg["output_dir"]), [])
     _raise(problems, "evaluation")
+
+
+ANY = Rule("anything", lambda v: True, optional=True)
+_NATIVE = "torchrl_sorl.trainer.torchrl_configs."
+_ADAM = {"lr": TRAIN["optim.lr"]}
+
+#: The TorchRL-native groups' keys that a setting above declares, by the ``_target_`` of their group: the same
+#: :class:`Rule` objects as ``examples/sorl/train.py``'s keys (``nullable`` where the native key may be null).
+NATIVE = {
+    _NATIVE + "make_sorl_loss": {
+        **rules(SORLLossSettings),
+        "actor_network.hidden_sizes": TRAIN["network.actor_hidden"],
+        "actor_network.layer_norm": TRAIN["network.actor_layer_norm"],
+        "qvalue_network.hidden_sizes": TRAIN["network.critic_hidden"],
+        "qvalue_network.layer_norm": TRAIN["network.critic_layer_norm"],
+    },
+    _NATIVE + "make_sorl_trainer": {
+        **rules(UpdateSettings),
+        "seed": nullable(TRAIN["seed"]), "batch_size": nullable(TRAIN["optim.batch_size"]),
+        "compile": TRAIN["compile.enabled"], "fused": TRAIN["compile.fused"], "precision": TRAIN["compile.precision"],
+        "eval_interval": TRAIN["eval.interval"], "eval_num_episodes": TRAIN["eval.num_episodes"],
+        "eval_num_steps": TRAIN["eval.num_steps"], "eval_num_samples": TRAIN["eval.num_samples"],
+        "log_interval": TRAIN["logger.log_interval"], "validation_interval": TRAIN["logger.validation_interval"],
+    },
+    _NATIVE + "make_ogbench_dataset": {
+        "name": TRAIN["task.name"], "dataset_dir": TRAIN["task.dataset_dir"], "download": TRAIN["task.download"],
+        "storage": TRAIN["replay_buffer.storage"], "batch_size": TRAIN["optim.batch_size"],
+        "generate": TRAIN["task.generate.enabled"], "generate_episodes": TRAIN["task.generate.num_episodes"],
+        "generate_max_episode_steps": TRAIN["task.generate.max_episode_steps"],
+        "generate_seed": TRAIN["task.generate.seed"], "generate_workers": TRAIN["task.generate.num_workers"],
+    },
+    _NATIVE + "make_ogbench_training_env": {"num_envs": TRAIN["eval.num_envs"]},
+    "torch.optim.Adam": _ADAM,
+    "torch.optim.AdamW": _ADAM,
+}
+
+
+def _declared_keys(node: Any) -> set[str] | None:
+    """The fields of a structured config node's dataclass (``None`` for a plain mapping: any key)."""
+    kind = OmegaConf.get_type(node) if OmegaConf.is_dict(node) else None
+    return {f.name for f in fields(kind)} if kind is not None and hasattr(kind, "__dataclass_fields__") else None
+
+
+def _native_group_problems(prefix: str, node: DictConfig, values: Mapping[str, Any],
+                           schema: Mapping[str, Rule]) -> list[str]:
+    """One native group's keys (and those of the sub-groups ``schema`` reaches into) against ``schema``; a key
+    its config dataclass does not declare is unknown. Hydra's ``_target_``, ``_partial_``, ... are not settings."""
+    flat: dict[str, Any] = {}
+    declared = _declared_keys(node)
+    allowed = set(values if declared is None else declared)
+    for key, value in values.items():
+        if isinstance(value, Mapping) and any(k.startswith(f"{key}.") for k in schema):
+            inner = _declared_keys(node[key])
+            flat.update({f"{key}.{k}": v for k, v in value.items()})
+            allowed |= {f"{key}.{k}" for k in (value if inner is None else inner)}
+        else:
+            flat[key] = value
+    checked = {**{prefix + k: ANY for k in allowed if not k.rpartition(".")[2].startswith("_")},
+               **{prefix + k: rule for k, rule in schema.items() if k in flat}}
+    settings = {prefix + k: v for k, v in flat.items() if not k.rpartition(".")[2].startswith("_")}
+    return _schema_problems(settings, checked)
+
+
+def validate_native_config(cfg: DictConfig) -> None:
+    """Raise :class:`ConfigError` listing every problem of a composed TorchRL-native config
+    (``examples/torchrl_native/train_sorl.py``), before anything is instantiated or any data read.
+
+    Each group whose ``_target_`` is one of this project's (:data:`NATIVE`: ``loss=sorl``, ``trainer=sorl``,
+    ``replay_buffer=ogbench``, ``env=ogbench``, and TorchRL's Adam's ``lr``) has its keys checked with the rules
+    declared above for ``examples/sorl/train.py``'s names of the same settings (``loss.discount``,
+    ``trainer.tau``, ``dataset.batch_size``, ...); a key that the group's config dataclass does not declare
+    (``+trainer.learning_rate=1``) is named as unknown; the training dataset's task and file are checked as
+    ``task.*`` is for ``examples/sorl/train.py``; ``device`` keys parse and exist. TorchRL's own groups
+    (``loss=fql``, ``trainer=fql``, ``logger``, ...) are TorchRL's to check.
+
+    >>> validate_native_config(OmegaConf.create({"trainer": {"_target_": _NATIVE + "make_sorl_trainer", "tau": 2}}))
+    Traceback (most recent call last):
+    ...
+    torchrl_sorl.trainer.config_schema.ConfigError: invalid TorchRL-native training config (1 problem(s)):
+      trainer.tau=2: allowed: a number in (0, 1]
+    """
+    problems: list[str] = []
+    for name in cfg:
+        node = cfg._get_node(name)  # unresolved: a group's interpolations are resolved below, one group at a time
+        target = node.get("_target_") if OmegaConf.is_dict(node) else None
+        schema = NATIVE.get(target)
+        if schema is None:
+            continue
+        try:
+            values = OmegaConf.to_container(node, resolve=True)
+        except OmegaConfBaseException as err:
+            problems.append(f"{name}: {err}")
+            continue
+        found = _native_group_problems(f"{name}.", node, values, schema)
+        device = values.get("device")
+        if device is not None and not found:
+            found += [f"{name}.{p}" for p in [_device_problem(str(device))] if p]
+        if not found and target == _NATIVE + "make_ogbench_dataset" and values.get("split") == "train":
+            keys = {key: f"{name}.{key}" for key in ("name", "dataset_dir", "download", "generate")}
+            found += _task_problems(ogbench_task(values), keys)
+        problems += found
+    _raise(problems, "TorchRL-native training")
 
 
 #: ``conf/`` of this checkout (``examples/`` and the tests compose it); its environments give ``task=`` options.

@@ -44,7 +44,7 @@ from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flo
 from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
+from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset, ogbench_task
 from torchrl_sorl.trainer.config_schema import (
     SORLLossSettings,
     UpdateSettings,
@@ -281,12 +281,11 @@ def make_ogbench_dataset(
     >>> make_ogbench_dataset(name="pointmaze-medium-navigate-singletask-task3-v0", dataset_dir="data_cache/generated",
     ...                      generate=True, generate_episodes=300)  # doctest: +SKIP
     """
-    task = {
-        "name": name, "dataset_dir": dataset_dir, "download": download,
-        "generate": {"enabled": generate, "num_episodes": generate_episodes,
-                     "max_episode_steps": generate_max_episode_steps, "seed": generate_seed,
-                     "num_workers": generate_workers},
-    }
+    task = ogbench_task({
+        "name": name, "dataset_dir": dataset_dir, "download": download, "generate": generate,
+        "generate_episodes": generate_episodes, "generate_max_episode_steps": generate_max_episode_steps,
+        "generate_seed": generate_seed, "generate_workers": generate_workers,
+    })
     if split not in ("train", "val"):
         raise ValueError(f"replay_buffer.split must be 'train' or 'val', got {split!r}.")
     options = {"batch_size": batch_size, "storage": storage, "device": device if storage == "device" else None}
