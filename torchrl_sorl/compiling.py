@@ -1,4 +1,5 @@
-"""What our ``torch.compile`` users share: room for one graph per step count, candidate count and shape.
+"""What our fast paths share: room for one compiled graph per step count, candidate count and shape, and a
+word when ``precision="bf16"`` will be slower than fp32 on this CPU.
 
 A compiled function keeps at most ``torch._dynamo.config.recompile_limit`` graphs (8 by default); past that,
 torch runs it eagerly with one warning. Our compiled samplers and updates legitimately need one graph per
@@ -8,9 +9,14 @@ they raise the limit when they compile.
 
 from __future__ import annotations
 
+import logging
+
 import torch
 
-__all__ = ["allow_compiled_graphs"]
+__all__ = ["allow_compiled_graphs", "cpu_has_bf16_units", "say_if_bf16_is_slow"]
+
+_log = logging.getLogger(__name__)
+_SAID_BF16: set[str] = set()  # who was told that bf16 is slow on this CPU
 
 
 def allow_compiled_graphs(count: int) -> None:
@@ -23,3 +29,29 @@ def allow_compiled_graphs(count: int) -> None:
     """
     config = torch._dynamo.config
     config.recompile_limit = max(config.recompile_limit, count)
+
+
+def cpu_has_bf16_units() -> bool:
+    """Whether this CPU computes bf16 in hardware (avx512_bf16 or AMX tiles), as torch reports it.
+
+    Examples:
+        >>> isinstance(cpu_has_bf16_units(), bool)
+        True
+    """
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(check() for check in checks if check) or not any(checks)  # a torch that cannot tell: no word
+
+
+def say_if_bf16_is_slow(who: str, device: torch.device | str) -> None:
+    """Log once per ``who`` (``logging.warning``) that ``precision="bf16"`` on a CPU without bf16 units runs
+    emulated, several times slower than fp32 (``benchmarks/RESULTS.md``: 5x for the update on an AMD EPYC).
+
+    Examples:
+        >>> say_if_bf16_is_slow("FastPolicy", "cuda")  # says nothing off the CPU
+    """
+    if torch.device(device).type != "cpu" or who in _SAID_BF16 or cpu_has_bf16_units():
+        return
+    _SAID_BF16.add(who)
+    _log.warning("%s: precision='bf16' on a CPU without bf16 units (no avx512_bf16 / AMX): it runs emulated, "
+                 "several times slower than fp32 (about 5x for the update in benchmarks/RESULTS.md); "
+                 "precision='fp32' is faster here", who)

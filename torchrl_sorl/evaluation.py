@@ -25,6 +25,8 @@ from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record import PixelRenderTransform
 
+from torchrl_sorl.data.ogbench import ogbench_env_id
+
 __all__ = [
     "OGBenchSuccessReader",
     "episode_limit",
@@ -42,36 +44,6 @@ Policy = Callable[[TensorDictBase], TensorDictBase]
 # OGBench's manipulation envs build a new float32 ``Box`` from float64 bounds on every ``action_space`` access
 # (also inside ``reset``); gymnasium warns about the cast each time. The warning is harmless and silenced locally.
 _BOX_CAST_WARNING = r".*precision lowered by casting to float32"
-
-
-def ogbench_env_id(name: str) -> str:
-    """Map an OGBench dataset-style task name to the gymnasium id of its environment.
-
-    ``"cube-single-play-singletask-task2-v0"`` (dataset ``cube-single-play-v0``, task 2) is simulated by the env
-    ``"cube-single-singletask-task2-v0"``: the dataset type (``play``, ``navigate``, ...) is dropped. A name that
-    already is a registered environment id is returned unchanged.
-
-    >>> ogbench_env_id("cube-single-play-singletask-task2-v0")
-    'cube-single-singletask-task2-v0'
-    >>> ogbench_env_id("pointmaze-medium-singletask-task1-v0")
-    'pointmaze-medium-singletask-task1-v0'
-    """
-    import gymnasium
-    import ogbench  # noqa: F401  (registers the environments)
-
-    if name in gymnasium.registry:
-        return name
-    splits = name.split("-")
-    if "singletask" not in splits:
-        raise ValueError(
-            f"{name!r} is neither a registered gymnasium id nor an OGBench single-task name "
-            "like 'cube-single-play-singletask-task2-v0'"
-        )
-    pos = splits.index("singletask")
-    env_id = "-".join(splits[: pos - 1] + splits[pos:])
-    if env_id not in gymnasium.registry:
-        raise ValueError(f"{name!r} maps to {env_id!r}, which OGBench does not register")
-    return env_id
 
 
 def episode_limit(name: str) -> int:

@@ -24,7 +24,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import SoftUpdate
 
 from torchrl_sorl.checkpoint import NonFiniteLossError
-from torchrl_sorl.compiling import allow_compiled_graphs
+from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
 from torchrl_sorl.modules.inputs import check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
@@ -310,6 +310,8 @@ class SORLUpdater(OptimizerStates):
         self.grad_clip_norm = grad_clip_norm
         self.fused = _fast_path(loss, fused, precision, cudagraph)
         self.precision, self.cudagraph = precision, cudagraph
+        if precision == "bf16":
+            say_if_bf16_is_slow("SORLUpdater", next(loss.parameters()).device)
         self.actor_params = _trainable(loss.actor_network_params)
         self.critic_params = _trainable(loss.qvalue_network_params)
         self.joint_params = self.actor_params + self.critic_params

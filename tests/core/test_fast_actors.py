@@ -96,3 +96,31 @@ def test_bf16_fast_actor_stays_close_and_follows_training():
     assert out["action"].dtype == torch.float32 and out["chosen_action_value"].shape == (3, 1)
     with pytest.raises(ValueError, match="precision must be one of"):
         FastPolicy(actor, precision="fp16")
+
+
+def test_an_observation_of_another_width_is_named_with_both_widths():
+    """A matmul shape error before; the same check as the updater's batch check (modules/inputs.check_last_dim)."""
+    policy = BestOfNActor(make_actor(), make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(16,)), num_samples=2)
+    for fast in (FastPolicy(make_actor(), compile=False), FastPolicy(policy, compile=False)):
+        td = TensorDict(observation=torch.zeros(4, OBS_DIM + 2), batch_size=[4])
+        with pytest.raises(ValueError, match=r"key 'observation' has last dimension 5 \(shape \(4, 5\)\), expected 3"):
+            fast(td)
+
+
+def test_bf16_on_a_cpu_without_bf16_units_says_once_that_it_is_slower(caplog, monkeypatch):
+    from torchrl_sorl import SORLLoss, compiling
+    from torchrl_sorl.trainer import SORLUpdater
+
+    if compiling.cpu_has_bf16_units():
+        pytest.skip("this CPU has bf16 units: nothing to say")
+    monkeypatch.setattr(compiling, "_SAID_BF16", set())  # other tests may have said it already
+    for _ in range(2):
+        FastPolicy(make_actor(), compile=False, precision="bf16")
+        actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+        SORLUpdater(SORLLoss(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,))), precision="bf16")
+    said = [r for r in caplog.records if r.levelname == "WARNING" and "precision='bf16' on a CPU" in r.message]
+    assert [r.message.split(":")[0] for r in said] == ["FastPolicy", "SORLUpdater"]
+    assert "slower than fp32" in said[0].message
+    caplog.clear()
+    FastPolicy(make_actor(), compile=False)  # fp32: no word
+    assert not caplog.records

@@ -34,3 +34,34 @@ def test_entry_reused_and_key_follows_the_file(tmp_path):
     assert cache_key(source, env="e") != key
     os.utime(source, ns=(1, 1))
     assert cache_key(source, env=None) != key
+
+
+def test_content_rewritten_in_place_with_size_and_time_kept_is_not_served_stale(tmp_path):
+    """The file rewritten with other values of the same shapes (same size) and its mtime put back: another key,
+    and the loader reads the new values (it trained on the stale entry before)."""
+    import numpy as np
+
+    from torchrl_sorl.data import load_ogbench
+
+    terminals = np.zeros(10, bool)
+    terminals[[4, 9]] = True
+    arrays = {"observations": np.zeros((10, 3), np.float32), "actions": np.zeros((10, 2), np.float32),
+              "terminals": terminals}
+    path = tmp_path / "pointmaze-medium-navigate-v0.npz"
+    np.savez(path, **arrays)
+
+    def load():
+        return load_ogbench("pointmaze-medium-navigate-v0", dataset_path=path, cache_dir=tmp_path / "c")[:]
+
+    first, stat, key = load(), path.stat(), cache_key(path, env=None)
+    np.savez(path, **{**arrays, "observations": arrays["observations"] + 1})
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert (path.stat().st_size, path.stat().st_mtime_ns) == (stat.st_size, stat.st_mtime_ns)
+    assert cache_key(path, env=None) != key
+    assert torch.equal(load()["observation"], first["observation"] + 1)
+    plain = tmp_path / "plain.bin"  # not a zip: its bytes are hashed
+    plain.write_bytes(b"abcd")
+    before, stat = cache_key(plain), plain.stat()
+    plain.write_bytes(b"abce")
+    os.utime(plain, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert cache_key(plain) != before

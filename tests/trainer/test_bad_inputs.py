@@ -132,8 +132,8 @@ def test_a_dataset_of_another_action_width_is_named_before_training(tmp_path):
     xy = np.random.default_rng(0).uniform(0, 5, (n, 2)).astype(np.float32)
     np.savez(data / "pointmaze-medium-navigate-v0.npz", observations=xy, actions=np.zeros((n, 3), np.float32),
              terminals=terminals, qpos=xy, qvel=np.zeros((n, 2), np.float32))
-    with pytest.raises(ValueError, match=r"pointmaze-medium-navigate-v0.npz: key 'action' has width 3, but the "
-                                         r"environment of task.name=.* has action width 2"):
+    with pytest.raises(ValueError, match=r"pointmaze-medium-navigate-v0.npz: key 'actions' has width 3, but the "
+                                         r"environment 'pointmaze-medium-singletask-task\d-v0' has width 2"):
         train(compose_cfg(tiny_overrides(data, out) + ["task.generate.enabled=false"]))
     assert not list((out / "checkpoints").iterdir())
 

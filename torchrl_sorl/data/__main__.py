@@ -40,13 +40,14 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="statistics of an OGBench .npz file")
     info.add_argument("path")
     info.add_argument(
-        "--task", help="single-task env for success rates, e.g. cube-single-singletask-task2-v0"
+        "--task", help="single-task env or task name for success rates, e.g. cube-single-singletask-task2-v0 "
+        "or cube-single-play-singletask-task2-v0 (the file's widths must be the env's)"
     )
 
     comp = sub.add_parser("compare", help="markdown table of two OGBench files' statistics")
     comp.add_argument("reference")
     comp.add_argument("candidate")
-    comp.add_argument("--task", help="single-task env for success rates")
+    comp.add_argument("--task", help="single-task env or task name for success rates")
 
     conv = sub.add_parser("convert", help="convert an OGBench file into the memmap cache")
     conv.add_argument("name", help="e.g. cube-single-play-singletask-task2-v0")

@@ -1,8 +1,9 @@
 """Memory-mapped cache of converted datasets, so that a second load skips parsing and conversion.
 
 An entry is a directory written by ``TensorDict.memmap_`` under a key that hashes the source file's
-path, size and modification time plus the conversion options; it is built in a temporary directory
-and renamed into place, so an interrupted conversion never leaves an entry that looks complete.
+path, size, modification time and content (:func:`content_digest`) plus the conversion options; it is
+built in a temporary directory and renamed into place, so an interrupted conversion never leaves an entry
+that looks complete.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import logging
 import os
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,7 +23,7 @@ from tensordict import TensorDict
 logger = logging.getLogger(__name__)
 
 #: Bump when the converted layout changes, to invalidate old entries.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 def cache_dir_for(source: str, cache_dir: str | Path | None = None) -> Path:
@@ -36,8 +38,33 @@ def cache_dir_for(source: str, cache_dir: str | Path | None = None) -> Path:
     return Path(root).expanduser() / source
 
 
+def content_digest(path: str | Path) -> str:
+    """What identifies the content of the file at ``path``, cheaply: for a zip (every ``.npz``) its central
+    directory, i.e. each member's name, sizes and CRC-32 of its uncompressed bytes (the writer computes the
+    CRC from the data and ``np.load`` verifies it), read without touching the data; for any other file the
+    SHA-256 of its bytes.
+
+    A file rewritten in place with other values of the same size and its modification time restored gets
+    another digest (a changed array has another CRC-32, but for a 2**-32 collision).
+
+    >>> len(content_digest(__file__))
+    64
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = [(i.filename, i.CRC, i.file_size, i.compress_size) for i in archive.infolist()]
+        return json.dumps(members)
+    except zipfile.BadZipFile:
+        digest = hashlib.sha256()
+        with open(path, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(block)
+        return digest.hexdigest()
+
+
 def cache_key(source: str | Path, **options: object) -> str:
-    """A key that changes when the file at ``source`` or any option changes.
+    """A key that changes when the file at ``source`` (its path, size, time or :func:`content_digest`) or
+    any option changes.
 
     >>> len(cache_key(__file__, split="train"))
     16
@@ -45,7 +72,7 @@ def cache_key(source: str | Path, **options: object) -> str:
     path = Path(source).expanduser().resolve()
     stat = path.stat()
     payload = json.dumps(
-        [CACHE_VERSION, str(path), stat.st_size, stat.st_mtime_ns, options],
+        [CACHE_VERSION, str(path), stat.st_size, stat.st_mtime_ns, content_digest(path), options],
         sort_keys=True,
         default=str,
     )

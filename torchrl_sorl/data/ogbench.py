@@ -30,7 +30,13 @@ from torchrl_sorl.data.arrays import (
     transitions_to_tensordict,
 )
 from torchrl_sorl.data.cache import cache_dir_for, cache_key, cached
-from torchrl_sorl.data.validation import check_dims, check_finite, check_keys, check_lengths
+from torchrl_sorl.data.validation import (
+    check_dims,
+    check_finite,
+    check_keys,
+    check_lengths,
+    check_widths,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -68,6 +74,31 @@ class OGBenchName:
             dataset="-".join(splits[:pos] + splits[-1:]),
             env="-".join(splits[: pos - 1] + splits[pos:]),
         )
+
+
+def ogbench_env_id(name: str) -> str:
+    """The gymnasium id of the environment that simulates ``name``: a registered id as is, else the env of an
+    OGBench dataset-style single-task name (:meth:`OGBenchName.parse`: the dataset type is dropped).
+
+    >>> ogbench_env_id("cube-single-play-singletask-task2-v0")
+    'cube-single-singletask-task2-v0'
+    >>> ogbench_env_id("pointmaze-medium-singletask-task1-v0")
+    'pointmaze-medium-singletask-task1-v0'
+    """
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the environments)
+
+    if name in gymnasium.registry:
+        return name
+    env_id = OGBenchName.parse(name).env
+    if env_id is None:
+        raise ValueError(
+            f"{name!r} is neither a registered gymnasium id nor an OGBench single-task name "
+            "like 'cube-single-play-singletask-task2-v0'"
+        )
+    if env_id not in gymnasium.registry:
+        raise ValueError(f"{name!r} maps to {env_id!r}, which OGBench does not register")
+    return env_id
 
 
 def dataset_file(
@@ -121,6 +152,11 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
                 try:
                     data[key] = file[key]
                 except _READ_ERRORS as err:
+                    if _holds_objects(file, key):
+                        raise ValueError(
+                            f"{source}: key {key!r} is an object array (pickled Python objects), which is "
+                            "refused: unpickling can run code; save it as a numeric array"
+                        ) from err
                     raise ValueError(
                         f"{source}: cannot read key {key!r}, file truncated or corrupt ({err!r})"
                     ) from err
@@ -141,6 +177,18 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
             f"{source}: key 'terminals' is 0 at the last row, so the last trajectory is incomplete"
         )
     return data
+
+
+def _holds_objects(file: np.lib.npyio.NpzFile, key: str) -> bool:
+    """Whether the member ``key`` of ``file`` is an object array, from its ``.npy`` header alone."""
+    fmt = np.lib.format
+    try:
+        with file.zip.open(f"{key}.npy") as member:
+            version = fmt.read_magic(member)
+            header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            return header(member)[2].hasobject
+    except _READ_ERRORS:
+        return False
 
 
 @contextlib.contextmanager
@@ -169,6 +217,22 @@ def make_env(env_name: str, **kwargs: object):
 
     with quiet_ogbench():
         return gymnasium.make(env_name, **kwargs)
+
+
+def task_env(env_name: str, data: dict[str, np.ndarray], *, source: str):
+    """The environment of ``env_name`` (:func:`make_env`), once ``data``'s observation and action widths are
+    checked to be its own (:func:`~torchrl_sorl.data.validation.check_widths`).
+
+    >>> obs, act = np.zeros((3, 2), np.float32), np.zeros((3, 2), np.float32)
+    >>> task_env("pointmaze-medium-singletask-task1-v0", {"observations": obs, "actions": act}, source="x").spec.id
+    'pointmaze-medium-singletask-task1-v0'
+    """
+    env = make_env(env_name)
+    with quiet_ogbench():  # the manipulation envs build their action space anew at each access
+        widths = {"observations": env.observation_space.shape[-1], "actions": env.action_space.shape[-1]}
+    check_widths({"observations": data["observations"].shape[-1], "actions": data["actions"].shape[-1]},
+                 widths, source=source, env=f"the environment {env_name!r}")
+    return env
 
 
 def relabel(env_name: str, data: dict[str, np.ndarray], env=None) -> tuple[np.ndarray, np.ndarray]:
@@ -206,8 +270,9 @@ def npz_to_tensordict(path: str | Path, env_name: str | None = None) -> TensorDi
     traj_end = np.concatenate([terminals[1:], [True]])[ob_mask]
     rewards, terminated = None, np.zeros(int(ob_mask.sum()), dtype=bool)
     if env_name is not None:
+        env = task_env(env_name, data, source=str(path))
         states = {k: v[ob_mask] for k, v in data.items() if k in INFO_KEYS}
-        rewards, masks = relabel(env_name, states)
+        rewards, masks = relabel(env_name, states, env)
         terminated = masks == 0
     return transitions_to_tensordict(
         data["observations"][ob_mask],

@@ -11,11 +11,18 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_sorl.data.ogbench import INFO_KEYS, read_npz, relabel
+from torchrl_sorl.data.ogbench import INFO_KEYS, ogbench_env_id, read_npz, relabel
+from torchrl_sorl.data.ogbench import (
+    task_env as task_env_for,  # ``task_env`` is npz_statistics' argument
+)
 
 
 def npz_statistics(path: str | Path, task_env: str | None = None) -> dict[str, object]:
     """Shapes, episode lengths, per-dim action mean/std and, for ``task_env``, success frequencies.
+
+    ``task_env`` is an environment id or the dataset-style single-task name the trainer takes
+    (``pointmaze-medium-navigate-singletask-task3-v0``: :func:`~torchrl_sorl.data.ogbench.ogbench_env_id`);
+    a file whose observation or action width is not that environment's is refused.
 
     ``success_rate_states``: fraction of states where the single task is solved;
     ``success_rate_episodes``: fraction of trajectories that solve it at least once.
@@ -40,7 +47,9 @@ def npz_statistics(path: str | Path, task_env: str | None = None) -> dict[str, o
         "action_abs_ge_1_fraction": float((np.abs(actions) >= 1.0).mean()),
     }
     if task_env is not None:
-        _, masks = relabel(task_env, {k: v for k, v in data.items() if k in INFO_KEYS})
+        env_id = ogbench_env_id(task_env)
+        env = task_env_for(env_id, data, source=str(path))
+        _, masks = relabel(env_id, {k: v for k, v in data.items() if k in INFO_KEYS}, env)
         success = masks == 0
         episode_of = np.repeat(np.arange(len(ends)), lengths)
         stats["task"] = task_env

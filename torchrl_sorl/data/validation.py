@@ -65,6 +65,22 @@ def check_finite(array: np.ndarray, *, key: str, source: str) -> None:
         )
 
 
+def check_widths(found: Mapping[str, int], expected: Mapping[str, int], *, source: str, env: str) -> None:
+    """Raise if a key's width (last dimension) is not the one the task's environment ``env`` has.
+
+    >>> check_widths({"actions": 3}, {"actions": 2}, source="x.npz", env="the environment 'e'")
+    Traceback (most recent call last):
+    ...
+    ValueError: x.npz: key 'actions' has width 3, but the environment 'e' has width 2: the file belongs to another task
+    """
+    for key, width in expected.items():
+        if found[key] != width:
+            raise ValueError(
+                f"{source}: key {key!r} has width {found[key]}, but {env} has width {width}: the file "
+                "belongs to another task"
+            )
+
+
 def check_dims(array: np.ndarray, ndim: int, *, key: str, source: str) -> None:
     """Raise if ``array`` does not have ``ndim`` dimensions.
 

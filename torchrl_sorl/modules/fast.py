@@ -18,10 +18,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_sorl.compiling import allow_compiled_graphs
+from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
 from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, euler_sample, select_best
 from torchrl_sorl.modules.ensemble import aggregate_members
-from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
+from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 
 __all__ = ["FastPolicy"]
@@ -81,6 +81,8 @@ class FastPolicy(TensorDictModuleBase):
         if precision not in _DTYPES:
             raise ValueError(f"precision must be one of {tuple(_DTYPES)}, got {precision!r}.")
         self._actor_cast, self._critic_cast = _CastWeights(_DTYPES[precision]), _CastWeights(_DTYPES[precision])
+        if precision == "bf16":
+            say_if_bf16_is_slow("FastPolicy", next(policy.parameters()).device)
         self.policy = policy
         self.actor = policy.actor if isinstance(policy, BestOfNActor) else policy
         self.velocity = FunctionalShortcut(self.actor.network)
@@ -120,6 +122,7 @@ class FastPolicy(TensorDictModuleBase):
         require_keys(tensordict, self.in_keys, caller="FastPolicy")
         key = self.actor.in_keys[0]
         observation = tensordict.get(key)
+        check_last_dim(f"key {key!r}", observation, self.actor.network.obs_dim)  # else a bare matmul shape error
         if self.actor.check_observations:
             check_finite_observation(observation, key)
         actor_w = self._actor_cast(self.velocity.weights(self._actor_params))

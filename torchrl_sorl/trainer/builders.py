@@ -13,6 +13,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
 from torchrl_sorl.data.ogbench import dataset_file
+from torchrl_sorl.data.validation import check_widths
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 
@@ -146,14 +147,8 @@ def check_dataset_matches_env(data: TensorDictBase, env: EnvBase, task: Mapping[
     Examples:
         >>> # check_dataset_matches_env(buffer[:], make_ogbench_env(task["name"]), task)
     """
-    expected = {
-        "observation": env.observation_spec_unbatched["observation"].shape[-1],
-        "action": env.action_spec_unbatched.shape[-1],
-    }
-    for key, width in expected.items():
-        found = data.get(key).shape[-1]
-        if found != width:
-            raise ValueError(
-                f"{dataset_path(task)}: key {key!r} has width {found}, but the environment of task.name="
-                f"{task['name']!r} has {key} width {width}: the file belongs to another task"
-            )
+    found = {key: data.get(key).shape[-1] for key in ("observation", "action")}
+    expected = {"observation": env.observation_spec_unbatched["observation"].shape[-1],
+                "action": env.action_spec_unbatched.shape[-1]}
+    check_widths(found, expected, source=str(dataset_path(task)),
+                 env=f"the environment of task.name={task['name']!r}")
