@@ -637,7 +637,7 @@ def validate_native_config(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` listing every problem of a composed TorchRL-native config
     (``examples/torchrl_native/train_sorl.py``), before anything is instantiated or any data read.
 
-    Each group whose ``_target_`` is one of this project's (:data:`NATIVE`: ``loss=sorl``, ``trainer=sorl``,
+    Each group whose ``_target_`` is one of this project's (``NATIVE``: ``loss=sorl``, ``trainer=sorl``,
     ``replay_buffer=ogbench``, ``env=ogbench``, and TorchRL's Adam's ``lr``) has its keys checked with the rules
     declared above for ``examples/sorl/train.py``'s names of the same settings (``loss.discount``,
     ``trainer.tau``, ``dataset.batch_size``, ...); a key that the group's config dataclass does not declare
