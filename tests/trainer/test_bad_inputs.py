@@ -29,7 +29,8 @@ BAD_TRAIN = [
     (["optim.batch_size=32.5"], r"optim.batch_size=32.5: allowed: an integer >= 1"),
     (["optim.gradient_steps=0"], r"optim.gradient_steps=0: allowed: an integer >= 1"),
     (["optim.gradient_steps=-5"], r"optim.gradient_steps=-5"),
-    (["optim.lr=0"], r"optim.lr=0: allowed: a number > 0"),
+    (["optim.lr=0"], r"optim.lr=0: allowed: a number in \(0, 1\]"),
+    (["optim.lr=1e39"], r"optim.lr=1e\+39: allowed: a number in \(0, 1\]"),  # finite, then NaN in Adam
     (["optim.grad_clip_norm=-1"], r"optim.grad_clip_norm=-1: allowed: null or a number > 0"),
     (["optim.optimizer_mode=adam"], r"optim.optimizer_mode='adam': allowed: one of 'reference', 'separate'"),
     (["+optim.learning_rate=1e-3"], r"optim.learning_rate: unknown key \(allowed here: .*optim.lr"),
@@ -131,8 +132,8 @@ def test_a_dataset_of_another_action_width_is_named_before_training(tmp_path):
     xy = np.random.default_rng(0).uniform(0, 5, (n, 2)).astype(np.float32)
     np.savez(data / "pointmaze-medium-navigate-v0.npz", observations=xy, actions=np.zeros((n, 3), np.float32),
              terminals=terminals, qpos=xy, qvel=np.zeros((n, 2), np.float32))
-    with pytest.raises(ValueError, match=r"pointmaze-medium-navigate-v0.npz: key 'action' has width 3, but the "
-                                         r"environment of task.name=.* has action width 2"):
+    with pytest.raises(ValueError, match=r"pointmaze-medium-navigate-v0.npz: key 'actions' has width 3, but the "
+                                         r"environment 'pointmaze-medium-singletask-task\d-v0' has width 2"):
         train(compose_cfg(tiny_overrides(data, out) + ["task.generate.enabled=false"]))
     assert not list((out / "checkpoints").iterdir())
 

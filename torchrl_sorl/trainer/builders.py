@@ -13,6 +13,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
 from torchrl_sorl.data.ogbench import dataset_file
+from torchrl_sorl.data.validation import check_widths
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 
@@ -69,6 +70,23 @@ def dataset_path(task: Mapping[str, Any]) -> Path:
     episodes = generate.get("num_episodes") or "default"
     steps = generate.get("max_episode_steps") or "default"
     return root / f"{dataset}-{episodes}ep-{steps}steps-seed{int(generate.get('seed', 0))}" / f"{dataset}.npz"
+
+
+def ogbench_task(dataset: Mapping[str, Any]) -> dict[str, Any]:
+    """``examples/sorl/train.py``'s ``task`` block (what :func:`load_task_dataset` reads) from the keys of the
+    TorchRL-native ``replay_buffer=ogbench`` (``name``, ``dataset_dir``, ``download``, ``generate``,
+    ``generate_episodes``, ``generate_max_episode_steps``, ``generate_seed``, ``generate_workers``).
+
+    Examples:
+        >>> ogbench_task({"name": "x", "dataset_dir": "/d", "generate": True})["generate"]["enabled"]
+        True
+    """
+    return {
+        "name": dataset["name"], "dataset_dir": dataset["dataset_dir"], "download": dataset.get("download", False),
+        "generate": {"enabled": dataset.get("generate", False), "num_episodes": dataset.get("generate_episodes"),
+                     "max_episode_steps": dataset.get("generate_max_episode_steps"),
+                     "seed": dataset.get("generate_seed", 0), "num_workers": dataset.get("generate_workers", 1)},
+    }
 
 
 def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str, device=None) -> TensorDictReplayBuffer:
@@ -129,14 +147,8 @@ def check_dataset_matches_env(data: TensorDictBase, env: EnvBase, task: Mapping[
     Examples:
         >>> # check_dataset_matches_env(buffer[:], make_ogbench_env(task["name"]), task)
     """
-    expected = {
-        "observation": env.observation_spec_unbatched["observation"].shape[-1],
-        "action": env.action_spec_unbatched.shape[-1],
-    }
-    for key, width in expected.items():
-        found = data.get(key).shape[-1]
-        if found != width:
-            raise ValueError(
-                f"{dataset_path(task)}: key {key!r} has width {found}, but the environment of task.name="
-                f"{task['name']!r} has {key} width {width}: the file belongs to another task"
-            )
+    found = {key: data.get(key).shape[-1] for key in ("observation", "action")}
+    expected = {"observation": env.observation_spec_unbatched["observation"].shape[-1],
+                "action": env.action_spec_unbatched.shape[-1]}
+    check_widths(found, expected, source=str(dataset_path(task)),
+                 env=f"the environment of task.name={task['name']!r}")
