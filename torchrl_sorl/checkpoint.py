@@ -31,6 +31,7 @@ __all__ = [
     "CheckpointError",
     "CheckpointMismatchError",
     "DatasetIdentity",
+    "DivergedError",
     "NonFiniteLossError",
     "check_finite",
     "content_digest",
@@ -54,6 +55,10 @@ class CheckpointError(RuntimeError):
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint written by a different run (task, dataset or network shapes)."""
+
+
+class DivergedError(FloatingPointError):
+    """The parameters' norm jumped by orders of magnitude since the last checkpoint; raised instead of saving."""
 
 
 class NonFiniteLossError(FloatingPointError):

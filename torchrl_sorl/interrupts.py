@@ -1,29 +1,53 @@
-"""Interrupts (Ctrl-C, a scheduler's pre-emption ``sys.exit``) that surface as themselves through tensordict.
+"""Interrupts and a scheduler's signals, as a job should meet them: never hidden, never mid-write, never lost.
 
-A ``KeyboardInterrupt`` or ``SystemExit`` that lands inside a ``params.to_module(module)`` block (every loss
-update, the best-of-N critic ensemble) reaches the caller as a ``RuntimeError`` from tensordict; the entry
-points that run a job (``SORLTrainer.train``, ``torchrl_sorl.trainer.train``, ``evaluate_checkpoint``) undo that,
-so that submitit requeues a pre-empted job instead of failing it.
+- :func:`interrupts_kept`: a ``KeyboardInterrupt`` or ``SystemExit`` (a Ctrl-C, submitit's pre-emption
+  ``sys.exit``) that another error replaced on its way out (tensordict's ``to_module`` exit, ``torch.save``'s zip
+  writer) surfaces as itself, so that submitit requeues a pre-empted job instead of failing it.
+- :func:`signals_deferred`: a checkpoint write finishes before a signal that arrives during it is acted on.
+- :func:`stop_requested_by_signal`: SIGTERM (and SIGUSR1 / SIGUSR2, unless a launcher such as submitit handles
+  them) stops training at the next update boundary with a last checkpoint, then exits with the conventional code
+  (128 + the signal's number) and says how to resume.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import logging
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
 
-__all__ = ["interrupts_kept"]
+__all__ = ["STOP_SIGNALS", "interrupts_kept", "signals_deferred", "stop_requested_by_signal"]
 
-_TENSORDICT_TRUTH_ERROR = "Converting a tensordict to boolean value is not permitted"
+log = logging.getLogger(__name__)
+
+#: The signals a scheduler sends before it kills a job: SLURM's and Kubernetes' SIGTERM, the SIGUSR1 / SIGUSR2
+#: that launchers ask SLURM for (``--signal=USR2@90``).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2)
+_HELD = (signal.SIGINT, *STOP_SIGNALS)
+
+
+def _interrupt_behind(error: BaseException) -> BaseException | None:
+    """The ``KeyboardInterrupt`` / ``SystemExit`` during whose handling ``error`` was raised, if any."""
+    seen = set()
+    context = error.__context__
+    while context is not None and id(context) not in seen:
+        if isinstance(context, (KeyboardInterrupt, SystemExit)):
+            return context
+        seen.add(id(context))
+        context = context.__context__
+    return None
 
 
 @contextlib.contextmanager
 def interrupts_kept() -> Iterator[None]:
-    """Let a ``KeyboardInterrupt`` or ``SystemExit`` raised inside a ``params.to_module(module)`` block through.
+    """Let a ``KeyboardInterrupt`` or ``SystemExit`` through that another error replaced while it passed.
 
-    tensordict's context exit returns the swapped-out parameters, which Python tests for truth when an exception
-    that is not an ``Exception`` passes (a Ctrl-C, submitit's pre-emption requeue ``sys.exit``): that test raises
-    "Converting a tensordict to boolean value is not permitted" in its place, after the parameters were put back.
-    Here that error gives way to the original interrupt (so a pre-empted SLURM job is requeued, not failed).
+    tensordict's ``to_module`` context exit tests the swapped-out parameters for truth when an interrupt passes
+    ("Converting a tensordict to boolean value is not permitted"); ``torch.save`` interrupted inside its zip
+    writer raises "enforce fail at inline_container.cc". Either error, raised while the interrupt was being
+    handled, gives way to the interrupt (so a pre-empted SLURM job is requeued, not failed).
 
     Examples:
         >>> import torch
@@ -38,8 +62,66 @@ def interrupts_kept() -> Iterator[None]:
     """
     try:
         yield
-    except RuntimeError as error:
-        interrupt = error.__context__
-        if isinstance(interrupt, (KeyboardInterrupt, SystemExit)) and _TENSORDICT_TRUTH_ERROR in str(error):
+    except Exception as error:
+        interrupt = _interrupt_behind(error)
+        if interrupt is not None:
             raise interrupt from None
         raise
+
+
+def _handlers(signals: tuple[signal.Signals, ...]) -> dict[signal.Signals, Callable | int]:
+    """Each signal's Python-level handler (those set from C, ``None``, are left alone)."""
+    return {s: h for s in signals if (h := signal.getsignal(s)) is not None}
+
+
+@contextlib.contextmanager
+def signals_deferred(signals: tuple[signal.Signals, ...] = _HELD) -> Iterator[None]:
+    """Hold ``signals`` until the block ends (a checkpoint is written whole), then deliver them, in order.
+
+    Outside the main thread, where Python cannot set handlers, the block runs as is.
+
+    Examples:
+        >>> import os
+        >>> try:
+        ...     with signals_deferred():
+        ...         os.kill(os.getpid(), signal.SIGINT)
+        ...         print("the write finished")
+        ... except KeyboardInterrupt:
+        ...     print("then the interrupt")
+        the write finished
+        then the interrupt
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = _handlers(signals)
+    for number in previous:
+        signal.signal(number, lambda received, frame: pending.append(received))
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        for number in pending:
+            signal.raise_signal(number)
+
+
+@contextlib.contextmanager
+def stop_requested_by_signal(trainer: Any, resume: str) -> Iterator[None]:
+    """Run ``trainer.train()`` inside: a stop signal ends it at the next update boundary (TorchRL's
+    ``Trainer.stop_on_signal``; the trainer writes its last checkpoint), then logs "stopped at step N on SIGTERM;
+    resume with <resume>" and raises ``SystemExit(128 + signal)``, the exit status a scheduler expects.
+
+    A signal that a launcher handles itself (submitit's SIGUSR2, which requeues the job) is left to it.
+
+    Examples:
+        >>> # with stop_requested_by_signal(trainer, "resume=true"):
+        >>> #     trainer.train()
+    """
+    ours = [number for number, handler in _handlers(STOP_SIGNALS).items() if handler == signal.SIG_DFL]
+    with trainer.stop_on_signal(ours) as stop:
+        yield
+    if stop.requested:
+        log.warning("stopped at step %d on %s; resume with %s", trainer.completed_steps, stop.signal_name, resume)
+        raise SystemExit(128 + signal.Signals[stop.signal_name])

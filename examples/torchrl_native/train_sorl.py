@@ -15,6 +15,7 @@ from hydra.types import RunMode
 from torchrl.trainers.algorithms.configs import instantiate_trainer
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
+from torchrl_sorl.interrupts import stop_requested_by_signal
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
 
 
@@ -28,7 +29,8 @@ def main(cfg) -> None:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     trainer = instantiate_trainer(cfg)
-    with trainer.stop_on_signal():
+    # SIGTERM / SIGUSR1: stop at the next update, write a last checkpoint, exit 128 + the signal
+    with stop_requested_by_signal(trainer, f"resume={cfg.checkpoint_rotation.directory}"):
         trainer.train()
 
 

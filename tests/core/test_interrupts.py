@@ -31,3 +31,12 @@ def test_an_interrupt_during_best_of_n_scoring_surfaces_as_itself(interrupt):
 def test_other_errors_pass_unchanged():
     with pytest.raises(RuntimeError, match="another error"), interrupts_kept():
         raise RuntimeError("another error")
+
+
+def test_an_error_raised_while_an_interrupt_passes_gives_way_to_it():
+    """``torch.save`` interrupted inside its zip writer raises this RuntimeError while the interrupt unwinds."""
+    with pytest.raises(KeyboardInterrupt), interrupts_kept():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 128 vs 0") from None

@@ -27,8 +27,15 @@ from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
 from tqdm import tqdm
 
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
-from torchrl_sorl.checkpoint import DIGEST_KEY, DatasetIdentity, content_digest, read_checkpoint, resolve_checkpoint
-from torchrl_sorl.interrupts import interrupts_kept
+from torchrl_sorl.checkpoint import (
+    DIGEST_KEY,
+    DatasetIdentity,
+    DivergedError,
+    content_digest,
+    read_checkpoint,
+    resolve_checkpoint,
+)
+from torchrl_sorl.interrupts import interrupts_kept, signals_deferred
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.update import SORLUpdater
 
@@ -106,6 +113,12 @@ def online_replay_buffer(
     return union
 
 
+def _parameter_norm(module: torch.nn.Module) -> float:
+    """The L2 norm of all of ``module``'s parameters together (non-finite if any is)."""
+    norms = [torch.linalg.vector_norm(p.detach().float()) for p in module.parameters()]
+    return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0
+
+
 class _TargetsUpdatedInTheStep(SoftUpdate):
     """The target updater SORLTrainer gives TorchRL's trainer (which requires one and steps it after each
     update): stepping it does nothing, because the updater (``SORLUpdater``, ``FQLUpdater``) updates both targets
@@ -175,6 +188,12 @@ class SORLTrainer(OfflineToOnlineTrainer):
             ``examples/sorl/train.py loss=fql`` passes TorchRL's ``FQLLoss`` with a
             :class:`~torchrl_sorl.baselines.FQLUpdater`.
         stop_on_nonfinite (bool): raise on a non-finite loss before anything is saved (default ``True``).
+        max_norm_growth (float, optional): a checkpoint is written only while the parameters' norm is at most
+            this many times the norm of the last checkpoint (or, before the first, of the initial parameters);
+            otherwise :class:`~torchrl_sorl.checkpoint.DivergedError` names both norms and the last good
+            checkpoint, and nothing is saved: a diverged (finite) state never becomes the resume point.
+            ``100`` by default (two orders of magnitude; a healthy run's norm moves by a few percent between
+            checkpoints); ``None`` turns the check off.
         enable_logging (bool): TorchRL's reward/action logging of collected batches (online phase). Off by
             default, as in ``FQLTrainer``: in torchrl 0.15 its ``UTDRHook`` fails on an
             ``OfflineToOnlineReplayBuffer`` (no ``write_count``); episode outcomes are logged by
@@ -216,6 +235,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
         precision: Literal["fp32", "bf16"] = "fp32",
         updater: SORLUpdater | None = None,
         stop_on_nonfinite: bool = True,
+        max_norm_growth: float | None = 100.0,
         collector: BaseCollector | Callable[[], BaseCollector] | None = None,
         total_frames: int = 0,
         optim_steps_per_batch: int = 1,
@@ -285,7 +305,11 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 episode_reward_key="episode_reward",  # TorchRL's RewardSum default, as env=ogbench writes it
             )
         self.updater = updater
+        if max_norm_growth is not None and not max_norm_growth > 1:
+            raise ValueError(f"max_norm_growth must be > 1 (or None: no check), got {max_norm_growth}.")
+        self.max_norm_growth = max_norm_growth
         self._saved_step: int | None = None  # the update count the newest checkpoint holds (ours, not TorchRL's)
+        self._good_norm = _parameter_norm(loss_module)  # the parameters' norm at that checkpoint (or at the start)
         self._last_update_log: int | None = None  # the update count at the last log (set at the first update)
         self._log_clock = time.perf_counter()
         self._updates_bar = None
@@ -308,17 +332,27 @@ class SORLTrainer(OfflineToOnlineTrainer):
         path = resolve_checkpoint(file)
         read_checkpoint(path)
         super().load_from_file(path, **kwargs)
-        self._saved_step = self.completed_steps
+        self._saved_step, self._good_norm = self.completed_steps, _parameter_norm(self.loss_module)
         return self
 
     def save_trainer(self, force_save: bool = False) -> None:
-        """TorchRL's save; a forced save of the update count the newest checkpoint already holds is skipped (a
-        finished run resumed to evaluate does not rewrite its checkpoint)."""
+        """TorchRL's save, whole even when a signal arrives during it (it is acted on after the write), and only
+        of a state that has not diverged (``max_norm_growth``). A forced save of the update count the newest
+        checkpoint already holds is skipped (a finished run resumed to evaluate does not rewrite it)."""
         if force_save and self.completed_steps == self._saved_step:
             return
-        super().save_trainer(force_save=force_save)
+        norm = _parameter_norm(self.loss_module)
+        if self.max_norm_growth is not None and not norm <= self.max_norm_growth * self._good_norm:
+            last = ("no checkpoint was written yet" if self._saved_step is None
+                    else f"the checkpoint of update {self._saved_step} is the last good one")
+            raise DivergedError(
+                f"the parameters' norm grew from {self._good_norm:.4g} to {norm:.4g} at update {self.completed_steps} "
+                f"(more than max_norm_growth={self.max_norm_growth:g} times): training diverged and this state is "
+                f"not saved; {last} (lower the learning rate and resume from it)")
+        with signals_deferred():
+            super().save_trainer(force_save=force_save)
         if force_save:
-            self._saved_step = self.completed_steps
+            self._saved_step, self._good_norm = self.completed_steps, norm
 
     def record_update(self, step: int, losses: TensorDictBase) -> None:
         """Log the update metrics and ``time/updates_per_s`` at every multiple of ``log_interval`` updates and at

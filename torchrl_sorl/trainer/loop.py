@@ -26,7 +26,7 @@ from torchrl_sorl.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.algorithms import SORLEvaluationHook, SORLTrainer, SORLValidationHook
 from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError, dataset_fingerprint, parameter_shapes
 from torchrl_sorl.evaluation import make_ogbench_env, record_video
-from torchrl_sorl.interrupts import interrupts_kept
+from torchrl_sorl.interrupts import interrupts_kept, stop_requested_by_signal
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
@@ -131,7 +131,8 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     evaluation = SORLEvaluationHook(env, interval=int(cfg["eval"]["interval"]), final=bool(cfg["eval"]["final"]),
                                     seed=seed, **_eval_settings(cfg["eval"]))
     evaluation.register(trainer)
-    trainer.train()  # a finished run resumed: no update, the final evaluation only
+    with stop_requested_by_signal(trainer, "resume=true"):  # SIGTERM: a last checkpoint, then exit 143
+        trainer.train()  # a finished run resumed: no update, the final evaluation only
     summary: dict[str, Any] = {"step": total, "output_dir": str(out_dir), "eval": evaluation.last,
                                "validation": {} if validation is None else validation.last}
     if cfg["eval"].get("video", False):

@@ -191,7 +191,8 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     compile: bool = default_of(SORLUpdater, "compile")
     fused: Any = default_of(SORLUpdater, "fused")  # True, False or "auto" (SORLUpdater's)
     precision: str = default_of(SORLUpdater, "precision")
-    stop_on_nonfinite: bool = True
+    stop_on_nonfinite: bool = default_of(SORLTrainer, "stop_on_nonfinite")
+    max_norm_growth: float | None = default_of(SORLTrainer, "max_norm_growth")
     collector: Any = None
     total_frames: int = 0
     offline_fraction: float | None = 0.5
