@@ -55,7 +55,7 @@ BUDGET=460   # and no step runs past this many seconds from the start (the repor
 # 1. Every test that skips without CUDA (tests/docs/test_gpu_check.py checks this list against tests/), and the
 #    GPU recipe's config test, which validates the whole job on CUDA instead of expecting the device error.
 CUDA_TESTS=(
-    "tests/core/test_fused.py::test_cudagraph_update_equals_the_plain_update_on_cuda"
+    "tests/test_update_plain_tensors.py::test_cudagraph_update_equals_the_plain_update_on_cuda"
     "tests/sweep/test_launcher_configs.py::test_gpu_recipe_is_the_paper_sweep_on_cuda_with_the_fast_update"
 )
 PYTEST_ARGS=(-m pytest -p no:cacheprovider -q "${CUDA_TESTS[@]}")

@@ -5,11 +5,11 @@ github.com/nico-espinosadice/SORL and run this with a Python that has jax, flax 
 
     python -m venv /tmp/jaxvenv && /tmp/jaxvenv/bin/pip install jax flax optax distrax ml_collections
     /tmp/jaxvenv/bin/python scripts/reference_network_fixture.py --reference /tmp/SORL \
-        --out tests/core/data/flax_reference_networks.npz
+        --out tests/modules/data/flax_reference_networks.npz
 
 It initialises the reference's ``ShortcutModel`` (actor) and ``Value`` (2-member critic ensemble) with Flax's
 own initialisers, evaluates them on random inputs, and stores weights, inputs and outputs in one ``.npz``;
-``tests/core/test_reference_networks.py`` loads the weights into ``ShortcutNet`` / ``make_sorl_critic`` and
+``tests/modules/test_reference_networks.py`` loads the weights into ``ShortcutNet`` / ``make_sorl_critic`` and
 compares the outputs. Espinosa-Dice et al., arXiv 2505.22866.
 """
 

@@ -87,9 +87,6 @@ def train(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
 def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, Any]:
     seed = int(cfg["seed"])
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002 (the global generators, saved in every checkpoint)
-    torch.manual_seed(seed)
     device = torch.device(cfg["device"])
     optim = cfg["optim"]
 
@@ -107,6 +104,10 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
         log.warning("optim.batch_size=%d exceeds the dataset's %d transitions: batches repeat transitions",
                     int(optim["batch_size"]), len(buffer))
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
+    # the run's randomness starts here, whether the data was generated (which draws from numpy's) or cached
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (the global generators, saved in every checkpoint)
+    torch.manual_seed(seed)
     loss = build_method_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
     updater = build_updater(loss, optim, cfg["compile"])
     identity = run_identity(cfg, loss, fingerprint)

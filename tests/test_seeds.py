@@ -12,7 +12,7 @@ import pytest
 
 from torchrl_sorl.seeds import aggregate_seeds, t_interval, write_seed_report
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "sorl"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "sorl"))
 import study  # noqa: E402
 
 

@@ -6,7 +6,7 @@ import torch
 from PIL import Image
 from torchrl.envs.utils import RandomPolicy
 
-from tests.trainer.policies import CountingPolicy, CubeOraclePolicy
+from tests.policies import CountingPolicy, CubeOraclePolicy
 from torchrl_sorl.evaluation import (
     episode_limit,
     evaluate_policy,

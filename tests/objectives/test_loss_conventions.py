@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.modules import ValueOperator
 from torchrl.objectives import SoftUpdate
 
-from tests.core.helpers import ACTION_DIM, OBS_DIM, make_batch
+from tests.helpers import ACTION_DIM, OBS_DIM, make_batch
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.modules import ConcatCritic
 

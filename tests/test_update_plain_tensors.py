@@ -6,8 +6,8 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from tests.core.helpers import ACTION_DIM, OBS_DIM, make_batch
-from tests.core.test_learning import STEPS, bimodal_dataset, make_loss, mode_stats
+from tests.helpers import ACTION_DIM, OBS_DIM, make_batch
+from tests.test_learning import STEPS, bimodal_dataset, make_loss, mode_stats
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torchrl.objectives import SoftUpdate
 
-from tests.core.helpers import AffineVelocity, linear_q, make_batch
+from tests.helpers import AffineVelocity, linear_q, make_batch
 from torchrl_sorl import ShortcutActor, SORLLoss
 
 EPS = 1e-5

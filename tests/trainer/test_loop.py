@@ -23,8 +23,10 @@ def data_dir(tmp_path_factory) -> Path:
 
 
 def test_every_task_config_composes_and_its_environment_is_created():
+    import gymnasium
+
     from torchrl_sorl.data import OGBenchName
-    from torchrl_sorl.evaluation import make_ogbench_env
+    from torchrl_sorl.evaluation import make_ogbench_env, ogbench_env_id
 
     assert len(TASKS) == 8 * 5 + 4 * 5 + 1
     families = {}
@@ -43,11 +45,17 @@ def test_every_task_config_composes_and_its_environment_is_created():
         assert (cfg["optim"]["optimizer_mode"], cfg["loss"]["detach_next_action"]) == (
             ("reference", False) if paper else ("separate", True)
         ), task
-    for task in TASKS:
+    made = set()
+    for task in TASKS:  # every task's id is registered; one simulator per environment is built and reset
         name = compose_cfg([f"task={task}", "output_dir=/x"])["task"]["name"]
-        env = make_ogbench_env(name)
-        assert env.reset()["observation"].dtype == torch.float32
-        env.close()
+        gymnasium.spec(ogbench_env_id(name))
+        environment = OGBenchName.parse(name).dataset
+        if environment not in made:
+            made.add(environment)
+            env = make_ogbench_env(name)
+            assert env.reset()["observation"].dtype == torch.float32
+            env.close()
+    assert len(made) == len(ENVIRONMENTS)
 
 
 def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_path):
@@ -84,6 +92,20 @@ def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+def test_identical_fresh_runs_save_identical_states_every_generator_included(data_dir, tmp_path):
+    """A fresh run seeds python's, numpy's and torch's global generators from ``seed``: two identical runs save
+    the same RNG states (before, python's and numpy's came from the process)."""
+    quiet = ["eval.sweep.enabled=false", "eval.final=false"]
+    states = []
+    for run in ("a", "b"):
+        train(compose_cfg(tiny_overrides(data_dir, tmp_path / run, steps=4) + quiet))
+        states.append(read_checkpoint(tmp_path / run / "checkpoints", ["rng", "loss_module"]))
+    assert states[0]["rng"]["python"] == states[1]["rng"]["python"]
+    assert torch.equal(states[0]["rng"]["numpy"][1], states[1]["rng"]["numpy"][1])
+    assert torch.equal(states[0]["rng"]["torch_cpu"], states[1]["rng"]["torch_cpu"])
+    assert all(torch.equal(v, states[1]["loss_module"][k]) for k, v in states[0]["loss_module"].items())
 
 
 def test_resume_refuses_a_checkpoint_of_other_networks(data_dir, tmp_path):

@@ -35,7 +35,7 @@ from torchrl_sorl.checkpoint import (
 from torchrl_sorl.data.arrays import buffer_from_tensordict
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _data(n: int = 32) -> TensorDict:

@@ -10,7 +10,7 @@ from torch import nn
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
 from torchrl.objectives import FQLLoss, SoftUpdate
 
-from tests.core.helpers import make_batch
+from tests.helpers import make_batch
 from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms
 
 OBS, ACT, ALPHA, GAMMA = 3, 2, 3.0, 0.9

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torchrl.objectives import SoftUpdate
 
-from tests.core.helpers import ACTION_DIM, OBS_DIM, make_batch
+from tests.helpers import ACTION_DIM, OBS_DIM, make_batch
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.trainer import SORLUpdater
 from torchrl_sorl.update import clip_global_norm_

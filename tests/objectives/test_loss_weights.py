@@ -18,8 +18,8 @@ from torchrl.objectives import SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
-from tests.core.helpers import OBS_DIM, AffineVelocity, make_batch
-from tests.core.test_loss_values import _loss, _q0, _q1
+from tests.helpers import OBS_DIM, AffineVelocity, make_batch
+from tests.objectives.test_loss_values import _loss, _q0, _q1
 from torchrl_sorl import ShortcutActor, SORLLoss, make_sorl_critic
 
 WEIGHTS = torch.tensor([0.5, 1.0, 2.0, 0.25, 3.0])

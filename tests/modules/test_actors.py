@@ -13,7 +13,7 @@ from torchrl.envs import GymEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
-from tests.core.helpers import ACTION_DIM, OBS_DIM, AffineVelocity, linear_q
+from tests.helpers import ACTION_DIM, OBS_DIM, AffineVelocity, linear_q
 from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 
 

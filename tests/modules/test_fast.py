@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from tests.core.helpers import ACTION_DIM, OBS_DIM
+from tests.helpers import ACTION_DIM, OBS_DIM
 from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.fast import FastPolicy
 from torchrl_sorl.modules.stacked import FunctionalShortcut
