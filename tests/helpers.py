@@ -1,4 +1,4 @@
-"""Tiny, hand-analysable networks and batches for the core tests."""
+"""Tiny, hand-analysable networks and batches, and a tiny checkpointing trainer, for the tests."""
 
 from __future__ import annotations
 
@@ -58,3 +58,31 @@ def make_batch(n: int = 6, obs_dim: int = OBS_DIM, action_dim: int = ACTION_DIM,
         },
         batch_size=[n],
     )
+
+
+def transitions(n: int = 32) -> TensorDict:
+    """``n`` random transitions of 3-wide observations and 2-wide actions in [-1, 1], never done."""
+    g = torch.Generator().manual_seed(0)
+    nxt = TensorDict(observation=torch.randn(n, 3, generator=g), reward=-torch.rand(n, 1, generator=g),
+                     done=torch.zeros(n, 1, dtype=torch.bool), terminated=torch.zeros(n, 1, dtype=torch.bool),
+                     batch_size=[n])
+    return TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
+                      next=nxt, batch_size=[n])
+
+
+def checkpointing_trainer(directory, steps: int, *, seed: int = 0, interval: int = 2, **kwargs):
+    """A SORLTrainer over 8-unit networks and :func:`transitions`, checkpointing every ``interval`` updates into
+    ``directory`` (TorchRL's rotation, the newest 2 kept)."""
+    from torchrl.checkpoint import Checkpoint, CheckpointRotation
+
+    from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+    from torchrl_sorl.algorithms import SORLTrainer
+    from torchrl_sorl.data.arrays import buffer_from_tensordict
+
+    torch.manual_seed(seed)
+    loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+    loss.make_value_estimator(gamma=0.99)
+    return SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(transitions(), batch_size=8),
+                       offline_steps=steps, lr=1e-2, checkpoint=Checkpoint(),
+                       checkpoint_rotation=CheckpointRotation(directory, keep_last=2), save_trainer_interval=interval,
+                       **kwargs)

@@ -16,9 +16,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
-from torchrl.checkpoint import Checkpoint, CheckpointRotation
+from torchrl.checkpoint import Checkpoint
 
-from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+from tests.helpers import checkpointing_trainer
 from torchrl_sorl.algorithms import SORLTrainer
 from torchrl_sorl.checkpoint import (
     DIGEST_KEY,
@@ -32,28 +32,9 @@ from torchrl_sorl.checkpoint import (
     saved_steps,
     verify_checkpoint,
 )
-from torchrl_sorl.data.arrays import buffer_from_tensordict
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _data(n: int = 32) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    nxt = TensorDict(observation=torch.randn(n, 3, generator=g), reward=-torch.rand(n, 1, generator=g),
-                     done=torch.zeros(n, 1, dtype=torch.bool), terminated=torch.zeros(n, 1, dtype=torch.bool),
-                     batch_size=[n])
-    return TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
-                      next=nxt, batch_size=[n])
-
-
-def _trainer(directory: Path, steps: int, *, seed: int = 0, interval: int = 2) -> SORLTrainer:
-    torch.manual_seed(seed)
-    loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
-    loss.make_value_estimator(gamma=0.99)
-    return SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(_data(), batch_size=8),
-                       offline_steps=steps, lr=1e-2, checkpoint=Checkpoint(),
-                       checkpoint_rotation=CheckpointRotation(directory, keep_last=2), save_trainer_interval=interval)
 
 
 def _params(trainer: SORLTrainer) -> dict[str, torch.Tensor]:
@@ -61,7 +42,7 @@ def _params(trainer: SORLTrainer) -> dict[str, torch.Tensor]:
 
 
 def test_a_checkpoint_holds_the_whole_state_and_its_digest(tmp_path):
-    trainer = _trainer(tmp_path, 6)
+    trainer = checkpointing_trainer(tmp_path, 6)
     trainer.train()
     assert list(saved_steps(tmp_path)) == [4, 6]  # every 2 updates and at the end, the newest 2 kept
     state = read_checkpoint(tmp_path)  # the newest
@@ -76,13 +57,13 @@ def test_a_checkpoint_holds_the_whole_state_and_its_digest(tmp_path):
 def test_resume_continues_exactly_with_every_global_generator(tmp_path):
     """3 updates, a new process state (other seeds everywhere), restore, 3 more == 6 straight, and the draws of
     python's, numpy's and torch's global generators after the restore are the saved ones."""
-    straight = _trainer(tmp_path / "straight", 6, interval=3)
+    straight = checkpointing_trainer(tmp_path / "straight", 6, interval=3)
     straight.train()
-    first = _trainer(tmp_path / "resumed", 3, interval=3)
+    first = checkpointing_trainer(tmp_path / "resumed", 3, interval=3)
     first.train()
     draws = random.random(), np.random.rand(), torch.rand(1)  # noqa: NPY002
     random.seed(5), np.random.seed(5), torch.manual_seed(5)  # noqa: NPY002
-    resumed = _trainer(tmp_path / "resumed", 6, seed=1, interval=3).load_from_file(tmp_path / "resumed")
+    resumed = checkpointing_trainer(tmp_path / "resumed", 6, seed=1, interval=3).load_from_file(tmp_path / "resumed")
     assert resumed.completed_steps == 3
     restored = random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
     again = random.random(), np.random.rand(), torch.rand(1)  # noqa: NPY002
@@ -96,7 +77,7 @@ def test_resume_continues_exactly_with_every_global_generator(tmp_path):
 @pytest.mark.parametrize("damage", ["truncate a tensor file", "edit a tensor file", "edit the counters",
                                     "delete a component"])
 def test_a_damaged_checkpoint_is_refused_before_anything_is_restored(tmp_path, damage):
-    _trainer(tmp_path, 4).train()
+    checkpointing_trainer(tmp_path, 4).train()
     path = saved_steps(tmp_path)[4]
     tensors = sorted(path.glob("components/*-loss_module/state/tensor_*.memmap"), key=lambda p: p.stat().st_size)
     if damage == "truncate a tensor file":  # TorchRL's own reader returns whatever the short file holds
@@ -114,7 +95,7 @@ def test_a_damaged_checkpoint_is_refused_before_anything_is_restored(tmp_path, d
         (path / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(CheckpointError, match="digest"):
         read_checkpoint(path)
-    fresh = _trainer(tmp_path / "other", 8, seed=3)
+    fresh = checkpointing_trainer(tmp_path / "other", 8, seed=3)
     before = _params(fresh)
     with pytest.raises(CheckpointError, match="digest"):
         fresh.load_from_file(path)

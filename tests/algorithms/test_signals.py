@@ -13,15 +13,11 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
-from tensordict import TensorDict
-from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
+from tests.helpers import checkpointing_trainer
 from tests.trainer.configs import ROOT, SCRIPT_ENV, tiny_overrides
-from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.algorithms import SORLTrainer
 from torchrl_sorl.checkpoint import DivergedError, read_checkpoint, saved_steps
-from torchrl_sorl.data.arrays import buffer_from_tensordict
 
 
 @pytest.fixture(scope="module")
@@ -52,24 +48,6 @@ def test_a_stop_signal_writes_a_last_checkpoint_and_exits_with_its_code(data_dir
     assert "Traceback" not in log.read_text()
 
 
-def _data(n: int = 32) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    nxt = TensorDict(observation=torch.randn(n, 3, generator=g), reward=-torch.rand(n, 1, generator=g),
-                     done=torch.zeros(n, 1, dtype=torch.bool), terminated=torch.zeros(n, 1, dtype=torch.bool),
-                     batch_size=[n])
-    return TensorDict(observation=torch.randn(n, 3, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
-                      next=nxt, batch_size=[n])
-
-
-def _trainer(directory: Path, steps: int, **kwargs) -> SORLTrainer:
-    torch.manual_seed(0)
-    loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
-    return SORLTrainer(loss_module=loss, replay_buffer=buffer_from_tensordict(_data(), batch_size=8),
-                       offline_steps=steps, lr=1e-2, checkpoint=Checkpoint(),
-                       checkpoint_rotation=CheckpointRotation(directory, keep_last=2), save_trainer_interval=2,
-                       **kwargs)
-
-
 class _InterruptedWhileSaved:
     """A checkpoint component that sends the process SIGINT (for real) while its state is being written."""
 
@@ -82,7 +60,7 @@ class _InterruptedWhileSaved:
 
 
 def test_an_interrupt_during_a_checkpoint_write_waits_for_the_write_then_surfaces_as_itself(tmp_path):
-    trainer = _trainer(tmp_path, 6)
+    trainer = checkpointing_trainer(tmp_path, 6)
     trainer.checkpoint.register("interrupter", _InterruptedWhileSaved())
     with pytest.raises(KeyboardInterrupt):
         trainer.train()
@@ -92,7 +70,7 @@ def test_an_interrupt_during_a_checkpoint_write_waits_for_the_write_then_surface
 
 
 def _resumed_with_an_absurd_learning_rate(directory: Path, steps: int, **kwargs) -> SORLTrainer:
-    trainer = _trainer(directory, steps, **kwargs).load_from_file(directory)
+    trainer = checkpointing_trainer(directory, steps, **kwargs).load_from_file(directory)
     for optimizer in trainer.updater.optimizers.values():  # |w| grows about 100 per update: finite, diverged
         for group in optimizer.param_groups:
             group["lr"] = 100.0
@@ -100,14 +78,14 @@ def _resumed_with_an_absurd_learning_rate(directory: Path, steps: int, **kwargs)
 
 
 def test_a_diverged_state_is_not_saved_and_the_last_good_checkpoint_is_named(tmp_path):
-    _trainer(tmp_path, 4).train()  # good checkpoints at 2 and 4
+    checkpointing_trainer(tmp_path, 4).train()  # good checkpoints at 2 and 4
     with pytest.raises(DivergedError, match=r"norm grew from .* at update 6 .* the checkpoint of update 4 is the "
                                             r"last good one"):
         _resumed_with_an_absurd_learning_rate(tmp_path, 8).train()
     assert list(saved_steps(tmp_path)) == [2, 4]  # resume=true starts from the last good state
     with pytest.raises(ValueError, match="max_norm_growth must be > 1"):
-        _trainer(tmp_path / "other", 2, max_norm_growth=0.5)
+        checkpointing_trainer(tmp_path / "other", 2, max_norm_growth=0.5)
     unguarded = tmp_path / "unguarded"
-    _trainer(unguarded, 4, max_norm_growth=None).train()
+    checkpointing_trainer(unguarded, 4, max_norm_growth=None).train()
     _resumed_with_an_absurd_learning_rate(unguarded, 6, max_norm_growth=None).train()
     assert list(saved_steps(unguarded)) == [4, 6]

@@ -231,6 +231,13 @@ def _loss_params(checkpoint: Path) -> dict:
     return Checkpoint.read_component(checkpoint, "loss_module")
 
 
+def _assert_same_loss_params(a: Path, b: Path) -> None:
+    expected, found = _loss_params(a), _loss_params(b)
+    assert expected.keys() == found.keys()
+    for key in expected:
+        assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+
+
 def _evaluated(checkpoints: Path, out: Path, **sweep: list[int]) -> list[dict]:
     """``examples/sorl/evaluate.py``'s run on this script's newest checkpoint (the networks rebuilt from its saved
     config, shapes checked, weights loaded strictly)."""
@@ -260,11 +267,8 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     trainer = instantiate_trainer(cfg, overrides=["trainer.gradient_steps=8"])
     assert trainer.completed_steps == 4
     trainer.train()
-    expected = _loss_params(straight / "checkpoints/checkpoint-000000000008")
-    found = _loss_params(resumed / "checkpoints/checkpoint-000000000008")
-    assert expected.keys() == found.keys()
-    for key in expected:
-        assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+    _assert_same_loss_params(straight / "checkpoints/checkpoint-000000000008",
+                             resumed / "checkpoints/checkpoint-000000000008")
     rows = _evaluated(resumed / "checkpoints", tmp_path / "eval", num_steps=[1, 2], num_samples=[1, 2])
     assert sorted((r["num_steps"], r["num_samples"]) for r in rows) == [(1, 1), (1, 2), (2, 1), (2, 2)]
 
@@ -315,11 +319,8 @@ def test_fql_script_trains_evaluates_and_its_run_resumes_exactly(tmp_path):
     trainer = instantiate_trainer(cfg, overrides=["trainer.offline_steps=8"])
     assert trainer.completed_steps == 4
     trainer.train()
-    expected = _loss_params(straight / "checkpoints/checkpoint-000000000008")
-    found = _loss_params(resumed / "checkpoints/checkpoint-000000000008")
-    assert expected.keys() == found.keys()
-    for key in expected:
-        assert torch.equal(torch.as_tensor(expected[key]), torch.as_tensor(found[key])), key
+    _assert_same_loss_params(straight / "checkpoints/checkpoint-000000000008",
+                             resumed / "checkpoints/checkpoint-000000000008")
     rows = _evaluated(resumed / "checkpoints", tmp_path / "eval", num_steps=[1], num_samples=[1, 2])
     assert sorted((r["num_steps"], r["num_samples"], r["alpha"]) for r in rows) == [(1, 1, 10.0), (1, 2, 10.0)]
 

@@ -10,7 +10,12 @@ import pytest
 import torch
 
 from tests.trainer.configs import CONF, ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
-from torchrl_sorl.checkpoint import CheckpointMismatchError, NonFiniteLossError, read_checkpoint, saved_steps
+from torchrl_sorl.checkpoint import (
+    CheckpointMismatchError,
+    NonFiniteLossError,
+    read_checkpoint,
+    saved_steps,
+)
 from torchrl_sorl.trainer.loop import train
 
 ENVIRONMENTS = sorted(p.stem for p in (CONF / "ogbench").glob("*.yaml") if p.stem != "default")
@@ -83,7 +88,8 @@ def _params(directory: Path) -> dict[str, torch.Tensor]:
 
 def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    overrides = ["eval.interval=4", "eval.sweep.enabled=false", "eval.final=false"]
+    # evaluations every 4 updates (at M = 2: one episode per M costs as much as the updates) must not move the RNG
+    overrides = ["eval.interval=4", "eval.num_steps=[2]", "eval.sweep.enabled=false", "eval.final=false"]
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=16) + overrides + ["resume=true"]))
@@ -130,7 +136,7 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_
 
 def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
     out = tmp_path / "run"
-    overrides = ["task=default", *tiny_overrides(data_dir, out, steps=4)]  # task= goes through the expansion
+    overrides = ["task=default", *tiny_overrides(data_dir, out, steps=4), "eval.num_steps=[1]"]  # task= is expanded
     train_run = subprocess.run(
         [sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides, f"hydra.run.dir={out}"],
         capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,

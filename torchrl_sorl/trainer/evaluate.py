@@ -11,10 +11,19 @@ from omegaconf import OmegaConf
 from torchrl.envs import EnvBase
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.checkpoint import parameter_shapes, read_checkpoint, resolve_checkpoint, verify_checkpoint
+from torchrl_sorl.checkpoint import (
+    parameter_shapes,
+    read_checkpoint,
+    resolve_checkpoint,
+    verify_checkpoint,
+)
 from torchrl_sorl.evaluation import make_ogbench_env
 from torchrl_sorl.interrupts import interrupts_kept
-from torchrl_sorl.trainer.config_schema import ConfigError, one_step_problem, validate_evaluate_config
+from torchrl_sorl.trainer.config_schema import (
+    ConfigError,
+    one_step_problem,
+    validate_evaluate_config,
+)
 from torchrl_sorl.trainer.loop import scaling_sweep
 from torchrl_sorl.trainer.methods import build_method_loss, method_of
 

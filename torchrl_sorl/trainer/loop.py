@@ -24,7 +24,12 @@ from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 
 from torchrl_sorl.acting import acting_policy, as_list, policy_maker
 from torchrl_sorl.algorithms import SORLEvaluationHook, SORLTrainer, SORLValidationHook
-from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError, dataset_fingerprint, parameter_shapes
+from torchrl_sorl.checkpoint import (
+    CheckpointError,
+    CheckpointMismatchError,
+    dataset_fingerprint,
+    parameter_shapes,
+)
 from torchrl_sorl.evaluation import make_ogbench_env, record_video
 from torchrl_sorl.interrupts import interrupts_kept, stop_requested_by_signal
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
@@ -34,7 +39,13 @@ from torchrl_sorl.trainer.builders import (
     load_validation_dataset,
 )
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
-from torchrl_sorl.trainer.methods import build_method_loss, build_updater, method_name, method_of, sweep_extra
+from torchrl_sorl.trainer.methods import (
+    build_method_loss,
+    build_updater,
+    method_name,
+    method_of,
+    sweep_extra,
+)
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
