@@ -119,9 +119,10 @@ def _train_variants(args: argparse.Namespace, variants: list[str]) -> list[dict]
 
     Rows are kept for the requested best-of-N values only (a reused run may have swept more)."""
     jobs, rows = [], []
-    for variant in variants:
-        grid = _grid(args.num_samples, "1" if variant.startswith("fql") else "1,2,4,8,16")
-        for seed in args.seeds:
+    steps = ",".join(map(str, args.num_steps))
+    for seed in args.seeds:  # seed-major: a study stopped part-way has every variant at the seeds it reached
+        for variant in variants:
+            grid = _grid(args.num_samples, "1" if variant.startswith("fql") else steps)
             run_dir = args.runs / variant / f"seed{seed}"
             if not (run_dir / "scaling" / "scaling.csv").is_file() and not args.report_only:
                 command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true", "eval.interval=0",
@@ -199,7 +200,7 @@ def checkpoints(args: argparse.Namespace) -> None:
             print(f"no checkpoint of step {step} in {args.run / 'checkpoints'} (it holds {sorted(saved)})")
         elif not (out / "scaling.csv").is_file() and not args.report_only:
             command = [sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}",
-                       *[g.replace("eval.sweep.", "sweep.").replace("eval.", "") for g in _grid(args.num_samples)], f"hydra.run.dir={out.resolve()}"]
+                       *[g.replace("eval.sweep.", "sweep.").replace("eval.", "") for g in _grid(args.num_samples, ",".join(map(str, args.num_steps)))], f"hydra.run.dir={out.resolve()}"]
             jobs.append((command, out / "evaluate.log"))
     _pool(jobs, args.jobs)
     for step in args.steps:
@@ -244,6 +245,7 @@ def main(argv: list[str] | None = None) -> None:
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
     for p in (fid, ba, ck, au):
         p.add_argument("--jobs", type=int, default=1)
+        p.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="Euler steps M")
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     args = parser.parse_args(argv)
