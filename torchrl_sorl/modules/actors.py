@@ -28,7 +28,7 @@ from torchrl_sorl.modules.ensemble import (
 )
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 
-__all__ = ["ShortcutActor", "BestOfNActor", "euler_sample", "select_best", "validate_num_steps"]
+__all__ = ["ShortcutActor", "BestOfNActor", "draw_initial_noise", "euler_sample", "select_best", "validate_num_steps"]
 
 _MODEL_LOW, _MODEL_HIGH = -1.0, 1.0
 _DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
@@ -82,6 +82,25 @@ def euler_sample(
             v = velocity(observation, x, torch.full_like(log2_steps, i * step), log2_steps)
         x = x + step * v
     return x.clamp(_MODEL_LOW, _MODEL_HIGH)
+
+
+def draw_initial_noise(
+    shape: Sequence[int], *, deterministic: Literal["zero_noise", "sample"], device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+) -> torch.Tensor:
+    """The sampler's ``x_0`` of ``shape``: ``N(0, I)``, or zeros under a deterministic exploration type (``DETERMINISTIC``,
+    ``MODE``, ``MEAN``) when ``deterministic="zero_noise"`` (:class:`ShortcutActor`'s rule, shared by exported policies).
+
+    Examples:
+        >>> from torchrl.envs.utils import set_exploration_type
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     draw_initial_noise((2, 1), deterministic="zero_noise")
+        tensor([[0.],
+                [0.]])
+    """
+    if deterministic == "zero_noise" and exploration_type() in _DETERMINISTIC_TYPES:
+        return torch.zeros(tuple(shape), device=device, dtype=dtype)
+    return torch.randn(tuple(shape), device=device, dtype=dtype)
 
 
 def select_best(candidates: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -253,9 +272,8 @@ class ShortcutActor(TensorDictModuleBase):
     def initial_noise(self, observation: torch.Tensor, *leading: int) -> torch.Tensor:
         """``x_0`` of shape ``[*leading, *B, A]``: zeros under a deterministic exploration type if so configured."""
         shape = (*leading, *observation.shape[:-1], self.action_dim)
-        if self.deterministic == "zero_noise" and exploration_type() in _DETERMINISTIC_TYPES:
-            return torch.zeros(shape, device=observation.device, dtype=observation.dtype)
-        return torch.randn(shape, device=observation.device, dtype=observation.dtype)
+        return draw_initial_noise(shape, deterministic=self.deterministic, device=observation.device,
+                                  dtype=observation.dtype)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, caller="ShortcutActor")

@@ -97,14 +97,24 @@ class FastPolicy(TensorDictModuleBase):
             self._critic_params = TensorDict.from_module(policy.qvalue_network) if params is None else params
         self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
         self.spec = policy.spec
-        self._sample = self._plain_sample
+        self._sample = self.plain_sample
         if compile:
             allow_compiled_graphs(_COMPILED_GRAPHS)
-            self._sample = torch.compile(self._plain_sample, dynamic=False, mode=mode)
+            self._sample = torch.compile(self.plain_sample, dynamic=False, mode=mode)
 
-    def _plain_sample(self, actor_w: list, critic_w: list | None, observation: torch.Tensor, noise: torch.Tensor,
-                      num_steps: int, q_agg: str) -> tuple[torch.Tensor, ...]:
-        """``ShortcutActor.sample`` (and best-of-N's scoring and argmax) on flattened plain tensors."""
+    def weights(self) -> tuple[list[torch.Tensor], list[torch.Tensor] | None]:
+        """The actor's and (best-of-N) the critic's tensors in call order, as :meth:`plain_sample` takes them (the
+        policy's own tensors, not copies, in fp32 whatever ``precision``)."""
+        critic = None if self.critic is None else self.critic.weights(self._critic_params)
+        return self.velocity.weights(self._actor_params), critic
+
+    def plain_sample(self, actor_w: list, critic_w: list | None, observation: torch.Tensor, noise: torch.Tensor,
+                     num_steps: int, q_agg: str) -> tuple[torch.Tensor, ...]:
+        """``ShortcutActor.sample`` (and best-of-N's scoring and argmax) on flattened plain tensors.
+
+        ``noise`` is ``[*B, A]`` (``critic_w=None``: returns ``(action,)``) or ``[N, *B, A]`` (returns the chosen
+        action ``[*B, A]``, its value ``[*B, 1]`` and every candidate's ``[*B, N]``). The one plain-tensor sampler:
+        ``forward`` calls it (compiled or not) and :mod:`torchrl_sorl.export` traces it."""
         shape = noise.shape[:-1]
         obs = observation.expand(*shape, observation.shape[-1]).reshape(-1, observation.shape[-1])
         x = euler_sample(partial(self.velocity, actor_w), obs, noise.reshape(-1, noise.shape[-1]), num_steps)
