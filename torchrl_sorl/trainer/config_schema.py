@@ -36,6 +36,7 @@ from omegaconf.errors import OmegaConfBaseException
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.evaluation import ogbench_env_id
+from torchrl_sorl.export import FORMATS
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path, ogbench_task
@@ -45,7 +46,7 @@ from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
            "default_of", "flatten", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
-           "validate_native_config", "validate_train_config", "writable_dir_problem"]
+           "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
 
 class ConfigError(ValueError):
@@ -342,12 +343,24 @@ class TrainSettings:
 class EvaluateSettings:
     """``examples/sorl/evaluate.py``'s config (``conf/evaluate.yaml``)."""
 
-    checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>) or a run's checkpoints directory (its newest)")
+    checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>), a run's checkpoints directory (its newest), or a policy file of examples/sorl/export.py (its own M x N cell)")
     seed: int = setting(0, integer(0), "the sweep's seed")
     device: str = setting("cpu", STRING, "a torch device")
     output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "where the report goes")
     num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
     sweep: SweepSettings = group(SweepSettings)
+
+
+@dataclass
+class ExportSettings:
+    """``examples/sorl/export.py``'s config (``conf/export.yaml``): a checkpoint's policy at a fixed (M, N), one file."""
+
+    checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>) or a run's checkpoints directory (its newest)")
+    num_steps: int = setting(1, power_of_two(), "the Euler steps M the policy is fixed at")
+    num_samples: int = setting(1, POSITIVE, "best-of-N (N > 1: the Q ensemble goes inside the file)")
+    format: str = setting("pt2", choice(*FORMATS), "pt2: AOTInductor package; program: torch.export program; onnx: ONNX")
+    output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
+    noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")
 
 
 def rules(cls: type, prefix: str = "") -> dict[str, Rule]:
@@ -380,6 +393,7 @@ TRAIN = {**rules(TrainSettings), "loss.name": choice("sorl", "fql")}
 #: The ``loss`` block's keys, by ``loss.name``.
 LOSSES = {"sorl": rules(SORLLossSettings, "loss."), "fql": rules(FQLLossSettings, "loss.")}
 EVALUATE = rules(EvaluateSettings)
+EXPORT = rules(ExportSettings)
 
 #: Python modules each logger backend needs (``torchrl.record.loggers`` imports them only when used).
 LOGGER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
@@ -566,11 +580,42 @@ def validate_evaluate_config(cfg: Mapping[str, Any]) -> None:
     if problems:
         _raise(problems, "evaluation")
     problems = [p for p in [_device_problem(cfg["device"])] if p]
+    checkpoint = Path(cfg["checkpoint"]).expanduser()
+    if checkpoint.is_file() and cfg["device"] != "cpu":
+        problems.append(f"device={cfg['device']!r}: an exported policy ({checkpoint.name}) runs on the CPU; allowed: 'cpu'")
+    elif not checkpoint.exists():
+        problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint (a checkpoint-<step> "
+                        "directory), a run's checkpoints directory or an exported policy file")
+    problems += _output_problems("output_dir", Path(cfg["output_dir"]), [])
+    _raise(problems, "evaluation")
+
+
+def validate_export_config(cfg: Mapping[str, Any]) -> None:
+    """Raise :class:`ConfigError` listing every problem of a composed ``conf/export.yaml`` config.
+
+    >>> validate_export_config({"checkpoint": "missing", "output": "policy.pt2"})
+    Traceback (most recent call last):
+    ...
+    torchrl_sorl.trainer.config_schema.ConfigError: invalid export config (...
+    """
+    problems = _schema_problems(flatten(cfg), EXPORT)
+    if problems:
+        _raise(problems, "export")
     if not Path(cfg["checkpoint"]).expanduser().is_dir():
         problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint (a checkpoint-<step> "
                         "directory) or a run's checkpoints directory")
-    problems += _output_problems("output_dir", Path(cfg["output_dir"]), [])
-    _raise(problems, "evaluation")
+    output = Path(cfg["output"]).expanduser()
+    if output.is_dir():
+        problems.append(f"output={cfg['output']!r}: a directory; allowed: a file name")
+    elif cfg["format"] == "pt2" and output.suffix != ".pt2":
+        problems.append(f"output={cfg['output']!r}: format=pt2 (an AOTInductor package) needs a name ending in .pt2")
+    else:
+        problems += [f"output={cfg['output']!r}: {p}" for p in [writable_dir_problem(output.parent)] if p]
+    if cfg["format"] == "onnx":
+        missing = [m for m in ("onnx", "onnxscript", "onnxruntime") if importlib.util.find_spec(m) is None]
+        if missing:
+            problems.append(f"format='onnx': needs {', '.join(missing)} (pip install 'torchrl-sorl[export]')")
+    _raise(problems, "export")
 
 
 ANY = Rule("anything", lambda v: True, optional=True)
@@ -690,6 +735,7 @@ def register_configs(conf_dir: Path = CONF_DIR) -> None:
     cs = ConfigStore.instance()
     cs.store(group="torchrl_sorl", name="train", node=asdict(TrainSettings()))
     cs.store(group="torchrl_sorl", name="evaluate", node=asdict(EvaluateSettings()))
+    cs.store(group="torchrl_sorl", name="export", node=asdict(ExportSettings()))
     cs.store(group="torchrl_sorl", name="loss_sorl", node={"name": "sorl", **asdict(SORLLossSettings())})
     fql_optim = {"optimizer_mode": default_of(FQLUpdater, "optimizer"), "lr": default_of(FQLUpdater, "lr"),
                  "grad_clip_norm": default_of(FQLUpdater, "grad_clip_norm")}

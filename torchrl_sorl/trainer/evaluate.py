@@ -1,7 +1,9 @@
-"""Standalone evaluation of a saved SORL (or FQL) checkpoint of either entry script (``examples/sorl/evaluate.py``)."""
+"""Standalone evaluation of a saved SORL (or FQL) checkpoint of either entry script, or of a policy exported from
+one (``examples/sorl/evaluate.py``)."""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -12,13 +14,16 @@ from torchrl.envs import EnvBase
 from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.checkpoint import (
+    CheckpointMismatchError,
     parameter_shapes,
     read_checkpoint,
     resolve_checkpoint,
     verify_checkpoint,
 )
 from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.export import load_exported
 from torchrl_sorl.interrupts import interrupts_kept
+from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.config_schema import (
     ConfigError,
     one_step_problem,
@@ -27,10 +32,12 @@ from torchrl_sorl.trainer.config_schema import (
 from torchrl_sorl.trainer.loop import scaling_sweep
 from torchrl_sorl.trainer.methods import build_method_loss, method_of
 
-__all__ = ["evaluate_checkpoint"]
+__all__ = ["evaluate_checkpoint", "load_trained_loss", "rebuild_loss", "task_of"]
+
+log = logging.getLogger(__name__)
 
 
-def _task(train_cfg: Mapping[str, Any]) -> str:
+def task_of(train_cfg: Mapping[str, Any]) -> str:
     """The task a checkpoint's config trained on: ``task.name`` (examples/sorl/train.py) or ``env.name``
     (examples/torchrl_native/train_sorl.py, TorchRL's config tree)."""
     if "trainer" in train_cfg:
@@ -38,7 +45,7 @@ def _task(train_cfg: Mapping[str, Any]) -> str:
     return train_cfg["task"]["name"]
 
 
-def _rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
+def rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
     """The loss module (untrained) that the checkpoint's own config describes, sized by ``env``."""
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
     if "trainer" not in train_cfg:
@@ -51,31 +58,77 @@ def _rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
     return loss if isinstance(loss, LossModule) else loss(obs_dim=obs_dim, action_dim=env.action_spec_unbatched.shape[-1])
 
 
+def load_trained_loss(path: Path, state: Mapping[str, Any], env: EnvBase) -> LossModule:
+    """The loss that checkpoint ``path``'s config describes (``state``: its ``config`` and ``loss_module``, as
+    :func:`~torchrl_sorl.checkpoint.read_checkpoint` returns them), refused unless its parameter shapes match, with
+    the checkpoint's weights loaded."""
+    loss = rebuild_loss(state["config"], env)
+    verify_checkpoint({"parameter_shapes": parameter_shapes({"loss": state["loss_module"]})},
+                      {"parameter_shapes": parameter_shapes({"loss": loss})}, source=path)
+    loss.load_state_dict(state["loss_module"])
+    return loss
+
+
 def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
     """Rebuild the checkpoint's networks from its own config, load them, and run the scaling sweep.
 
     ``cfg`` is validated first (``conf/evaluate.yaml``'s keys, ranges and paths). ``cfg.checkpoint`` is a
     checkpoint or a run's checkpoint directory (its newest), of either entry script; it is read without pickle and
     checked against its digest, and refused if its parameter shapes do not match the networks its config describes.
+    ``cfg.checkpoint`` may also be a policy file of ``examples/sorl/export.py``: its own (M, N) cell is evaluated
+    (:func:`evaluate_exported`).
 
     Examples:
         >>> # rows, report = evaluate_checkpoint({"checkpoint": "outputs/<task>/seed0/checkpoints", "seed": 0, ...})
     """
     validate_evaluate_config(cfg)
+    if Path(cfg["checkpoint"]).expanduser().is_file():
+        return evaluate_exported(cfg)
     path = resolve_checkpoint(cfg["checkpoint"])
     state = read_checkpoint(path, ["config", "loss_module"])
-    task = _task(state["config"])
+    task = task_of(state["config"])
     env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
-    loss = _rebuild_loss(state["config"], env)
+    loss = rebuild_loss(state["config"], env)
     if method_of(loss) == "fql":
         problem = one_step_problem("sweep.num_steps", cfg["sweep"]["num_steps"])
         if problem:
             raise ConfigError(f"invalid evaluation config (1 problem(s)):\n  {problem} (the checkpoint is FQL's)")
-    verify_checkpoint({"parameter_shapes": parameter_shapes({"loss": state["loss_module"]})},
-                      {"parameter_shapes": parameter_shapes({"loss": loss})}, source=path)
-    loss.load_state_dict(state["loss_module"])
+    loss = load_trained_loss(path, state, env)
     loss.to(cfg["device"])
     with interrupts_kept():
         rows, report = scaling_sweep(loss, env, cfg["sweep"], int(cfg["seed"]), Path(cfg["output_dir"]), task)
+    env.close()
+    return rows, report
+
+
+def evaluate_exported(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
+    """An exported policy (``cfg.checkpoint`` a file of ``examples/sorl/export.py``) on the task it records: the one
+    (M, N) cell it was exported at, with ``sweep.num_episodes`` episodes and the same seeds as a checkpoint's sweep
+    (so the row is that checkpoint's row for the same cell). ``sweep.num_steps`` / ``num_samples`` are not used.
+    Refused when its observation width or action bounds are not the task environment's."""
+    path = Path(cfg["checkpoint"]).expanduser()
+    policy = load_exported(path)
+    meta = policy.metadata
+    task = meta.get("task")
+    if not task:
+        raise CheckpointMismatchError(f"refusing {path}: it records no task (exported without a checkpoint), so "
+                                      "the environment to evaluate it in is unknown.")
+    env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
+    spec = env.action_spec_unbatched
+    found = {"observation_dim": env.observation_spec_unbatched[meta["observation_key"]].shape[-1],
+             "action_low": spec.space.low.tolist(), "action_high": spec.space.high.tolist()}
+    problems = [f"{key} {meta[key]} (the environment's: {value})" for key, value in found.items() if meta[key] != value]
+    if problems:
+        env.close()
+        raise CheckpointMismatchError(f"refusing {path}: exported with " + ", ".join(problems) + f" for {task}.")
+    cell = (policy.num_steps, policy.num_samples)
+    log.info("%s is fixed at M=%d, N=%d: evaluating that cell only (sweep.num_steps / num_samples unused)", path, *cell)
+    actor = policy.as_actor()
+    with interrupts_kept():
+        rows = run_scaling_sweep(lambda m, n: actor, env, num_steps=[cell[0]], num_samples=[cell[1]],
+                                 num_episodes=int(cfg["sweep"]["num_episodes"]), seed=int(cfg["seed"]),
+                                 extra=meta.get("loss_settings"))
+        title = f"{meta.get('method', 'sorl').upper()} on {task} (exported policy {path.name}, {meta['format']})"
+        report = write_scaling_report(rows, Path(cfg["output_dir"]), title=title)
     env.close()
     return rows, report

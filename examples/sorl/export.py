@@ -1,0 +1,37 @@
+"""Export a SORL checkpoint's policy at a fixed (M, N) as one file: AOTInductor package, torch.export program or ONNX.
+
+    python examples/sorl/export.py checkpoint=outputs/<task>/seed0/checkpoints num_steps=8 output=policy.pt2
+    python examples/sorl/export.py checkpoint=... num_steps=8 num_samples=32 format=onnx output=policy.onnx
+    python examples/sorl/evaluate.py checkpoint=policy.pt2      # the file's own (M, N) cell of the success table
+
+docs/export.md; Espinosa-Dice et al., arXiv 2505.22866.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_sorl.trainer.export import export_checkpoint
+from torchrl_sorl.trainer.loop import USER_ERRORS
+
+log = logging.getLogger(__name__)
+
+
+@hydra.main(config_path="../../conf", config_name="export", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        path, metadata = export_checkpoint(OmegaConf.to_container(cfg, resolve=True))
+    except USER_ERRORS as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(f"wrote {path}")
+    print(json.dumps(metadata, indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

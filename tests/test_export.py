@@ -1,0 +1,257 @@
+"""Exported policies (torchrl_sorl.export): each format gives the eager actor's actions for the same noise, bad
+inputs and foreign artifacts are refused, and a trained checkpoint exports and evaluates like the checkpoint."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from torchrl_sorl import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_critic
+from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError
+from torchrl_sorl.export import ExportablePolicy, export_policy, load_exported
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+OBS, ACT = 5, 2
+#: torch's own exporters (torch.onnx's decompositions, inductor's packaging) still build pytree LeafSpecs
+TORCH_PYTREE = "ignore:`isinstance\\(treespec, LeafSpec\\)` is deprecated:FutureWarning"
+CASES = {"M1": (1, 1), "M4": (4, 1), "M2xN4": (2, 4)}
+
+
+@pytest.fixture(scope="module")
+def policies() -> dict[str, ShortcutActor | BestOfNActor]:
+    torch.manual_seed(0)
+    spec = Bounded(torch.tensor([-2.0, 0.0]), torch.tensor([1.0, 3.0]), shape=(ACT,))  # not [-1, 1]: the mapping counts
+    actor = ShortcutActor(ShortcutNet(OBS, ACT, hidden_sizes=(16, 16)), spec=spec)
+    best = BestOfNActor(actor, make_sorl_critic(OBS, ACT, hidden_sizes=(16, 16)), num_samples=4, num_steps=2)
+    return {"M1": actor, "M4": actor, "M2xN4": best}
+
+
+def eager_and_noise(policy, num_steps: int, num_samples: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The eager TorchRL actor's action for ``obs`` under seed 3, and the noise it drew (the same seed, its layout)."""
+    torch.manual_seed(3)
+    with torch.no_grad(), policy.actor.steps(num_steps) if num_samples > 1 else policy.steps(num_steps):
+        action = policy(TensorDict(observation=obs, batch_size=[obs.shape[0]]))["action"]
+    torch.manual_seed(3)
+    noise = torch.randn((num_samples, obs.shape[0], ACT) if num_samples > 1 else (obs.shape[0], ACT))
+    return action, noise
+
+
+def suffix(fmt: str) -> str:
+    return ".onnx" if fmt == "onnx" else ".pt2"
+
+
+@pytest.fixture(scope="module")
+def exported(policies, tmp_path_factory) -> dict[tuple[str, str], Path]:
+    out = tmp_path_factory.mktemp("exported")
+    with warnings_ignored():
+        return {(fmt, case): _export(policies[case], out / f"{case}{suffix(fmt)}", case, fmt)
+                for fmt in ("program", "onnx") for case in CASES}
+
+
+def _export(policy, path: Path, case: str, fmt: str, **kwargs) -> Path:
+    num_steps, num_samples = CASES[case]
+    export_policy(policy, path, num_steps=num_steps, num_samples=num_samples, format=fmt, **kwargs)
+    return path
+
+
+@contextlib.contextmanager
+def warnings_ignored():
+    """Module-scoped fixtures run outside the tests' filterwarnings marks: the same one third-party warning."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+                                category=FutureWarning)
+        yield
+
+
+@pytest.mark.parametrize("fmt", ["program", "onnx"])
+@pytest.mark.parametrize("case", list(CASES))
+def test_each_format_gives_the_eager_actors_actions(policies, exported, fmt, case):
+    num_steps, num_samples = CASES[case]
+    policy = load_exported(exported[(fmt, case)])
+    meta = policy.metadata
+    assert (meta["num_steps"], meta["num_samples"], meta["format"]) == (num_steps, num_samples, fmt)
+    assert (meta["observation_dim"], meta["action_dim"], meta["observation_key"]) == (OBS, ACT, "observation")
+    assert (meta["action_low"], meta["action_high"]) == ([-2.0, 0.0], [1.0, 3.0])
+    assert meta["torch_version"] == torch.__version__ and meta["q_agg"] == ("mean" if num_samples > 1 else None)
+    for batch in (1, 7):  # the batch is dynamic: traced at 2
+        obs = torch.randn(batch, OBS)
+        want, noise = eager_and_noise(policies[case], num_steps, num_samples, obs)
+        torch.testing.assert_close(policy(obs, noise), want, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(policy(obs.numpy(), noise.numpy()), want.numpy(), atol=1e-5, rtol=0)
+    td = TensorDict(observation=torch.randn(3, OBS), batch_size=[3])  # as a TorchRL policy: the actor's own draws
+    want, _ = eager_and_noise(policies[case], num_steps, num_samples, td["observation"])
+    torch.manual_seed(3)
+    torch.testing.assert_close(policy.as_actor()(td)["action"], want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.filterwarnings(TORCH_PYTREE)
+def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_path):
+    """One AOTInductor compile (about 15 s on the 2-core CPU): best-of-N, whose graph holds the M-step sampler too."""
+    path = _export(policies["M2xN4"], tmp_path / "best.pt2", "M2xN4", "pt2")
+    package = torch._inductor.aoti_load_package(str(path))  # loads without this package's loader too
+    assert json.loads(package.get_metadata()["torchrl_sorl"])["num_samples"] == 4
+    policy = load_exported(path)
+    for batch in (1, 7):
+        obs = torch.randn(batch, OBS)
+        want, noise = eager_and_noise(policies["M2xN4"], 2, 4, obs)
+        torch.testing.assert_close(policy(obs, noise), want, atol=1e-5, rtol=0)
+        torch.testing.assert_close(package(obs, noise), want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.filterwarnings(TORCH_PYTREE)
+@pytest.mark.parametrize("fmt", ["program", "onnx"])
+def test_without_a_noise_input_the_artifact_draws_its_own(policies, tmp_path, fmt):
+    path = _export(policies["M2xN4"], tmp_path / f"drawn{suffix(fmt)}", "M2xN4", fmt, noise_input=False)
+    policy = load_exported(path)
+    obs = torch.randn(4, OBS)
+    first, second = policy(obs), policy(obs)
+    assert first.shape == (4, ACT) and not torch.equal(first, second)
+    assert (first >= torch.tensor([-2.0, 0.0])).all() and (first <= torch.tensor([1.0, 3.0])).all()
+    with pytest.raises(ValueError, match="draws its noise inside"):
+        policy(obs, torch.zeros(4, 4, ACT))
+
+
+@pytest.mark.parametrize("fmt", ["program", "onnx"])
+def test_bad_inputs_are_refused_with_the_problem_named(exported, fmt):
+    policy = load_exported(exported[(fmt, "M2xN4")])
+    obs = torch.zeros(3, OBS)
+    bad = {
+        r"observation 'observation' has last dimension 6 \(shape \(3, 6\)\), expected 5": torch.zeros(3, OBS + 1),
+        r"dtype torch.float64; the policy was exported for torch.float32": torch.zeros(3, OBS, dtype=torch.float64),
+        r"shape \(5,\) \(rank 1\); the exported policy takes \[batch, 5\]": torch.zeros(OBS),
+        r"shape \(2, 3, 5\) \(rank 3\)": torch.zeros(2, 3, OBS),
+        r"holds 1 NaN/inf value\(s\)": torch.tensor([[0.0, 1.0, float("nan"), 0.0, 0.0]]),
+        r"must be a torch.Tensor or a NumPy array, got list": [[0.0] * OBS],
+        r"an empty batch": torch.zeros(0, OBS),
+    }
+    for message, observation in bad.items():
+        with pytest.raises((TypeError, ValueError), match=message):
+            policy(observation)
+    with pytest.raises(ValueError, match=r"noise has shape \(3, 2\), expected \(4, 3, 2\) \(\[N, batch, A\]"):
+        policy(obs, torch.zeros(3, ACT))
+    assert policy(obs).shape == (3, ACT)  # noise drawn by the loader when not given
+    assert load_exported(exported[(fmt, "M2xN4")], check_observations=False)(torch.full((1, OBS), float("nan"))).isnan().any()
+
+
+def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(policies, exported, tmp_path):
+    path = exported[("program", "M1")]
+    with pytest.raises(CheckpointMismatchError, match=r"records no task \(exported without one\), expected 'cube"):
+        load_exported(path, task="cube-single-play-singletask-task2-v0")
+    with pytest.raises(CheckpointMismatchError, match="takes observations of width 5, expected 28"):
+        load_exported(path, observation_dim=28)
+    with warnings_ignored():
+        tagged = export_policy(policies["M1"], tmp_path / "tagged.pt2", num_steps=1, format="program",
+                               source={"task": "pointmaze-medium-navigate-singletask-task1-v0"})
+    assert tagged["task"] == load_exported(tmp_path / "tagged.pt2", task=tagged["task"]).metadata["task"]
+    with pytest.raises(CheckpointMismatchError, match=r"exported for task 'pointmaze-medium.*', expected 'cube-single"):
+        load_exported(tmp_path / "tagged.pt2", task="cube-single-play-singletask-task2-v0")
+    (tmp_path / "noise.bin").write_bytes(b"\x00not a model")
+    with zipfile.ZipFile(tmp_path / "other.pt2", "w") as archive:
+        archive.writestr("other/data.txt", "hello")
+    for name, message in (("noise.bin", "is not an exported policy"), ("other.pt2", "neither an AOTInductor package"),
+                          ("missing.pt2", "not a file")):
+        with pytest.raises(CheckpointError, match=message):
+            load_exported(tmp_path / name)
+    with pytest.raises(ValueError, match="best-of-N needs a BestOfNActor"):
+        ExportablePolicy(policies["M1"], num_steps=1, num_samples=4)
+    with pytest.raises(ValueError, match="must end in .pt2"):
+        export_policy(policies["M1"], tmp_path / "policy.so", num_steps=1, format="pt2")
+    with pytest.raises(ValueError, match="power of two"):
+        export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=3, format="program")
+
+
+def test_a_fresh_process_runs_the_artifacts_without_the_trainer(policies, exported):
+    obs = torch.randn(2, OBS)
+    want, noise = eager_and_noise(policies["M2xN4"], 2, 4, obs)
+    script = (
+        "import json, sys, torch\n"
+        "from torchrl_sorl.export import load_exported\n"
+        "obs, noise = torch.tensor(json.loads(sys.argv[1])), torch.tensor(json.loads(sys.argv[2]))\n"
+        "print(json.dumps([load_exported(p)(obs, noise).tolist() for p in sys.argv[3:]]))\n"
+        "assert not [m for m in sys.modules if m.startswith(('torchrl_sorl.trainer', 'hydra'))], 'trainer imported'\n"
+    )
+    paths = [str(exported[(fmt, "M2xN4")]) for fmt in ("program", "onnx")]
+    run = subprocess.run([sys.executable, "-c", script, json.dumps(obs.tolist()), json.dumps(noise.tolist()), *paths],
+                         capture_output=True, text=True, timeout=300, env=ENV)
+    assert run.returncode == 0, run.stderr[-3000:]
+    for got in json.loads(run.stdout.splitlines()[-1]):
+        torch.testing.assert_close(torch.tensor(got), want, atol=1e-5, rtol=0)
+
+
+def _tiny_train_overrides(data_dir: Path, out_dir: Path) -> list[str]:
+    """8 updates on 2 generated pointmaze episodes with 16-unit networks; no evaluation (the test evaluates)."""
+    return [f"output_dir={out_dir}", f"task.dataset_dir={data_dir}", "task.generate.num_episodes=2",
+            "task.generate.max_episode_steps=60", "task.generate.num_workers=1", "network.actor_hidden=[16]",
+            "network.critic_hidden=[16]", "optim.gradient_steps=8", "optim.batch_size=32", "eval.interval=0",
+            "eval.final=false", "eval.sweep.enabled=false", "eval.num_envs=1", "checkpoint.interval=0",
+            "logger.log_interval=4", "logger.progress=false"]
+
+
+def _compose(overrides: list[str], config_name: str = "config") -> dict:
+    """``conf/<config_name>.yaml`` composed as the scripts compose it (TorchRL's ConfigStore groups, which
+    another test may have registered in this process, hidden: ``conf/`` names its own groups alike)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    import torchrl_sorl.trainer.config_schema  # noqa: F401  (stores the declared defaults conf/ lists)
+
+    repo = ConfigStore.instance().repo
+    names = {p.name for p in (ROOT / "conf").iterdir() if p.is_dir() and p.name != "hydra"}
+    hidden = {name: repo.pop(name) for name in names if name in repo}
+    try:
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
+    finally:
+        repo.update(hidden)
+
+
+@pytest.mark.filterwarnings(TORCH_PYTREE)
+def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
+    from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
+    from torchrl_sorl.trainer.export import export_checkpoint
+    from torchrl_sorl.trainer.loop import train
+
+    run = tmp_path / "run"
+    train(_compose(_tiny_train_overrides(tmp_path / "data", run)))
+    out = tmp_path / "policy.pt2"
+    export_checkpoint(_compose([f"checkpoint={run / 'checkpoints'}", "num_steps=2", "num_samples=2", "format=program",
+                                f"output={out}"], "export"))  # what examples/sorl/export.py runs
+    meta = load_exported(out, task="pointmaze-medium-navigate-singletask-task3-v0").metadata
+    assert meta["checkpoint"].endswith("checkpoint-000000000008") and len(meta["checkpoint_digest"]) == 64
+    assert (meta["num_steps"], meta["num_samples"], meta["method"]) == (2, 2, "sorl")
+
+    def evaluate(checkpoint: Path, name: str) -> list[dict]:
+        cfg = {"checkpoint": str(checkpoint), "seed": 0, "device": "cpu", "output_dir": str(tmp_path / name),
+               "num_envs": 1, "sweep": {"enabled": True, "num_steps": [2], "num_samples": [2], "num_episodes": 1}}
+        rows, report = evaluate_checkpoint(cfg)
+        assert report["markdown"].is_file()
+        return rows
+
+    (from_artifact,), (from_checkpoint,) = evaluate(out, "artifact"), evaluate(run / "checkpoints", "checkpoint")
+    for key in ("num_steps", "num_samples", "success_rate", "episode_length_mean", "max_k_backprop", "q_loss_coef"):
+        assert from_artifact[key] == from_checkpoint[key], key
+    assert from_artifact["return_mean"] == pytest.approx(from_checkpoint["return_mean"], rel=1e-6)
+
+    from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
+
+    cfg = {"checkpoint": str(run / "checkpoints"), "num_steps": 3, "num_samples": 1, "format": "pt2",
+           "output": str(tmp_path / "x.onnx"), "noise_input": True}
+    with pytest.raises(ConfigError, match="num_steps=3: allowed: a power of two"):
+        validate_export_config(cfg)
+    with pytest.raises(ConfigError, match=r"format=pt2 \(an AOTInductor package\) needs a name ending in .pt2"):
+        validate_export_config({**cfg, "num_steps": 1})
