@@ -85,6 +85,7 @@ nav:
       - SORL in TorchRL's trainer: torchrl_trainer.md
       - Validation: validation.md
       - Fast paths (fused update, bf16, CUDA graphs, fast actors): fast_path.md
+      - Deploy a policy (torch.export, AOTInductor, ONNX): export.md
   - Results:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
@@ -102,6 +103,7 @@ nav:
       - Trainer: api/trainer.md
       - TorchRL trainer: api/algorithms.md
       - Evaluation: api/evaluation.md
+      - Export: api/export.md
       - Scaling report: api/scaling.md
       - Sweep results: api/results.md
       - Checkpoints: api/checkpoint.md

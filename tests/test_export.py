@@ -101,7 +101,7 @@ def test_each_format_gives_the_eager_actors_actions(policies, exported, fmt, cas
 @pytest.mark.filterwarnings(TORCH_PYTREE)
 def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_path):
     """One AOTInductor compile (about 15 s on the 2-core CPU): best-of-N, whose graph holds the M-step sampler too."""
-    path = _export(policies["M2xN4"], tmp_path / "best.pt2", "M2xN4", "pt2")
+    path = _export(policies["M2xN4"], tmp_path / "best.pt2", "M2xN4", "pt2", threads=1)
     package = torch._inductor.aoti_load_package(str(path))  # loads without this package's loader too
     assert json.loads(package.get_metadata()["torchrl_sorl"])["num_samples"] == 4
     policy = load_exported(path)
@@ -172,6 +172,8 @@ def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(polic
         export_policy(policies["M1"], tmp_path / "policy.so", num_steps=1, format="pt2")
     with pytest.raises(ValueError, match="power of two"):
         export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=3, format="program")
+    with pytest.raises(ValueError, match="threads=1: allowed only with format='pt2'"):
+        export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=1, format="program", threads=1)
 
 
 def test_a_fresh_process_runs_the_artifacts_without_the_trainer(policies, exported):
@@ -250,8 +252,17 @@ def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
     from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
 
     cfg = {"checkpoint": str(run / "checkpoints"), "num_steps": 3, "num_samples": 1, "format": "pt2",
-           "output": str(tmp_path / "x.onnx"), "noise_input": True}
+           "output": str(tmp_path / "x.onnx"), "noise_input": True, "threads": None}
     with pytest.raises(ConfigError, match="num_steps=3: allowed: a power of two"):
         validate_export_config(cfg)
     with pytest.raises(ConfigError, match=r"format=pt2 \(an AOTInductor package\) needs a name ending in .pt2"):
         validate_export_config({**cfg, "num_steps": 1})
+
+
+def test_the_deploy_page_s_example_runs(tmp_path, monkeypatch, capsys):
+    """docs/export.md's runnable example, as written (in a scratch directory)."""
+    page = (ROOT / "docs/export.md").read_text()
+    block = page.split("A runnable example", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block, "docs/export.md", "exec"), {})
+    assert capsys.readouterr().out.split()[:2] == ["4", "8"] and (tmp_path / "policy.pt2").is_file()

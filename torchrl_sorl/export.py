@@ -49,7 +49,7 @@ _INPUTS, _OUTPUT = ("observation", "noise"), "action"
 #: What :func:`export_policy` writes itself; ``source`` may add anything else (task, checkpoint, ...).
 _OWN_KEYS = {"schema", "format", "policy", "num_steps", "num_samples", "q_agg", "observation_key", "observation_dim",
              "action_key", "action_dim", "action_low", "action_high", "dtype", "noise_input", "noise_shape",
-             "deterministic", "torch_version", "torchrl_sorl_version"}
+             "deterministic", "threads", "torch_version", "torchrl_sorl_version"}
 
 
 class ExportablePolicy(nn.Module):
@@ -154,6 +154,7 @@ def export_policy(
     format: Literal["pt2", "program", "onnx"] = "pt2",  # noqa: A002  (the CLI's word)
     example_batch: int = 2,
     noise_input: bool = True,
+    threads: int | None = None,
     source: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write ``policy`` at ``num_steps`` M (and best-of-``num_samples``) to ``path`` as one artifact; return its metadata.
@@ -164,9 +165,12 @@ def export_policy(
     ``noise_input`` (default), ``noise`` (``[batch, A]``, or ``[N, batch, A]`` for best-of-N); without it the noise is
     drawn inside the graph (torch's generator in a program, inductor's in a package, onnxruntime's in ONNX). The
     batch is dynamic; ``example_batch`` (>= 2: torch.export specialises a size-1 dimension) only traces it.
-    The metadata (M, N, bounds, keys, widths, torch version, and ``source``: e.g. the task, checkpoint and its
-    digest) is stored inside the file (:data:`METADATA_KEY`). The written file is loaded back and checked
-    against the eager policy on the example batch before it replaces ``path``; CPU only.
+    ``threads`` (``"pt2"`` only) fixes how many threads the compiled kernels use (inductor's ``cpp.threads``;
+    default: torch's thread count at export); 1 was 1.5-2x faster at batch 1 on the busy 2-core CPU
+    (``benchmarks/RESULTS.md``). The metadata (M, N, bounds, keys, widths, torch version, and ``source``: e.g. the
+    task, checkpoint and its digest) is stored inside the file (``METADATA_KEY``, ``"torchrl_sorl"``). The
+    written file is loaded back and checked against the eager policy on the example batch before it replaces
+    ``path``; CPU only.
 
     Examples:
         >>> # export_policy(loss.actor_network, "policy.pt2", num_steps=8)
@@ -179,6 +183,10 @@ def export_policy(
         raise ValueError(f"an AOTInductor package's name must end in .pt2, got {path}.")
     if path.is_dir():
         raise ValueError(f"{path} is a directory; give the artifact's file name.")
+    if threads is not None and (format != "pt2" or isinstance(threads, bool) or not isinstance(threads, int)
+                                or threads < 1):
+        raise ValueError(f"threads={threads!r}: allowed only with format='pt2', an int >= 1 (ONNX: "
+                         "load_exported(threads=); a program runs with torch's threads).")
     if isinstance(example_batch, bool) or not isinstance(example_batch, int) or example_batch < 2:
         raise ValueError(f"example_batch must be an int >= 2 (torch.export specialises a batch of 1), got {example_batch!r}.")
     if isinstance(policy, ExportablePolicy):
@@ -195,7 +203,8 @@ def export_policy(
     if clash:
         raise ValueError(f"source= may not set {clash}: export_policy writes them.")
     module.eval()
-    metadata = {**module.metadata(), "format": format, "noise_input": bool(noise_input), **dict(source or {})}
+    metadata = {**module.metadata(), "format": format, "noise_input": bool(noise_input), "threads": threads,
+                **dict(source or {})}
     text = json.dumps(metadata, sort_keys=True)
 
     observation = torch.randn(example_batch, module.observation_dim)
@@ -208,7 +217,7 @@ def export_policy(
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".{path.stem}.partial{path.suffix}")
     try:
-        _write(format, program, args, partial, text)
+        _write(format, program, args, partial, text, threads)
         if noise_input:  # the written file, read back, against the eager policy (a broken exporter is refused here)
             got = load_exported(partial)(observation, noise)
             with torch.no_grad():
@@ -224,12 +233,13 @@ def export_policy(
     return metadata
 
 
-def _write(format: str, program: torch.export.ExportedProgram, args: tuple, path: Path, text: str) -> None:  # noqa: A002
+def _write(format: str, program: torch.export.ExportedProgram, args: tuple, path: Path, text: str,  # noqa: A002
+           threads: int | None) -> None:
     if format == "program":
         torch.export.save(program, path, extra_files={_PROGRAM_FILE: text})
     elif format == "pt2":
-        torch._inductor.aoti_compile_and_package(
-            program, package_path=str(path), inductor_configs={"aot_inductor.metadata": {METADATA_KEY: text}})
+        configs = {"aot_inductor.metadata": {METADATA_KEY: text}, **({"cpp.threads": threads} if threads else {})}
+        torch._inductor.aoti_compile_and_package(program, package_path=str(path), inductor_configs=configs)
     else:
         _require_onnx()
         onnx_program = torch.onnx.export(program, args, dynamo=True, input_names=list(_INPUTS[: len(args)]),
@@ -262,7 +272,7 @@ def _detect_format(path: Path) -> str:
     raise CheckpointError(f"{path} is not an exported policy (an AOTInductor .pt2, a torch.export program or ONNX).")
 
 
-def _read(path: Path, format: str) -> tuple[Any, str]:  # noqa: A002
+def _read(path: Path, format: str, threads: int | None = None) -> tuple[Any, str]:  # noqa: A002
     """The runnable artifact and its metadata text."""
     if format == "program":
         extra = {_PROGRAM_FILE: ""}
@@ -274,7 +284,10 @@ def _read(path: Path, format: str) -> tuple[Any, str]:  # noqa: A002
     _require_onnx()
     import onnxruntime  # noqa: PLC0415
 
-    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    options = onnxruntime.SessionOptions()
+    if threads:
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     return session, session.get_modelmeta().custom_metadata_map.get(METADATA_KEY, "")
 
 
@@ -352,7 +365,7 @@ class ExportedPolicy:
 
 
 def load_exported(path: str | os.PathLike, *, task: str | None = None, observation_dim: int | None = None,
-                  check_observations: bool = True) -> ExportedPolicy:
+                  check_observations: bool = True, threads: int | None = None) -> ExportedPolicy:
     """Load an artifact of :func:`export_policy` (any format, detected from the file) as an :class:`ExportedPolicy`.
 
     With ``task`` (or ``observation_dim``) the artifact must have been exported for that task (that width): one
@@ -360,6 +373,8 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`, a file that is not an exported
     policy :class:`~torchrl_sorl.checkpoint.CheckpointError`. Needs torch (and onnxruntime for ONNX), not the
     trainer. ``check_observations=False`` skips the NaN/inf check (one pass over the observation per call).
+    ``threads``: onnxruntime's intra-op threads for an ONNX file (default: onnxruntime's choice); a ``pt2``
+    package's are fixed at export (``export_policy(threads=)``), a program runs with torch's.
 
     Examples:
         >>> # policy = load_exported("policy.pt2", task="cube-single-play-singletask-task2-v0")
@@ -369,7 +384,7 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     if not path.is_file():
         raise CheckpointError(f"no exported policy at {path}: not a file.")
     format = _detect_format(path)  # noqa: A001
-    runner, text = _read(path, format)
+    runner, text = _read(path, format, threads)
     try:
         metadata = json.loads(text)
     except json.JSONDecodeError:

@@ -361,6 +361,7 @@ class ExportSettings:
     format: str = setting("pt2", choice(*FORMATS), "pt2: AOTInductor package; program: torch.export program; onnx: ONNX")
     output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
     noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")
+    threads: int | None = setting(None, nullable(POSITIVE), "format=pt2: threads of its compiled kernels (null: torch's count; 1: fastest at batch 1 on a busy 2-core CPU)")
 
 
 def rules(cls: type, prefix: str = "") -> dict[str, Rule]:
@@ -611,6 +612,8 @@ def validate_export_config(cfg: Mapping[str, Any]) -> None:
         problems.append(f"output={cfg['output']!r}: format=pt2 (an AOTInductor package) needs a name ending in .pt2")
     else:
         problems += [f"output={cfg['output']!r}: {p}" for p in [writable_dir_problem(output.parent)] if p]
+    if cfg["threads"] is not None and cfg["format"] != "pt2":
+        problems.append(f"threads={cfg['threads']!r}: allowed only with format=pt2 (null otherwise)")
     if cfg["format"] == "onnx":
         missing = [m for m in ("onnx", "onnxscript", "onnxruntime") if importlib.util.find_spec(m) is None]
         if missing:

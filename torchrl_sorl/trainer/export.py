@@ -54,5 +54,6 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
               "loss_settings": sweep_extra(loss)}
     with acting_policy(loss, num_steps, num_samples) as policy:
         metadata = export_policy(policy, cfg["output"], num_steps=num_steps, num_samples=num_samples,
-                                 format=cfg["format"], noise_input=bool(cfg["noise_input"]), source=source)
+                                 format=cfg["format"], noise_input=bool(cfg["noise_input"]), threads=cfg["threads"],
+                                 source=source)
     return Path(cfg["output"]), metadata
