@@ -258,6 +258,12 @@ def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match=r"format=pt2 \(an AOTInductor package\) needs a name ending in .pt2"):
         validate_export_config({**cfg, "num_steps": 1})
 
+    fql = tmp_path / "fql"  # FQL's checkpoints are refused (export covers SORL's shortcut policies)
+    train(_compose(["loss=fql", *_tiny_train_overrides(tmp_path / "data", fql), "eval.num_steps=[1]",
+                    "eval.sweep.num_steps=[1]"]))
+    with pytest.raises(ConfigError, match="an FQL checkpoint; export covers SORL's shortcut-model policies only"):
+        export_checkpoint({**cfg, "checkpoint": str(fql / "checkpoints"), "num_steps": 1, "format": "program"})
+
 
 def test_the_deploy_page_s_example_runs(tmp_path, monkeypatch, capsys):
     """docs/export.md's runnable example, as written (in a scratch directory)."""
