@@ -249,6 +249,28 @@ def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
         assert from_artifact[key] == from_checkpoint[key], key
     assert from_artifact["return_mean"] == pytest.approx(from_checkpoint["return_mean"], rel=1e-6)
 
+    # the tiny policy fails every episode, so the rows above agree trivially: the actions of one
+    # seeded 50-step rollout, checkpoint's acting policy against the file's, say more
+    from torchrl_sorl.acting import acting_policy
+    from torchrl_sorl.checkpoint import read_checkpoint, resolve_checkpoint
+    from torchrl_sorl.evaluation import make_ogbench_env
+    from torchrl_sorl.trainer.evaluate import load_trained_loss
+
+    path = resolve_checkpoint(run / "checkpoints")
+    env = make_ogbench_env(meta["task"], seed=0)
+    loss = load_trained_loss(path, read_checkpoint(path, ["config", "loss_module"]), env)
+    rollouts, numpy_state = [], np.random.get_state()  # noqa: NPY002
+    with acting_policy(loss, 2, 2) as checkpoint_policy, torch.random.fork_rng():
+        for policy in (checkpoint_policy, load_exported(out).as_actor()):
+            env.set_seed(0)
+            torch.manual_seed(0)
+            np.random.seed(0)  # noqa: NPY002  (OGBench's maze start noise reads numpy's global generator)
+            with torch.no_grad():
+                rollouts.append(env.rollout(50, policy)["action"])
+    np.random.set_state(numpy_state)  # noqa: NPY002
+    env.close()
+    torch.testing.assert_close(rollouts[1], rollouts[0], atol=1e-5, rtol=0)
+
     from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
 
     cfg = {"checkpoint": str(run / "checkpoints"), "num_steps": 3, "num_samples": 1, "format": "pt2",
