@@ -204,8 +204,9 @@ def _tiny_train_overrides(data_dir: Path, out_dir: Path) -> list[str]:
 
 
 def _compose(overrides: list[str], config_name: str = "config") -> dict:
-    """``conf/<config_name>.yaml`` composed as the scripts compose it (TorchRL's ConfigStore groups, which
-    another test may have registered in this process, hidden: ``conf/`` names its own groups alike)."""
+    """``conf/<config_name>.yaml`` composed as the scripts compose it. TorchRL's ConfigStore groups, which another
+    test may have registered in this process, are hidden: ``conf/`` names its own groups alike, and a plain key
+    such as ``checkpoint=`` would be read as the choice of TorchRL's ``checkpoint`` group."""
     from hydra import compose, initialize_config_dir
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
@@ -214,6 +215,7 @@ def _compose(overrides: list[str], config_name: str = "config") -> dict:
 
     repo = ConfigStore.instance().repo
     names = {p.name for p in (ROOT / "conf").iterdir() if p.is_dir() and p.name != "hydra"}
+    names |= {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}  # checkpoint=
     hidden = {name: repo.pop(name) for name in names if name in repo}
     try:
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
