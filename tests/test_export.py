@@ -100,7 +100,8 @@ def test_each_format_gives_the_eager_actors_actions(policies, exported, fmt, cas
 
 @pytest.mark.filterwarnings(TORCH_PYTREE)
 def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_path):
-    """One AOTInductor compile (about 15 s on the 2-core CPU): best-of-N, whose graph holds the M-step sampler too."""
+    """One AOTInductor compile (about 15 s on the 2-core CPU): best-of-N, whose graph holds the M-step sampler too;
+    the package also reloads in a fresh process without the trainer."""
     path = _export(policies["M2xN4"], tmp_path / "best.pt2", "M2xN4", "pt2", threads=1)
     package = torch._inductor.aoti_load_package(str(path))  # loads without this package's loader too
     assert json.loads(package.get_metadata()["torchrl_sorl"])["num_samples"] == 4
@@ -110,6 +111,8 @@ def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_p
         want, noise = eager_and_noise(policies["M2xN4"], 2, 4, obs)
         torch.testing.assert_close(policy(obs, noise), want, atol=1e-5, rtol=0)
         torch.testing.assert_close(package(obs, noise), want, atol=1e-5, rtol=0)
+    (fresh,) = _fresh_process_actions([path], obs, noise)  # the package reloads without the trainer too
+    torch.testing.assert_close(fresh, want, atol=1e-5, rtol=0)
 
 
 @pytest.mark.filterwarnings(TORCH_PYTREE)
@@ -176,9 +179,8 @@ def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(polic
         export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=1, format="program", threads=1)
 
 
-def test_a_fresh_process_runs_the_artifacts_without_the_trainer(policies, exported):
-    obs = torch.randn(2, OBS)
-    want, noise = eager_and_noise(policies["M2xN4"], 2, 4, obs)
+def _fresh_process_actions(paths: list[Path], obs: torch.Tensor, noise: torch.Tensor) -> list[torch.Tensor]:
+    """Each artifact's actions, loaded and run in a new interpreter that must not import the trainer or Hydra."""
     script = (
         "import json, sys, torch\n"
         "from torchrl_sorl.export import load_exported\n"
@@ -186,12 +188,17 @@ def test_a_fresh_process_runs_the_artifacts_without_the_trainer(policies, export
         "print(json.dumps([load_exported(p)(obs, noise).tolist() for p in sys.argv[3:]]))\n"
         "assert not [m for m in sys.modules if m.startswith(('torchrl_sorl.trainer', 'hydra'))], 'trainer imported'\n"
     )
-    paths = [str(exported[(fmt, "M2xN4")]) for fmt in ("program", "onnx")]
-    run = subprocess.run([sys.executable, "-c", script, json.dumps(obs.tolist()), json.dumps(noise.tolist()), *paths],
-                         capture_output=True, text=True, timeout=300, env=ENV)
+    run = subprocess.run([sys.executable, "-c", script, json.dumps(obs.tolist()), json.dumps(noise.tolist()),
+                          *map(str, paths)], capture_output=True, text=True, timeout=300, env=ENV)
     assert run.returncode == 0, run.stderr[-3000:]
-    for got in json.loads(run.stdout.splitlines()[-1]):
-        torch.testing.assert_close(torch.tensor(got), want, atol=1e-5, rtol=0)
+    return [torch.tensor(got) for got in json.loads(run.stdout.splitlines()[-1])]
+
+
+def test_a_fresh_process_runs_the_artifacts_without_the_trainer(policies, exported):
+    obs = torch.randn(2, OBS)
+    want, noise = eager_and_noise(policies["M2xN4"], 2, 4, obs)
+    for got in _fresh_process_actions([exported[(fmt, "M2xN4")] for fmt in ("program", "onnx")], obs, noise):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
 
 
 def _tiny_train_overrides(data_dir: Path, out_dir: Path) -> list[str]:
