@@ -78,6 +78,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--num-samples", type=int, nargs="+", default=[1, 4, 8, 16])
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--save-params", type=Path, default=None,
+                        help="also write the trained agent's parameters here (.npz, '/'-joined Flax paths), for "
+                             "the cross-evaluation that moves them into our BestOfNActor")
     args = parser.parse_args(argv)
 
     import jax
@@ -106,6 +109,10 @@ def main(argv: list[str] | None = None) -> None:
             losses = {k: float(v) for k, v in info.items() if k.endswith("loss")}
             print(f"step {step}: {step / (time.time() - start):.1f} updates/s, {losses}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.save_params is not None:
+        flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(leaf)
+                for path, leaf in jax.tree_util.tree_flatten_with_path(agent.network.params)[0]}
+        np.savez(args.save_params, **flat)
     with args.out.open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["num_steps", "num_samples", "success_rate", "episodes"])

@@ -9,24 +9,20 @@ Espinosa-Dice et al., arXiv 2505.22866.
 from __future__ import annotations
 
 import logging
-import sys
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
-from torchrl_sorl.trainer.loop import USER_ERRORS
+from torchrl_sorl.trainer.loop import exit_on_user_error
 
 log = logging.getLogger(__name__)
 
 
 @hydra.main(config_path="../../conf", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
+    with exit_on_user_error():
         rows, report = evaluate_checkpoint(OmegaConf.to_container(cfg, resolve=True))
-    except USER_ERRORS as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     print(report["markdown"].read_text())
     log.info("scaling report: %s", {k: str(v) for k, v in report.items()})
 

@@ -10,25 +10,18 @@ docs/export.md; Espinosa-Dice et al., arXiv 2505.22866.
 from __future__ import annotations
 
 import json
-import logging
-import sys
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sorl.trainer.export import export_checkpoint
-from torchrl_sorl.trainer.loop import USER_ERRORS
-
-log = logging.getLogger(__name__)
+from torchrl_sorl.trainer.loop import exit_on_user_error
 
 
 @hydra.main(config_path="../../conf", config_name="export", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
+    with exit_on_user_error():
         path, metadata = export_checkpoint(OmegaConf.to_container(cfg, resolve=True))
-    except USER_ERRORS as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     print(f"wrote {path}")
     print(json.dumps(metadata, indent=2, sort_keys=True))
 

@@ -106,10 +106,11 @@ def authors(args: argparse.Namespace) -> None:
     jobs = []
     for seed in args.seeds:
         out = args.runs / f"seed{seed}.csv"
-        if not _complete(out, 5 * len(args.num_samples)):
+        if not _complete(out, len(args.num_steps) * len(args.num_samples)):
             command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
                        f"--dataset-dir={dataset_dir}", f"--seed={seed}", f"--out={out.resolve()}",
-                       "--num-samples", *map(str, args.num_samples)]
+                       f"--save-params={(args.runs / f'seed{seed}.npz').resolve()}",
+                       "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
             jobs.append((command, args.runs / f"seed{seed}.log"))
     _pool(jobs, args.jobs)
 
@@ -151,7 +152,7 @@ DEFAULT_SETTING = ("Embedded default (pointmaze-medium task 3, 300 generated epi
 def fidelity(args: argparse.Namespace) -> None:
     rows = _train_variants(args, args.variants)
     authors_seeds = sorted(int(p.stem.removeprefix("seed")) for p in args.authors.glob("seed*.csv")
-                           if _complete(p, 5 * len(args.num_samples)))
+                           if _complete(p, len(args.num_steps) * len(args.num_samples)))
     for seed in authors_seeds:
         rows += [row for row in _read(args.authors / f"seed{seed}.csv", variant=AUTHORS, seed=seed)
                  if row["num_samples"] in args.num_samples]

@@ -21,7 +21,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_sorl.trainer.loop import USER_ERRORS, train
+from torchrl_sorl.trainer.loop import exit_on_user_error, train
 from torchrl_sorl.trainer.task_override import expand_task_overrides
 
 log = logging.getLogger(__name__)
@@ -29,14 +29,8 @@ log = logging.getLogger(__name__)
 
 @hydra.main(config_path="../../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
+    with exit_on_user_error(reraise=HydraConfig.get().mode == RunMode.MULTIRUN):  # multirun: fail this job only
         summary = train(OmegaConf.to_container(cfg, resolve=True))
-    except USER_ERRORS as err:  # the message says what to change; a traceback would only hide it
-        if HydraConfig.get().mode == RunMode.MULTIRUN:  # fail this job only: the launcher runs the others
-            log.error("%s", err)
-            raise
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     log.info("final evaluation (N=%s): %s", cfg.eval.num_samples, summary["eval"])
     if "report" in summary:
         print(summary["report"]["markdown"].read_text())

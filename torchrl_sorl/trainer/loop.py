@@ -10,9 +10,11 @@ directory, checkpoints with identity checks and exact resume, the M x N sweep. E
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import random
-from collections.abc import Mapping
+import sys
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -49,13 +51,33 @@ from torchrl_sorl.trainer.methods import (
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
-__all__ = ["USER_ERRORS", "run_identity", "scaling_sweep", "train"]
+__all__ = ["USER_ERRORS", "exit_on_user_error", "run_identity", "scaling_sweep", "train"]
 
 log = logging.getLogger(__name__)
 
 #: Errors caused by the config, the output directory, or a checkpoint file (another run's, or damaged): the
 #: scripts print their message and exit with status 2 instead of a traceback.
 USER_ERRORS = (ConfigError, CheckpointError, CheckpointMismatchError)
+
+
+@contextlib.contextmanager
+def exit_on_user_error(reraise: bool = False) -> Iterator[None]:
+    """A config or checkpoint error (:data:`USER_ERRORS`) ends an entry script with ``error: <message>`` on stderr
+    and exit code 2: the message says what to change, a traceback would only hide it. ``reraise=True`` (one job of
+    a Hydra multirun, whose launcher runs the others) logs it and raises it instead.
+
+    Examples:
+        >>> with exit_on_user_error():
+        ...     pass
+    """
+    try:
+        yield
+    except USER_ERRORS as err:
+        if reraise:
+            log.error("%s", err)
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def run_identity(cfg: Mapping[str, Any], loss: LossModule, data_fingerprint: str) -> dict[str, Any]:
