@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import os
 import platform
 from collections.abc import Callable, Iterable
+from pathlib import Path
 
 import torch
 
@@ -49,11 +51,31 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
+def cpu_model() -> str:
+    """The CPU's model name, its logical cores and which of avx2 / avx512f / avx512_bf16 / amx_bf16 it has."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+    has = [f for f in wanted if f in flags]
+    lacks = [f for f in wanted if f not in flags]
+    return (f"{model}, {os.cpu_count()} logical cores, flags: {' '.join(has) or 'none'}"
+            f"{'; lacks ' + ' '.join(lacks) if lacks else ''}")
+
+
 def machine(device: torch.device) -> str:
-    """The GPU's name, or the CPU's with the torch thread count."""
+    """The GPU's name, or the CPU's model and flags with the torch thread count."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+    return f"{cpu_model()}, {torch.get_num_threads()} torch threads"
 
 
 def report(lines: list[str], markdown: str | None) -> None:

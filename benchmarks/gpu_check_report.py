@@ -14,13 +14,16 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
-import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 
 import torch
 import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import cpu_model  # noqa: E402  (not a package)
 
 
 def gpu_name() -> str:
@@ -32,23 +35,6 @@ def gpu_name() -> str:
         return f"no GPU ({type(err).__name__}: nvidia-smi)"
     rows = [", ".join(cell.strip() for cell in line.split(",")) for line in out.stdout.strip().splitlines()]
     return "; ".join(f"{r} (name, driver, memory)" for r in rows) or "no GPU listed by nvidia-smi"
-
-
-def cpu_model() -> str:
-    """The CPU's model name, its logical cores and whether it has AMX / AVX-512 bf16 units."""
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name":
-                model = value.strip()
-            elif key.strip() == "flags":
-                flags = set(value.split())
-                break
-    except OSError:
-        pass
-    units = [f for f in ("avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return f"{model}, {os.cpu_count()} logical cores, flags: {' '.join(units) or 'none of avx512f/avx512_bf16/amx_bf16'}"
 
 
 def read_steps(logs: Path) -> list[list[str]]:
