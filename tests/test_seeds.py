@@ -10,7 +10,7 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from torchrl_sorl.seeds import aggregate_seeds, t_interval, write_seed_report
+from torchrl_sorl.seeds import aggregate_seeds, fisher_exact, t_interval, write_seed_report
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "sorl"))
 import study  # noqa: E402
@@ -74,3 +74,38 @@ def test_fidelity_report_only_reads_runs_and_names_missing_ones(tmp_path, capsys
     assert "seeds 0, 1, evaluated" in text  # the unfinished authors' run is left out
     assert "| 1 | 1 | 1.00 / 0.50 | 0.90 / 0.50 | 1/2 |" in text
     assert "variant=authors, num_samples=8" in text
+
+
+def test_fisher_exact_by_hand():
+    # [[1, 2], [0, 5]]: margins 3 / 5 and 1 event; P(x=1) = 3/8, P(x=0) = 5/8
+    assert fisher_exact(1, 2, 0, 5) == pytest.approx((3 / 8, 3 / 8))
+    # [[2, 1], [0, 5]]: P(0) = 10/28, P(1) = 15/28, P(2) = 3/28
+    assert fisher_exact(2, 1, 0, 5) == pytest.approx((3 / 28, 3 / 28))
+    # [[0, 3], [2, 3]]: P(0) = 10/28, P(1) = 15/28, P(2) = 3/28; two-sided P(0) + P(2), one-sided P(x >= 0) = 1
+    assert fisher_exact(0, 3, 2, 3) == pytest.approx((13 / 28, 1.0))
+    with pytest.raises(ValueError, match="counts >= 0"):
+        fisher_exact(-1, 1, 1, 1)
+
+
+def test_collapse_report_counts_runs_by_the_declared_rule(tmp_path):
+    runs, authors = tmp_path / "runs", tmp_path / "authors"
+    grid = [(m, n) for m in (1, 2, 4, 8) for n in (1, 4, 8, 16)]
+
+    def rates(drop: dict) -> list[dict]:
+        return [{"num_steps": m, "num_samples": n, "success_rate": drop.get((m, n), 0.9 if m < 8 else 0.1)}
+                for m, n in grid]
+
+    _write_rows(runs / "reference" / "seed0" / "scaling" / "scaling.csv", rates({(1, 8): 0.25}))  # collapsed
+    _write_rows(runs / "reference" / "seed1" / "scaling" / "scaling.csv", rates({(1, 8): 0.26}))  # not: > 0.25
+    _write_rows(runs / "reference" / "seed2" / "scaling" / "scaling.csv",
+                rates({(4, 1): 0.74, (4, 16): 0.0}))  # not: its N = 1 was below 0.75
+    _write_rows(runs / "reference" / "seed3" / "scaling" / "scaling.csv", rates({(8, 4): 0.0}))  # not: M = 8
+    for seed in range(3):
+        _write_rows(authors / f"seed{seed}.csv", rates({}))
+    study.main(["collapse", "--runs", str(runs), "--authors", str(authors), "--out", str(tmp_path / "out"),
+                "--variants", "reference"])
+    text = (tmp_path / "out" / "collapse.md").read_text()
+    assert "| reference | 0, 1, 2, 3 | 1 of 4 | 0: M=1 N=8 0.25 / 0.90 |" in text
+    assert "| authors | 0, 1, 2 | 0 of 3 | - |" in text
+    two, one = fisher_exact(1, 3, 0, 3)
+    assert f"| reference | 1 / 4 | 0 / 3 | {two:.3f} | {one:.3f} |" in text

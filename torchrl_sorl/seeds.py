@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["aggregate_seeds", "plot_cells", "t_interval", "write_cells_csv", "write_seed_report"]
+__all__ = ["aggregate_seeds", "fisher_exact", "plot_cells", "t_interval", "write_cells_csv", "write_seed_report"]
 
 # two-sided 95% quantiles of Student's t, by degrees of freedom (beyond 30 the normal 1.96 is within 4%)
 _T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -38,6 +38,30 @@ def t_interval(values: Sequence[float]) -> tuple[float, float]:
     df = len(values) - 1
     quantile = _T_975[df - 1] if df <= len(_T_975) else 1.96
     return mean, quantile * statistics.stdev(values) / math.sqrt(len(values))
+
+
+def fisher_exact(a: int, b: int, c: int, d: int) -> tuple[float, float]:
+    """Fisher's exact test of the 2 x 2 table ``[[a, b], [c, d]]`` (rows: two groups; columns: event, no event).
+
+    Returns the two-sided p (every table with the same margins that is at most as likely as this one) and the
+    one-sided p that the first group has the event more often (``a`` or more). Fisher (1935); the counts are
+    small (runs), so the hypergeometric sums are exact.
+
+    Examples:
+        >>> [round(p, 4) for p in fisher_exact(3, 1, 1, 3)]  # the lady tasting tea
+        [0.4857, 0.2429]
+    """
+    if min(a, b, c, d) < 0:
+        raise ValueError(f"fisher_exact needs counts >= 0, got {(a, b, c, d)}")
+    row, col, n = a + b, a + c, a + b + c + d
+    low, high = max(0, col - (c + d)), min(row, col)
+
+    def prob(x: int) -> float:
+        return math.comb(row, x) * math.comb(n - row, col - x) / math.comb(n, col)
+
+    observed = prob(a)
+    two_sided = sum(prob(x) for x in range(low, high + 1) if prob(x) <= observed * (1 + 1e-9))
+    return min(1.0, two_sided), min(1.0, sum(prob(x) for x in range(a, high + 1)))
 
 
 def aggregate_seeds(

@@ -9,6 +9,9 @@
     # SORL (the embedded default), shortcut BC and FQL (TorchRL's FQLLoss), seeds 0-2, 50 episodes per cell
     python examples/sorl/study.py baselines --runs runs/baselines --out docs/results/baselines --num-samples 1 8 \
         --jobs 2
+    # the best-of-N collapse study (docs/results/fidelity/collapse_plan.md): 10 + 10 of ours (the two commands above
+    # with --seeds 0 ... 9 --variants reference separate --num-steps 1 2 4 8 --runs runs/collapse), 10 of theirs
+    python examples/sorl/study.py collapse --runs runs/collapse --authors runs/authors --out docs/results/fidelity
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -33,7 +36,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from torchrl_sorl.checkpoint import saved_steps
-from torchrl_sorl.seeds import aggregate_seeds, write_seed_report
+from torchrl_sorl.seeds import aggregate_seeds, fisher_exact, write_seed_report
 
 ROOT = Path(__file__).resolve().parents[2]
 NUM_SAMPLES = [1, 4, 8, 16]
@@ -57,6 +60,8 @@ VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.y
 FIDELITY = ("reference", "separate", "bc")  # SORL's optimiser modes and shortcut BC
 BASELINES = ("separate", "bc", "fql", "fql_own_lr")  # SORL (the embedded default), shortcut BC, FQL (two lr/tau)
 AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/authors_reference_run.py)
+# a run collapses when best-of-N turns a working policy into a failing one (declared in collapse_plan.md)
+COLLAPSE_STEPS, COLLAPSE_SAMPLES, WORKING, FAILING = (1, 2, 4), (4, 8, 16), 0.75, 0.25
 
 
 def _run(command: list[str], log: Path) -> None:
@@ -172,6 +177,61 @@ def fidelity(args: argparse.Namespace) -> None:
     print(paths["markdown"].read_text())
 
 
+def collapse_cells(rows: list[dict]) -> list[tuple[int, int, float, float]]:
+    """One run's collapsed cells ``(M, N, success, its N = 1 success)``: M in COLLAPSE_STEPS, N in
+    COLLAPSE_SAMPLES, success <= FAILING where the same M's N = 1 success is >= WORKING."""
+    rate = {(r["num_steps"], r["num_samples"]): r["success_rate"] for r in rows}
+    return [(m, n, rate[m, n], rate[m, 1]) for m in COLLAPSE_STEPS for n in COLLAPSE_SAMPLES
+            if (m, n) in rate and (m, 1) in rate and rate[m, n] <= FAILING and rate[m, 1] >= WORKING]
+
+
+def _runs_of(args: argparse.Namespace) -> dict[str, dict[int, list[dict]]]:
+    """Every finished run's rows by code (our variants, then the authors') and seed."""
+    cells = len(args.num_steps) * len(args.num_samples)
+    runs: dict[str, dict[int, list[dict]]] = {}
+    for variant in args.variants:
+        for path in sorted((args.runs / variant).glob("seed*/scaling/scaling.csv")):
+            runs.setdefault(variant, {})[int(path.parent.parent.name.removeprefix("seed"))] = _read(path)
+    for path in sorted(args.authors.glob("seed*.csv")):
+        if _complete(path, cells):
+            runs.setdefault(AUTHORS, {})[int(path.stem.removeprefix("seed"))] = _read(path)
+    return runs
+
+
+def collapse(args: argparse.Namespace) -> None:
+    """How often does best-of-N collapse in each code? Counts, Fisher's exact test, per-cell intervals."""
+    runs = _runs_of(args)
+    theirs = runs.get(AUTHORS, {})
+    counts = {code: sum(bool(collapse_cells(rows)) for rows in by_seed.values()) for code, by_seed in runs.items()}
+    lines = [f"Rule (declared in collapse_plan.md): a run collapses when some cell with M in {COLLAPSE_STEPS} and N "
+             f"in {COLLAPSE_SAMPLES} has success <= {FAILING} while its N = 1 success at that M is >= {WORKING}.", "",
+             "| code | seeds | collapsed | collapsed runs (seed: M, N, success / N = 1) |", "|---|---|---|---|"]
+    for code, by_seed in runs.items():
+        detail = "; ".join(f"{seed}: " + ", ".join(f"M={m} N={n} {v:.2f} / {b:.2f}" for m, n, v, b in cells)
+                           for seed, rows in sorted(by_seed.items()) if (cells := collapse_cells(rows)))
+        lines.append(f"| {code} | {', '.join(map(str, sorted(by_seed)))} | {counts[code]} of {len(by_seed)} | "
+                     f"{detail or '-'} |")
+    lines += ["", "Fisher's exact test, each of our modes against the authors' code (2 x 2: collapsed or not):", "",
+              "| ours | ours collapsed | theirs collapsed | two-sided p | one-sided p (ours more often) |",
+              "|---|---|---|---|---|"]
+    for code in (c for c in runs if c != AUTHORS and theirs):
+        ours = runs[code]
+        two, one = fisher_exact(counts[code], len(ours) - counts[code], counts[AUTHORS], len(theirs) - counts[AUTHORS])
+        lines.append(f"| {code} | {counts[code]} / {len(ours)} | {counts[AUTHORS]} / {len(theirs)} | {two:.3f} | "
+                     f"{one:.3f} |")
+    rows = [{**row, "variant": code, "seed": seed} for code, by_seed in runs.items()
+            for seed, seed_rows in by_seed.items() for row in seed_rows]
+    cells = aggregate_seeds(rows, ["variant", "num_samples", "num_steps"])
+    notes = "\n".join([
+        f"{DEFAULT_SETTING}, 50 episodes per cell; ours: `{args.runs}` (" + _settings(args.variants) + "); "
+        f"`{AUTHORS}`: the authors' JAX code on the same data and settings (`{args.authors}`).",
+        f"Regenerate: `python examples/sorl/study.py collapse --runs {args.runs} --authors {args.authors} "
+        f"--out {args.out}` (the runs: collapse_plan.md).", "", *lines])
+    paths = write_seed_report(cells, args.out, series_keys=["variant", "num_samples"], prefix="collapse",
+                              title="Best-of-N collapse: ours and the authors' code over 10 seeds", notes=notes)
+    print(paths["markdown"].read_text())
+
+
 def baselines(args: argparse.Namespace) -> None:
     """SORL (the embedded default), shortcut BC and FQL on the same data and budget over seeds."""
     variants = list(BASELINES)
@@ -240,17 +300,25 @@ def main(argv: list[str] | None = None) -> None:
     au.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
     au.add_argument("--runs", type=Path, default=Path("runs/authors"))
     au.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    co = sub.add_parser("collapse", help="how often best-of-N collapses in ours and the authors' runs (report only)")
+    co.add_argument("--runs", type=Path, default=Path("runs/collapse"))
+    co.add_argument("--authors", type=Path, default=Path("runs/authors"))
+    co.add_argument("--out", type=Path, default=Path("docs/results/fidelity"))
+    co.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=["reference", "separate"])
     ck = sub.add_parser("checkpoints", help="the M x N grid on the checkpoints of one run")
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
-    for p in (fid, ba, ck, au):
+    for p in (fid, ba, ck, au, co):
         p.add_argument("--jobs", type=int, default=1)
         p.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="Euler steps M")
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
+    co.set_defaults(num_steps=[1, 2, 4, 8])  # the collapse study's grid (collapse_plan.md)
     args = parser.parse_args(argv)
-    {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors}[args.study](args)
+    studies = {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors,
+               "collapse": collapse}
+    studies[args.study](args)
 
 
 if __name__ == "__main__":
