@@ -64,6 +64,28 @@ def _success_rate(agent, make_env, num_episodes: int, num_steps: int, num_sample
     return float(success.mean())
 
 
+def _with_params(agent, path: Path):
+    """The agent with every parameter replaced by the array of the same '/'-joined path in ``path`` (.npz)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    with np.load(path) as flat:
+        arrays = dict(flat)
+
+    def replace(key_path, leaf):
+        name = "/".join(str(getattr(k, "key", k)) for k in key_path)
+        if name not in arrays or arrays[name].shape != leaf.shape:
+            raise ValueError(f"{path}: {name} {'missing' if name not in arrays else arrays[name].shape}, the agent's "
+                             f"is {leaf.shape}")
+        return jnp.asarray(arrays.pop(name), dtype=leaf.dtype)
+
+    params = jax.tree_util.tree_map_with_path(replace, agent.network.params)
+    if arrays:
+        raise ValueError(f"{path}: parameters the agent does not have: {sorted(arrays)}")
+    return agent.replace(network=agent.network.replace(params=params))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
@@ -78,6 +100,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--num-samples", type=int, nargs="+", default=[1, 4, 8, 16])
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--params", type=Path, default=None,
+                        help="no training: act with these parameters (a --save-params file, or one of ours through "
+                             "scripts/transplant.py ours-as-flax), the cross-evaluation")
     parser.add_argument("--save-params", type=Path, default=None,
                         help="also write the trained agent's parameters here (.npz, '/'-joined Flax paths), for "
                              "the cross-evaluation that moves them into our BestOfNActor")
@@ -102,8 +127,11 @@ def main(argv: list[str] | None = None) -> None:
                                                              size=train_dataset.size + 1)
     example = train_dataset.sample(1)
     agent = agents[config["agent_name"]].create(args.seed, example["observations"], example["actions"], config)
+    steps = args.steps
+    if args.params is not None:
+        agent, steps = _with_params(agent, args.params), 0
     start = time.time()
-    for step in range(1, args.steps + 1):
+    for step in range(1, steps + 1):
         agent, info = agent.update(train_dataset.sample(config["batch_size"]))
         if step % 1000 == 0:
             losses = {k: float(v) for k, v in info.items() if k.endswith("loss")}

@@ -1,12 +1,14 @@
 """Our networks compute what the authors' Flax networks compute, given the same weights.
 
-The fixture ``data/flax_reference_networks.npz`` was written by ``scripts/reference_network_fixture.py`` from
+The Flax -> ours mapping is the one the collapse study's transplant uses (scripts/transplant.py). The fixture
+``data/flax_reference_networks.npz`` was written by ``scripts/reference_network_fixture.py`` from
 the reference's own ``utils/networks.py`` (``ShortcutModel``, 2-member ``Value``; 4 x 64, jax 0.10.2 /
 flax 0.12.8), with every bias and LayerNorm scale moved off its initial value.
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,9 @@ from torch import nn
 from torchrl_sorl import ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.ensemble import ensemble_values
 from torchrl_sorl.modules.networks import MLP
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+from transplant import flax_mlp_state  # noqa: E402  (the collapse study's weight transplant; scripts/ is no package)
 
 FIXTURE = Path(__file__).parent / "data" / "flax_reference_networks.npz"
 HIDDEN = (64, 64, 64, 64)
@@ -31,17 +36,9 @@ def reference() -> dict[str, torch.Tensor]:
 
 
 def _load_flax_mlp(mlp: nn.Sequential, ref: dict[str, torch.Tensor], prefix: str, member: int | None) -> None:
-    """Copy Flax ``Dense_i`` (kernel ``[in, out]``) and ``LayerNorm_i`` (scale, bias) into our Sequential."""
-    pick = (lambda t: t) if member is None else (lambda t: t[member])
-    dense = [m for m in mlp if isinstance(m, nn.Linear)]
-    norms = [m for m in mlp if isinstance(m, nn.LayerNorm)]
-    with torch.no_grad():
-        for i, layer in enumerate(dense):
-            layer.weight.copy_(pick(ref[f"{prefix}/Dense_{i}/kernel"]).T)
-            layer.bias.copy_(pick(ref[f"{prefix}/Dense_{i}/bias"]))
-        for i, norm in enumerate(norms):
-            norm.weight.copy_(pick(ref[f"{prefix}/LayerNorm_{i}/scale"]))
-            norm.bias.copy_(pick(ref[f"{prefix}/LayerNorm_{i}/bias"]))
+    """Copy Flax ``Dense_i`` / ``LayerNorm_i`` into our Sequential with the study's transplant mapping."""
+    flat = {k: v.numpy() if member is None else v[member].numpy() for k, v in ref.items() if k.startswith(prefix)}
+    mlp.load_state_dict(flax_mlp_state(flat, prefix, mlp))
 
 
 def _actor(reference, **kwargs) -> ShortcutNet:
@@ -83,3 +80,23 @@ def test_the_comparison_tells_exact_gelu_from_flax_gelu(reference):
             reference["obs"], reference["x"], reference["t"], reference["log2_steps"]
         )
     assert (exact - reference["velocity"]).abs().max() > 10 * ATOL
+
+
+def test_the_transplant_round_trips_a_sorl_loss_through_the_authors_layout():
+    """scripts/transplant.py: our four networks -> the authors' flat Flax layout -> another loss, unchanged."""
+    from torchrl.data import Bounded
+
+    from torchrl_sorl.trainer.methods import build_method_loss
+    from transplant import flax_from_loss, load_flax_into_loss
+
+    spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))
+    network = {"actor_hidden": [8, 8], "actor_layer_norm": False, "critic_hidden": [8, 8], "critic_layer_norm": True}
+    torch.manual_seed(0)
+    loss = {"name": "sorl", "discount": 0.99, "max_k_backprop": 4, "num_qvalue_nets": 2}
+    source, dest = (build_method_loss(3, spec, network, loss) for _ in range(2))
+    flat = flax_from_loss(source)
+    assert flat["modules_critic/value_net/Dense_0/kernel"].shape == (2, 3 + 2 + 1, 8)  # [E, in, out]
+    assert flat["modules_actor/mlp/Dense_2/kernel"].shape == (8, 2)
+    load_flax_into_loss(dest, flat)
+    for name, value in source.state_dict().items():
+        torch.testing.assert_close(dest.state_dict()[name], value, rtol=0, atol=0)
