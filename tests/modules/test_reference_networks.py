@@ -85,9 +85,9 @@ def test_the_comparison_tells_exact_gelu_from_flax_gelu(reference):
 def test_the_transplant_round_trips_a_sorl_loss_through_the_authors_layout():
     """scripts/transplant.py: our four networks -> the authors' flat Flax layout -> another loss, unchanged."""
     from torchrl.data import Bounded
+    from transplant import flax_from_loss, load_flax_into_loss
 
     from torchrl_sorl.trainer.methods import build_method_loss
-    from transplant import flax_from_loss, load_flax_into_loss
 
     spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))
     network = {"actor_hidden": [8, 8], "actor_layer_norm": False, "critic_hidden": [8, 8], "critic_layer_norm": True}
