@@ -126,6 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     tio.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8])
     tio.add_argument("--num-samples", type=int, nargs="+", default=[1, 4, 8, 16])
     tio.add_argument("--episodes", type=int, default=50)
+    tio.add_argument("--verifier", default="argmax", help="best-of-N's rule (torchrl_sorl.modules.verifier)")
     oaf = sub.add_parser("ours-as-flax", help="our checkpoint's weights as the authors' parameter file")
     oaf.add_argument("--checkpoint", type=Path, required=True)
     oaf.add_argument("--out", type=Path, required=True)
@@ -141,7 +142,8 @@ def main(argv: list[str] | None = None) -> None:
 
     with np.load(args.params) as flat:
         load_flax_into_loss(loss, dict(flat))
-    sweep = {"num_steps": args.num_steps, "num_samples": args.num_samples, "num_episodes": args.episodes}
+    sweep = {"num_steps": args.num_steps, "num_samples": args.num_samples, "num_episodes": args.episodes,
+             "verifier": args.verifier}
     rows, report = scaling_sweep(loss, env, sweep, args.seed, args.out, task_of(config))
     print(report["markdown"].read_text())
 

@@ -87,6 +87,7 @@ def test_each_format_gives_the_eager_actors_actions(policies, exported, fmt, cas
     assert (meta["observation_dim"], meta["action_dim"], meta["observation_key"]) == (OBS, ACT, "observation")
     assert (meta["action_low"], meta["action_high"]) == ([-2.0, 0.0], [1.0, 3.0])
     assert meta["torch_version"] == torch.__version__ and meta["q_agg"] == ("mean" if num_samples > 1 else None)
+    assert meta["verifier"] == ("argmax" if num_samples > 1 else None)
     for batch in (1, 7):  # the batch is dynamic: traced at 2
         obs = torch.randn(batch, OBS)
         want, noise = eager_and_noise(policies[case], num_steps, num_samples, obs)

@@ -109,3 +109,24 @@ def test_collapse_report_counts_runs_by_the_declared_rule(tmp_path):
     assert "| authors | 0, 1, 2 | 0 of 3 | - |" in text
     two, one = fisher_exact(1, 3, 0, 3)
     assert f"| reference | 1 / 4 | 0 / 3 | {two:.3f} | {one:.3f} |" in text
+
+
+def test_verifier_report_picks_the_rule_on_tuning_seeds_and_judges_it_on_the_others(tmp_path):
+    runs = tmp_path / "runs"
+
+    def write(seed: int, rule: str, rates: dict) -> None:
+        (runs / "reference" / f"seed{seed}" / "checkpoints").mkdir(parents=True, exist_ok=True)
+        _write_rows(runs / "reference" / f"seed{seed}" / "verifier" / rule.replace(":", "_") / "scaling.csv",
+                    [{"num_steps": m, "num_samples": n, "success_rate": v} for (m, n), v in rates.items()])
+
+    for seed in (0, 1, 2):
+        write(seed, "argmax", {(1, 1): 0.9, (1, 4): 0.2 if seed < 2 else 0.9})  # argmax collapses in seeds 0, 1
+        write(seed, "lcb:1", {(1, 4): 0.95})
+    study.main(["verifier", "--runs", str(runs), "--authors", str(tmp_path / "none"), "--out", str(tmp_path / "out"),
+                "--variants", "reference", "--rules", "lcb:1", "--tune-seeds", "0", "--num-steps", "1",
+                "--num-samples", "1", "4", "--report-only"])
+    text = (tmp_path / "out" / "verifier.md").read_text()
+    assert "| argmax | 1 | 0.200 |" in text and "| lcb:1 | 0 | 0.950 |" in text
+    assert "Picked on the tuning seeds: `lcb:1`." in text
+    assert "held out, `argmax`, reference seed 1: 1 cells below N = 1" in text
+    assert "held out, `lcb:1`, reference seed 2: 0 cells below N = 1, mean N > 1 success 0.95" in text

@@ -6,9 +6,15 @@ Examples:
 
 from __future__ import annotations
 
-from torchrl_sorl.modules import BestOfNActor, ShortcutActor, ShortcutNet, make_sorl_critic
+from torchrl_sorl.modules import (
+    BestOfNActor,
+    ShortcutActor,
+    ShortcutNet,
+    Verifier,
+    make_sorl_critic,
+)
 from torchrl_sorl.objectives import SORLLoss
 
 __version__ = "0.1.0"
 
-__all__ = ["BestOfNActor", "SORLLoss", "ShortcutActor", "ShortcutNet", "make_sorl_critic"]
+__all__ = ["BestOfNActor", "SORLLoss", "ShortcutActor", "ShortcutNet", "Verifier", "make_sorl_critic"]

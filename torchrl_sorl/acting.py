@@ -29,8 +29,9 @@ _log = logging.getLogger(__name__)
 _SAID_SLOW: set[int] = set()  # losses whose policies were said to act through the modules
 
 
-def make_policy(loss: LossModule, num_steps: int, num_samples: int) -> TensorDictModuleBase:
-    """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1.
+def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: str = "argmax") -> TensorDictModuleBase:
+    """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1 (ranked
+    by ``verifier``, :class:`~torchrl_sorl.modules.verifier.Verifier`'s text form, with the loss's ``q_agg``).
 
     SORL: this sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards. The policy
     acts through :class:`~torchrl_sorl.modules.FastPolicy` (plain tensors, eager: the same actions for the same
@@ -43,10 +44,13 @@ def make_policy(loss: LossModule, num_steps: int, num_samples: int) -> TensorDic
     if isinstance(loss, FQLLoss):
         if num_steps != 1:
             raise ValueError(f"FQL acts with its one-step policy: num_steps must be 1, got {num_steps}.")
+        if verifier != "argmax":
+            raise ValueError(f"FQL's best-of-N ranks by its critic's argmax: verifier={verifier!r} is SORL's only.")
         return fql_policy(loss, num_samples)
     actor = loss.actor_network
     actor.num_steps = num_steps
-    policy = actor if num_samples == 1 else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps)
+    policy = actor if num_samples == 1 else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps,
+                                                                   verifier=verifier)
     try:
         return FastPolicy(policy, compile=False)
     except (TypeError, ValueError) as error:
@@ -57,11 +61,12 @@ def make_policy(loss: LossModule, num_steps: int, num_samples: int) -> TensorDic
 
 
 @contextlib.contextmanager
-def policy_maker(loss: LossModule) -> Iterator[Callable[[int, int], TensorDictModuleBase]]:
-    """:func:`make_policy` bound to ``loss`` for a ``with`` block; a SORL actor's training step count is restored."""
+def policy_maker(loss: LossModule, verifier: str = "argmax") -> Iterator[Callable[[int, int], TensorDictModuleBase]]:
+    """:func:`make_policy` bound to ``loss`` (and ``verifier``) for a ``with`` block; a SORL actor's training step
+    count is restored."""
     steps = loss.actor_network.steps(loss.actor_network.num_steps) if isinstance(loss, SORLLoss) else None
     with steps or contextlib.nullcontext():
-        yield lambda num_steps, num_samples: make_policy(loss, num_steps, num_samples)
+        yield lambda num_steps, num_samples: make_policy(loss, num_steps, num_samples, verifier)
 
 
 @contextlib.contextmanager

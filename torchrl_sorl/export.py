@@ -32,6 +32,7 @@ from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError
 from torchrl_sorl.modules import BestOfNActor, FastPolicy, ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.actors import draw_initial_noise
 from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
+from torchrl_sorl.modules.verifier import Verifier
 
 __all__ = ["FORMATS", "METADATA_KEY", "ExportablePolicy", "ExportedActor", "ExportedPolicy", "export_policy",
            "load_exported"]
@@ -47,7 +48,7 @@ _PROGRAM_FILE = f"{METADATA_KEY}.json"
 _SCHEMA = 1
 _INPUTS, _OUTPUT = ("observation", "noise"), "action"
 #: What :func:`export_policy` writes itself; ``source`` may add anything else (task, checkpoint, ...).
-_OWN_KEYS = {"schema", "format", "policy", "num_steps", "num_samples", "q_agg", "observation_key", "observation_dim",
+_OWN_KEYS = {"schema", "format", "policy", "num_steps", "num_samples", "q_agg", "verifier", "observation_key", "observation_dim",
              "action_key", "action_dim", "action_low", "action_high", "dtype", "noise_input", "noise_shape",
              "deterministic", "threads", "torch_version", "torchrl_sorl_version"}
 
@@ -62,7 +63,7 @@ class ExportablePolicy(nn.Module):
     is the actor's own. The networks must have a plain-tensor form (``ShortcutNet``, ``make_sorl_critic``).
 
     Args:
-        policy: a ``ShortcutActor``, a ``BestOfNActor`` (its critic and ``q_agg``), or a ``FastPolicy`` over either
+        policy: a ``ShortcutActor``, a ``BestOfNActor`` (its critic and verifier), or a ``FastPolicy`` over either
             (what :func:`torchrl_sorl.acting.make_policy` returns).
 
     Keyword Args:
@@ -95,7 +96,7 @@ class ExportablePolicy(nn.Module):
         except (TypeError, ValueError) as error:
             raise TypeError(f"cannot export this policy: it has no plain-tensor form ({error})") from None
         self.num_steps, self.num_samples = validate_num_steps(num_steps), num_samples
-        self.q_agg = base.q_agg if isinstance(base, BestOfNActor) else None
+        self.verifier = base.verifier if isinstance(base, BestOfNActor) else None
         actor = fast.actor
         self.observation_key, self.action_key = actor.in_keys[0], fast.out_keys[0]
         self.observation_dim, self.action_dim = int(actor.network.obs_dim), actor.action_dim
@@ -121,7 +122,7 @@ class ExportablePolicy(nn.Module):
         fast = self._fast[0]
         actor_w = [getattr(self, name) for name in self._names["actor"]]
         critic_w = [getattr(self, name) for name in self._names["critic"]] or None
-        return fast.plain_sample(actor_w, critic_w, observation, noise, self.num_steps, self.q_agg or "mean")[0]
+        return fast.plain_sample(actor_w, critic_w, observation, noise, self.num_steps, self.verifier or Verifier())[0]
 
     def metadata(self) -> dict[str, Any]:
         """What the artifact records about the policy (no format or source yet)."""
@@ -130,7 +131,8 @@ class ExportablePolicy(nn.Module):
         noise = [self.num_samples] if self.num_samples > 1 else []
         return {
             "schema": _SCHEMA, "policy": "BestOfNActor" if self.num_samples > 1 else "ShortcutActor",
-            "num_steps": self.num_steps, "num_samples": self.num_samples, "q_agg": self.q_agg,
+            "num_steps": self.num_steps, "num_samples": self.num_samples,
+            "q_agg": self.verifier and self.verifier.q_agg, "verifier": self.verifier and self.verifier.name,
             "observation_key": _key_text(self.observation_key), "observation_dim": self.observation_dim,
             "action_key": _key_text(self.action_key), "action_dim": self.action_dim,
             "action_low": self.action_low.tolist(), "action_high": self.action_high.tolist(), "dtype": "float32",

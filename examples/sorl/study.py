@@ -12,6 +12,10 @@
     # the best-of-N collapse study (docs/results/fidelity/collapse_plan.md): 10 + 10 of ours (the two commands above
     # with --seeds 0 ... 9 --variants reference separate --num-steps 1 2 4 8 --runs runs/collapse), 10 of theirs
     python examples/sorl/study.py collapse --runs runs/collapse --authors runs/authors --out docs/results/fidelity
+    # best-of-N ranking rules on those trained checkpoints (ours, and the authors' through scripts/transplant.py):
+    # the rule is picked on --tune-seeds and judged on the other seeds (docs/results/verifier)
+    python examples/sorl/study.py verifier --runs runs/collapse --authors runs/authors --out docs/results/verifier \
+        --rules argmax lcb:0.5 lcb:1 lcb:2 margin:0.02 margin:0.05 margin:0.1 --tune-seeds 0 1 2 3 4
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -251,6 +255,91 @@ def baselines(args: argparse.Namespace) -> None:
     print(paths["markdown"].read_text())
 
 
+def _harm(rows: list[dict]) -> tuple[int, float]:
+    """A rule's cost on one run: how many (M, N > 1) cells fall more than 0.1 below N = 1 at that M, and the mean
+    success of its N > 1 cells."""
+    base = {r["num_steps"]: r["success_rate"] for r in rows if r["num_samples"] == 1}
+    scaled = [r for r in rows if r["num_samples"] > 1 and r["num_steps"] in base]
+    below = sum(r["success_rate"] < base[r["num_steps"]] - 0.1 for r in scaled)
+    return below, sum(r["success_rate"] for r in scaled) / max(len(scaled), 1)
+
+
+def verifier(args: argparse.Namespace) -> None:
+    """Best-of-N's ranking rules on the same trained checkpoints: N = 1 once (no ranking), every rule at N > 1."""
+    grid = {"sweep.num_steps": f"[{','.join(map(str, args.num_steps))}]", "sweep.num_episodes": "50",
+            "num_envs": "50"}
+    samples = [n for n in args.num_samples if n > 1]
+    jobs, sources = [], {}
+    for variant in args.variants:
+        for path in sorted((args.runs / variant).glob("seed*/checkpoints")):
+            sources[variant, int(path.parent.name.removeprefix("seed"))] = path
+    like = next(iter(sources.values()), None)
+    theirs = {int(p.stem.removeprefix("seed")): p for p in sorted(args.authors.glob("seed*.npz"))}
+    for rule in ["argmax", *args.rules]:
+        counts = [1, *samples] if rule == "argmax" else samples  # N = 1 does not rank: evaluated once, with argmax
+        for (variant, seed), ckpt in sources.items():
+            out = args.runs / variant / f"seed{seed}" / "verifier" / rule.replace(":", "_")
+            if not (out / "scaling.csv").is_file() and not args.report_only:
+                overrides = [f"{k}={v}" for k, v in grid.items()] + [
+                    f"sweep.num_samples=[{','.join(map(str, counts))}]", f"sweep.verifier={rule}"]
+                jobs.append(([sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}", *overrides,
+                              f"hydra.run.dir={out.resolve()}"], out / "evaluate.log"))
+        for seed, params in theirs.items():
+            out = args.authors / "verifier" / f"seed{seed}" / rule.replace(":", "_")
+            if like is not None and not (out / "scaling.csv").is_file() and not args.report_only:
+                jobs.append(([sys.executable, "scripts/transplant.py", "theirs-in-ours", f"--params={params}",
+                              f"--like={like.resolve()}", f"--out={out.resolve()}", f"--seed={seed}",
+                              f"--verifier={rule}", "--num-steps", *map(str, args.num_steps),
+                              "--num-samples", *map(str, counts)], out / "transplant.log"))
+    _pool(jobs, args.jobs)
+    folders = {(variant, seed): args.runs / variant / f"seed{seed}" / "verifier" for variant, seed in sources}
+    folders |= {(f"{AUTHORS} (in ours)", seed): args.authors / "verifier" / f"seed{seed}" for seed in theirs}
+    rows = []
+    for (code, seed), folder in folders.items():
+        base = folder / "argmax" / "scaling.csv"
+        if not base.is_file():
+            print(f"missing: {base}")
+            continue
+        ones = [r for r in _read(base) if r["num_samples"] == 1]
+        for rule in ["argmax", *args.rules]:
+            path = folder / rule.replace(":", "_") / "scaling.csv"
+            if path.is_file():
+                rows += [{**r, "code": code, "seed": seed, "rule": rule, "held_out": seed not in args.tune_seeds}
+                         for r in ones + [r for r in _read(path) if r["num_samples"] > 1]]
+            else:
+                print(f"missing: {path}")
+    tuned = {}
+    tuning_runs = sorted({(r["code"], r["seed"]) for r in rows if not r["held_out"]})
+    for rule in ["argmax", *args.rules]:
+        per_run = [_harm([r for r in rows if (r["code"], r["seed"], r["rule"]) == (*run, rule)]) for run in tuning_runs]
+        if per_run:
+            tuned[rule] = (sum(b for b, _ in per_run), -sum(m for _, m in per_run) / len(per_run))
+    best = min(tuned, key=tuned.get) if tuned else None
+    lines = [f"Rules: {', '.join(['argmax', *args.rules])}; `argmax` is the authors' (the highest aggregated Q). "
+             f"Tuning seeds: {', '.join(map(str, args.tune_seeds))}; the rest are held out. A rule's cost on a "
+             "run: the number of (M, N > 1) cells more than 0.1 below that run's N = 1 at the same M; ties go to "
+             "the higher mean success at N > 1.", "", "| rule | cells below N = 1 (tuning runs) | mean success, N > 1 |",
+             "|---|---|---|", *(f"| {r} | {b} | {-m:.3f} |" for r, (b, m) in tuned.items()), "",
+             f"Picked on the tuning seeds: `{best}`.", ""]
+    held = [r for r in rows if r["held_out"] and r["rule"] in ("argmax", best)]
+    for rule in dict.fromkeys(["argmax", best]):
+        for code in sorted({r["code"] for r in held}):
+            for seed in sorted({r["seed"] for r in held if r["code"] == code}):
+                below, mean = _harm([r for r in held if (r["code"], r["seed"], r["rule"]) == (code, seed, rule)])
+                lines.append(f"- held out, `{rule}`, {code} seed {seed}: {below} cells below N = 1, "
+                             f"mean N > 1 success {mean:.2f}")
+    cells = aggregate_seeds([r for r in rows if r["held_out"]], ["rule", "code", "num_samples", "num_steps"])
+    notes = "\n".join([f"{DEFAULT_SETTING}; each rule evaluated on the same trained checkpoints (ours: `{args.runs}`; "
+                       f"the authors' through `scripts/transplant.py theirs-in-ours`), 50 episodes per cell.",
+                       f"Regenerate: `python examples/sorl/study.py verifier --runs {args.runs} --authors "
+                       f"{args.authors} --out {args.out} --rules {' '.join(args.rules)} --tune-seeds "
+                       f"{' '.join(map(str, args.tune_seeds))}`.", "", *lines,
+                       "", "The table below: the held-out seeds only."])
+    paths = write_seed_report(cells, args.out, series_keys=["rule", "code", "num_samples"], prefix="verifier",
+                              title="Best-of-N ranking rules on held-out seeds", notes=notes)
+    print(paths["markdown"].read_text())
+
+
 def checkpoints(args: argparse.Namespace) -> None:
     jobs, rows = [], []
     saved = saved_steps(args.run / "checkpoints")
@@ -305,19 +394,28 @@ def main(argv: list[str] | None = None) -> None:
     co.add_argument("--authors", type=Path, default=Path("runs/authors"))
     co.add_argument("--out", type=Path, default=Path("docs/results/fidelity"))
     co.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=["reference", "separate"])
+    ve = sub.add_parser("verifier", help="best-of-N ranking rules on the collapse study's checkpoints")
+    ve.add_argument("--runs", type=Path, default=Path("runs/collapse"))
+    ve.add_argument("--authors", type=Path, default=Path("runs/authors"))
+    ve.add_argument("--out", type=Path, default=Path("docs/results/verifier"))
+    ve.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=["reference", "separate"])
+    ve.add_argument("--rules", nargs="+", default=["lcb:0.5", "lcb:1", "lcb:2", "margin:0.02", "margin:0.05",
+                                                    "margin:0.1"], help="besides argmax, the authors'")
+    ve.add_argument("--tune-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ck = sub.add_parser("checkpoints", help="the M x N grid on the checkpoints of one run")
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
-    for p in (fid, ba, ck, au, co):
+    for p in (fid, ba, ck, au, co, ve):
         p.add_argument("--jobs", type=int, default=1)
         p.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="Euler steps M")
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     co.set_defaults(num_steps=[1, 2, 4, 8])  # the collapse study's grid (collapse_plan.md)
+    ve.set_defaults(num_steps=[1, 2, 4])  # the issue's "M <= 4"
     args = parser.parse_args(argv)
     studies = {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors,
-               "collapse": collapse}
+               "collapse": collapse, "verifier": verifier}
     studies[args.study](args)
 
 

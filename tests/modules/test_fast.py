@@ -39,12 +39,13 @@ def test_fast_shortcut_actor_matches_the_plain_one(num_steps, batch_shape):
     assert_same(outputs(actor, batch_shape), outputs(FastPolicy(actor, compile=False), batch_shape))
 
 
-@pytest.mark.parametrize("q_agg", ["mean", "min"])
+@pytest.mark.parametrize(("q_agg", "verifier"),
+                         [("mean", "argmax"), ("min", "argmax"), ("mean", "lcb:0.5"), ("min", "margin:0.05")])
 @pytest.mark.parametrize("batch_shape", [(), (3,), (2, 2)])
-def test_fast_best_of_n_matches_the_plain_one(q_agg, batch_shape):
+def test_fast_best_of_n_matches_the_plain_one(q_agg, verifier, batch_shape):
     actor = make_actor(2)
     policy = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(16,)), num_samples=6,
-                          q_agg=q_agg, return_all_values=True)
+                          q_agg=q_agg, verifier=verifier, return_all_values=True)
     assert_same(outputs(policy, batch_shape), outputs(FastPolicy(policy, compile=False), batch_shape))
 
 

@@ -17,9 +17,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy, ValueOperator
 from torchrl.objectives import FQLLoss, SoftUpdate
 
-from torchrl_sorl.modules.actors import select_best
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 from torchrl_sorl.modules.networks import MLP, make_sorl_critic
+from torchrl_sorl.modules.verifier import select_best
 from torchrl_sorl.update import (
     OPTIMIZER_MODES,
     OptimizerStates,

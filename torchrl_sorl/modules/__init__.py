@@ -6,6 +6,7 @@ from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, validate_nu
 from torchrl_sorl.modules.ensemble import ensemble_values
 from torchrl_sorl.modules.fast import FastPolicy
 from torchrl_sorl.modules.networks import MLP, ConcatCritic, ShortcutNet, make_sorl_critic
+from torchrl_sorl.modules.verifier import Verifier
 
 __all__ = [
     "BestOfNActor",
@@ -14,6 +15,7 @@ __all__ = [
     "MLP",
     "ShortcutActor",
     "ShortcutNet",
+    "Verifier",
     "ensemble_values",
     "make_sorl_critic",
     "validate_num_steps",

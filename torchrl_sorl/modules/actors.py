@@ -8,6 +8,7 @@ best-of-N keeps the candidate the learned Q scores highest (parallel scaling).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
@@ -20,15 +21,12 @@ from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_sorl.modules.ensemble import (
-    aggregate_members,
-    check_qvalue_keys,
-    step_conditioned_values,
-    validate_q_agg,
-)
+from torchrl_sorl.modules.ensemble import check_qvalue_keys, step_conditioned_values
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
+from torchrl_sorl.modules.verifier import Verifier, select_best
 
-__all__ = ["ShortcutActor", "BestOfNActor", "draw_initial_noise", "euler_sample", "select_best", "validate_num_steps"]
+__all__ = ["ShortcutActor", "BestOfNActor", "Verifier", "draw_initial_noise", "euler_sample", "select_best",
+           "validate_num_steps"]
 
 _MODEL_LOW, _MODEL_HIGH = -1.0, 1.0
 _DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
@@ -101,19 +99,6 @@ def draw_initial_noise(
     if deterministic == "zero_noise" and exploration_type() in _DETERMINISTIC_TYPES:
         return torch.zeros(tuple(shape), device=device, dtype=dtype)
     return torch.randn(tuple(shape), device=device, dtype=dtype)
-
-
-def select_best(candidates: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The highest-valued of N candidates per state: ``[N, *B, A]``, ``[N, *B]`` -> ``[*B, A]``, ``[*B, 1]``.
-
-    Examples:
-        >>> action, value = select_best(torch.tensor([[[0.0]], [[1.0]]]), torch.tensor([[2.0], [5.0]]))
-        >>> action, value
-        (tensor([[1.]]), tensor([[5.]]))
-    """
-    best = values.argmax(0)
-    index = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
-    return candidates.gather(0, index).squeeze(0), values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1)
 
 
 def _leaf_action_spec(spec: TensorSpec | None, action_key: NestedKey) -> TensorSpec | None:
@@ -303,7 +288,10 @@ class BestOfNActor(TensorDictModuleBase):
         qvalue_params: stacked ensemble parameters ``[E, ...]`` to call ``qvalue_network`` with (as a
             ``SORLLoss`` holds them); overrides a list. :meth:`from_loss` uses the loss's live parameters.
         num_samples: N >= 1; ``N = 1`` gives the plain actor's action for the same noise.
-        q_agg: ``"mean"`` or ``"min"`` over ensemble members.
+        q_agg: ``"mean"`` or ``"min"`` over ensemble members (the verifier's aggregation; default ``"mean"``).
+        verifier: the ranking rule, a :class:`~torchrl_sorl.modules.verifier.Verifier` or its text form
+            (``"argmax"``, ``"lcb:<beta>"``, ``"margin:<fraction>"``); default ``"argmax"``, the authors' rule:
+            the candidate with the highest aggregated Q.
         num_steps: Euler steps per candidate; ``None`` follows ``actor.num_steps``.
 
     Examples:
@@ -324,7 +312,8 @@ class BestOfNActor(TensorDictModuleBase):
         *,
         qvalue_params: TensorDictBase | None = None,
         num_samples: int = 8,
-        q_agg: Literal["mean", "min"] = "mean",
+        q_agg: Literal["mean", "min"] | None = None,
+        verifier: Verifier | str | None = None,
         num_steps: int | None = None,
         action_key: NestedKey | None = None,
         num_steps_key: NestedKey = "num_steps",
@@ -351,7 +340,7 @@ class BestOfNActor(TensorDictModuleBase):
         self.return_all_values = return_all_values
         self._check_qvalue_keys()
         self.num_samples = num_samples
-        self.q_agg = q_agg
+        self.verifier = _verifier(verifier, q_agg)
         self.num_steps = num_steps
         self.in_keys = list(dict.fromkeys([*actor.in_keys, *self._state_keys]))
         self.out_keys = [self.action_key, chosen_action_value_key] + ([action_value_key] if return_all_values else [])
@@ -366,7 +355,8 @@ class BestOfNActor(TensorDictModuleBase):
         """
         kwargs.setdefault("num_steps_key", loss.tensor_keys.num_steps)
         kwargs.setdefault("state_action_value_key", loss.tensor_keys.state_action_value)
-        kwargs.setdefault("q_agg", loss.q_agg)
+        if not isinstance(kwargs.get("verifier"), Verifier):  # a text rule ranks with the loss's aggregation
+            kwargs.setdefault("q_agg", loss.q_agg)
         return cls(loss.actor_network, loss.qvalue_network, qvalue_params=loss.qvalue_network_params, **kwargs)
 
     def _check_qvalue_keys(self) -> None:
@@ -386,13 +376,22 @@ class BestOfNActor(TensorDictModuleBase):
         self._num_samples = value
 
     @property
+    def verifier(self) -> Verifier:
+        """The ranking rule (settable as a :class:`~torchrl_sorl.modules.verifier.Verifier` or its text form)."""
+        return self._verifier
+
+    @verifier.setter
+    def verifier(self, value: Verifier | str) -> None:
+        self._verifier = _verifier(value, self._verifier.q_agg if hasattr(self, "_verifier") else None)
+
+    @property
     def q_agg(self) -> str:
-        """Aggregation over ensemble members: ``"mean"`` or ``"min"``."""
-        return self._q_agg
+        """The verifier's aggregation over ensemble members: ``"mean"`` or ``"min"``."""
+        return self._verifier.q_agg
 
     @q_agg.setter
     def q_agg(self, value: str) -> None:
-        self._q_agg = validate_q_agg(value)
+        self._verifier = dataclasses.replace(self._verifier, q_agg=value)
 
     @property
     def num_steps(self) -> int:
@@ -403,18 +402,17 @@ class BestOfNActor(TensorDictModuleBase):
     def num_steps(self, value: int | None) -> None:
         self._num_steps = None if value is None else validate_num_steps(value)
 
-    def score(self, tensordict: TensorDictBase, candidates: torch.Tensor, num_steps: int) -> torch.Tensor:
-        """Aggregated Q of ``candidates`` ``[N, *B, A]`` at the states of ``tensordict``: ``[N, *B]``."""
+    def member_values(self, tensordict: TensorDictBase, candidates: torch.Tensor, num_steps: int) -> torch.Tensor:
+        """Each ensemble member's Q of ``candidates`` ``[N, *B, A]`` at the states of ``tensordict``: ``[E, N, *B]``."""
         batch = candidates.shape[:-1]
         states = {}
         for key in self._state_keys:
             value = tensordict.get(key)
             states[key] = value.expand(*batch, *value.shape[len(batch) - 1 :])
-        values = step_conditioned_values(
+        return step_conditioned_values(
             self.qvalue_network, self.qvalue_params, states, candidates, num_steps,
             action_key=self.action_key, num_steps_key=self.num_steps_key, value_key=self.state_action_value_key,
         )
-        return aggregate_members(values, self.q_agg)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, caller="BestOfNActor")
@@ -425,10 +423,21 @@ class BestOfNActor(TensorDictModuleBase):
         noise = self.actor.initial_noise(observation, self.num_samples)
         obs_n = observation.expand(self.num_samples, *observation.shape)
         candidates = self.actor.sample(obs_n, num_steps=num_steps, noise=noise)
-        values = self.score(tensordict, candidates, num_steps)
-        action, value = select_best(candidates, values)
+        action, value, values = self.verifier.choose(candidates, self.member_values(tensordict, candidates, num_steps))
         tensordict.set(self.action_key, action)
         tensordict.set(self.chosen_action_value_key, value)
         if self.return_all_values:
             tensordict.set(self.action_value_key, values.movedim(0, -1))
         return tensordict
+
+
+def _verifier(verifier: Verifier | str | None, q_agg: str | None) -> Verifier:
+    """``verifier`` as a :class:`Verifier` (text parsed with ``q_agg``); a Verifier with another ``q_agg`` than
+    the one given is refused rather than one of the two silently ignored."""
+    if verifier is None or isinstance(verifier, str):
+        return Verifier.parse(verifier or "argmax", q_agg or "mean")
+    if not isinstance(verifier, Verifier):
+        raise TypeError(f"verifier must be a Verifier or its text form, got {type(verifier).__name__}.")
+    if q_agg is not None and q_agg != verifier.q_agg:
+        raise ValueError(f"q_agg={q_agg!r} but the verifier aggregates by {verifier.q_agg!r}: give one of the two.")
+    return verifier

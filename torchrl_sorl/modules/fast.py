@@ -19,10 +19,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
-from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, euler_sample, select_best
-from torchrl_sorl.modules.ensemble import aggregate_members
+from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, euler_sample
 from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
+from torchrl_sorl.modules.verifier import Verifier
 
 __all__ = ["FastPolicy"]
 
@@ -50,7 +50,7 @@ class FastPolicy(TensorDictModuleBase):
 
     Args:
         policy: the actor to speed up (its network a ``ShortcutNet``; a best-of-N critic from
-            ``make_sorl_critic``). ``num_steps``, ``num_samples`` and ``q_agg`` are read from it at every call.
+            ``make_sorl_critic``). ``num_steps``, ``num_samples`` and ``verifier`` are read from it at every call.
 
     Keyword Args:
         compile: ``torch.compile`` the sampler (default True); ``False`` runs the plain-tensor sampler eagerly.
@@ -109,7 +109,7 @@ class FastPolicy(TensorDictModuleBase):
         return self.velocity.weights(self._actor_params), critic
 
     def plain_sample(self, actor_w: list, critic_w: list | None, observation: torch.Tensor, noise: torch.Tensor,
-                     num_steps: int, q_agg: str) -> tuple[torch.Tensor, ...]:
+                     num_steps: int, verifier: Verifier) -> tuple[torch.Tensor, ...]:
         """``ShortcutActor.sample`` (and best-of-N's scoring and argmax) on flattened plain tensors.
 
         ``noise`` is ``[*B, A]`` (``critic_w=None``: returns ``(action,)``) or ``[N, *B, A]`` (returns the chosen
@@ -124,8 +124,9 @@ class FastPolicy(TensorDictModuleBase):
         policy = self.policy
         inputs = {self.actor.in_keys[0]: obs, policy.action_key: action,
                   policy.num_steps_key: x.new_full((x.shape[0], 1), float(num_steps))}
-        values = aggregate_members(self.critic(critic_w, inputs), q_agg).reshape(shape)
-        chosen_action, chosen = select_best(action.reshape(noise.shape), values)
+        members = self.critic(critic_w, inputs)
+        chosen_action, chosen, values = verifier.choose(action.reshape(noise.shape),
+                                                        members.reshape(members.shape[0], *shape))
         return chosen_action, chosen, values.movedim(0, -1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -138,13 +139,13 @@ class FastPolicy(TensorDictModuleBase):
         actor_w = self._actor_cast(self.velocity.weights(self._actor_params))
         if self.critic is None:
             noise = self.actor.initial_noise(observation)
-            (action,) = self._sample(actor_w, None, observation, noise, self.actor.num_steps, "mean")
+            (action,) = self._sample(actor_w, None, observation, noise, self.actor.num_steps, Verifier())
             tensordict.set(self.out_keys[0], action)
             return tensordict
         policy = self.policy
         critic_w = self._critic_cast(self.critic.weights(self._critic_params))
         noise = self.actor.initial_noise(observation, policy.num_samples)
-        action, chosen, values = self._sample(actor_w, critic_w, observation, noise, policy.num_steps, policy.q_agg)
+        action, chosen, values = self._sample(actor_w, critic_w, observation, noise, policy.num_steps, policy.verifier)
         tensordict.set(policy.action_key, action)
         tensordict.set(policy.chosen_action_value_key, chosen)
         if policy.return_all_values:

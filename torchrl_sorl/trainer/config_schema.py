@@ -38,6 +38,7 @@ from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.evaluation import ogbench_env_id
 from torchrl_sorl.export import FORMATS
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
+from torchrl_sorl.modules.verifier import Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path, ogbench_task
 from torchrl_sorl.trainer.methods import method_name
@@ -68,6 +69,14 @@ def _is_int(value: Any) -> bool:
 
 def _is_number(value: Any) -> bool:
     return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+
+
+def _is_verifier(value: Any) -> bool:
+    try:
+        Verifier.parse(value)
+    except ValueError:
+        return False
+    return True
 
 
 def integer(minimum: int) -> Rule:
@@ -129,6 +138,7 @@ BOOLEAN = Rule("true or false", lambda v: isinstance(v, bool))
 STRING = Rule("a non-empty string", lambda v: isinstance(v, str) and bool(v))
 POSITIVE = integer(1)
 STEP_COUNTS = list_of(power_of_two())
+VERIFIER = Rule("'argmax', 'lcb:<beta>' or 'margin:<fraction>' (beta, fraction >= 0)", _is_verifier)
 STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
                             lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
 
@@ -227,6 +237,7 @@ class SweepSettings:
     num_steps: list[int] = setting([1, 2, 4, 8, 16], STEP_COUNTS, "the Euler step counts M")
     num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE), "the best-of-N sample counts N")
     num_episodes: int = setting(50, POSITIVE, "episodes per cell")
+    verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta> or margin:<fraction> (torchrl_sorl.modules.verifier)")
 
 
 @dataclass
@@ -529,6 +540,9 @@ def _fql_problems(cfg: Mapping[str, Any]) -> list[str]:
     """FQL acts in one step (M = 1 only) and has no compiled or fused update."""
     steps = {"eval.num_steps": cfg["eval"]["num_steps"], "eval.sweep.num_steps": cfg["eval"]["sweep"]["num_steps"]}
     problems = [p for p in (one_step_problem(key, value) for key, value in steps.items()) if p]
+    if cfg["eval"]["sweep"]["verifier"] != "argmax":
+        problems.append(f"eval.sweep.verifier={cfg['eval']['sweep']['verifier']!r}: loss=fql's best-of-N ranks by its "
+                        "critic's argmax; allowed: 'argmax'")
     fast = {f"compile.{k}": v for k, v in cfg["compile"].items() if k in ("enabled", "fused", "cudagraph") and v is True}
     if cfg["compile"].get("precision", "fp32") != "fp32":
         fast["compile.precision"] = cfg["compile"]["precision"]

@@ -90,9 +90,13 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
     loss = rebuild_loss(state["config"], env)
     if method_of(loss) == "fql":
-        problem = one_step_problem("sweep.num_steps", cfg["sweep"]["num_steps"])
-        if problem:
-            raise ConfigError(f"invalid evaluation config (1 problem(s)):\n  {problem} (the checkpoint is FQL's)")
+        problems = [p for p in [one_step_problem("sweep.num_steps", cfg["sweep"]["num_steps"])] if p]
+        if cfg["sweep"]["verifier"] != "argmax":
+            problems.append(f"sweep.verifier={cfg['sweep']['verifier']!r}: FQL's best-of-N ranks by its critic's "
+                            "argmax; allowed: 'argmax'")
+        if problems:
+            raise ConfigError(f"invalid evaluation config ({len(problems)} problem(s)):\n  "
+                              + "\n  ".join(f"{p} (the checkpoint is FQL's)" for p in problems))
     loss = load_trained_loss(path, state, env)
     loss.to(cfg["device"])
     with interrupts_kept():

@@ -191,11 +191,12 @@ def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> P
 def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
                   task: str) -> tuple[list[dict], dict[str, Path]]:
     """Steps x best-of-N sweep of the trained policy on ``task``; CSV, markdown table and plots in ``out_dir``."""
-    with policy_maker(loss) as make:  # a SORL actor's training step count is restored after the sweep
+    with policy_maker(loss, sweep["verifier"]) as make:  # a SORL actor's training step count is restored after
         rows = run_scaling_sweep(
             make, env,
             num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
-            num_episodes=int(sweep["num_episodes"]), seed=seed, extra=sweep_extra(loss),
+            num_episodes=int(sweep["num_episodes"]), seed=seed,
+            extra={**sweep_extra(loss), "verifier": sweep["verifier"]},
         )
     report = write_scaling_report(rows, out_dir, title=f"{method_of(loss).upper()} on {task}")
     return rows, report

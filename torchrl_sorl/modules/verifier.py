@@ -1,0 +1,116 @@
+"""Best-of-N's verifier: how the Q ensemble's member values pick one of N candidates (parallel test-time scaling).
+
+SORL (Espinosa-Dice et al., arXiv 2505.22866, Sec. 4.2) keeps the candidate whose ensemble-aggregated Q is
+highest: ``rule="argmax"`` with ``q_agg`` ``"mean"`` (their default) or ``"min"``; ``BestOfNActor`` does that by
+default. The other rules guard against a verifier that is exploited away from the data as N grows:
+
+- ``"lcb"``: rank by the lower confidence bound ``mean - beta * std`` over the members (population std), the
+  pessimism of ensemble offline RL (An et al., 2021, "Uncertainty-Based Offline RL with Diversified Q-Ensemble";
+  with 2 members ``beta = 1`` is the min). It replaces the aggregation, so it needs ``q_agg="mean"``.
+- ``"margin"``: keep candidate 0 (a plain sample of the policy, what N = 1 acts with) unless another candidate's
+  aggregated Q beats it by more than ``margin * |Q(candidate 0)|``: a candidate must win clearly to override the
+  policy's own sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+from torchrl_sorl.modules.ensemble import aggregate_members, validate_q_agg
+
+__all__ = ["Verifier", "select_best"]
+
+RULES = ("argmax", "lcb", "margin")
+
+
+def select_best(candidates: torch.Tensor, values: torch.Tensor,
+                index: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The highest-valued (or the ``index``-th, ``[*B]``) of N candidates per state: ``[N, *B, A]``, ``[N, *B]``
+    -> ``[*B, A]``, ``[*B, 1]``.
+
+    Examples:
+        >>> action, value = select_best(torch.tensor([[[0.0]], [[1.0]]]), torch.tensor([[2.0], [5.0]]))
+        >>> action, value
+        (tensor([[1.]]), tensor([[5.]]))
+    """
+    best = values.argmax(0) if index is None else index
+    gather = best.unsqueeze(0).unsqueeze(-1).expand(1, *candidates.shape[1:])
+    return candidates.gather(0, gather).squeeze(0), values.gather(0, best.unsqueeze(0)).squeeze(0).unsqueeze(-1)
+
+
+@dataclass(frozen=True)
+class Verifier:
+    """A best-of-N ranking rule (see the module docstring); ``Verifier()`` is the authors' (argmax of the mean).
+
+    Examples:
+        >>> values = torch.tensor([[[1.0], [3.0]], [[1.0], [-1.0]]])  # [E=2, N=2, B=1]: candidate 1 is contested
+        >>> Verifier().scores(values).squeeze(-1), Verifier("lcb", beta=1.0).scores(values).squeeze(-1)
+        (tensor([1., 1.]), tensor([ 1., -1.]))
+        >>> Verifier.parse("lcb:0.5")
+        Verifier(rule='lcb', q_agg='mean', beta=0.5, margin=0.0)
+    """
+
+    rule: Literal["argmax", "lcb", "margin"] = "argmax"
+    q_agg: Literal["mean", "min"] = "mean"
+    beta: float = 0.0  # lcb: how many member standard deviations below the mean
+    margin: float = 0.0  # margin: the relative gain a candidate needs over candidate 0
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ValueError(f"verifier rule must be one of {RULES}, got {self.rule!r}.")
+        validate_q_agg(self.q_agg)
+        for name in ("beta", "margin"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"verifier {name} must be a finite number >= 0, got {value!r}.")
+        if self.rule == "lcb" and self.q_agg != "mean":
+            raise ValueError("verifier rule 'lcb' ranks by mean - beta * std over the members: it needs q_agg='mean' "
+                             f"(q_agg={self.q_agg!r} would be ignored).")
+        if self.rule != "lcb" and self.beta:
+            raise ValueError(f"verifier beta={self.beta} is used by rule 'lcb' only (rule={self.rule!r}).")
+        if self.rule != "margin" and self.margin:
+            raise ValueError(f"verifier margin={self.margin} is used by rule 'margin' only (rule={self.rule!r}).")
+
+    @classmethod
+    def parse(cls, text: str, q_agg: str = "mean") -> Verifier:
+        """``"argmax"``, ``"lcb:<beta>"`` or ``"margin:<fraction>"`` (the config and CLI form)."""
+        rule, _, value = str(text).partition(":")
+        if rule == "argmax" and not value:
+            return cls("argmax", q_agg)
+        if rule in ("lcb", "margin") and value:
+            try:
+                number = float(value)
+            except ValueError:
+                number = None
+            if number is not None:
+                return cls(rule, "mean" if rule == "lcb" else q_agg, **{"lcb": {"beta": number},
+                                                                         "margin": {"margin": number}}[rule])
+        raise ValueError(f"verifier must be 'argmax', 'lcb:<beta>' or 'margin:<fraction>', got {text!r}.")
+
+    @property
+    def name(self) -> str:
+        """The :meth:`parse` form: ``"argmax"``, ``"lcb:0.5"``, ``"margin:0.05"``."""
+        return {"argmax": "argmax", "lcb": f"lcb:{self.beta:g}", "margin": f"margin:{self.margin:g}"}[self.rule]
+
+    def scores(self, member_values: torch.Tensor) -> torch.Tensor:
+        """Each candidate's score from the members' values: ``[E, N, *B]`` -> ``[N, *B]``."""
+        if self.rule == "lcb":
+            return member_values.mean(0) - self.beta * member_values.std(0, correction=0)
+        return aggregate_members(member_values, self.q_agg)
+
+    def choose(self, candidates: torch.Tensor, member_values: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The chosen action ``[*B, A]``, its score ``[*B, 1]`` and every candidate's score ``[N, *B]``, from
+        ``candidates`` ``[N, *B, A]`` and their member values ``[E, N, *B]``."""
+        scores = self.scores(member_values)
+        index = None
+        if self.rule == "margin":
+            own = scores[0]
+            index = torch.where(scores.amax(0) - own > self.margin * own.abs(), scores.argmax(0),
+                                torch.zeros_like(own, dtype=torch.long))
+        action, value = select_best(candidates, scores, index)
+        return action, value, scores
