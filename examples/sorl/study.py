@@ -68,8 +68,31 @@ AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/author
 COLLAPSE_STEPS, COLLAPSE_SAMPLES, WORKING, FAILING = (1, 2, 4), (4, 8, 16), 0.75, 0.25
 
 
-def _run(command: list[str], log: Path) -> None:
+def _claim(folder: Path) -> bool:
+    """Claim ``folder``'s job for this process (``.study-claim`` holds its pid); False when a live process holds it.
+
+    So several study processes, each over the same seed list, share the work instead of repeating it."""
+    claim = folder / ".study-claim"
+    try:
+        descriptor = os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        try:
+            holder = int(claim.read_text())
+            os.kill(holder, 0)
+            return holder == os.getpid()
+        except (OSError, ValueError):  # its process is gone (or the file is torn): a stale claim, taken over
+            claim.write_text(str(os.getpid()))
+            return True
+    with os.fdopen(descriptor, "w") as file:
+        file.write(str(os.getpid()))
+    return True
+
+
+def _run(command: list[str], log: Path, done: Path | None = None) -> None:
+    """Run one job (its output in ``log``), unless ``done`` exists or another study process has claimed it."""
     log.parent.mkdir(parents=True, exist_ok=True)
+    if (done is not None and done.is_file()) or not _claim(log.parent):
+        return
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with log.open("w") as file:
         subprocess.run(command, cwd=ROOT, env=env, stdout=file, stderr=subprocess.STDOUT, check=True)
@@ -81,9 +104,10 @@ def _read(path: Path, **extra) -> list[dict]:
                  "success_rate": float(row["success_rate"])} for row in csv.DictReader(file)]
 
 
-def _pool(jobs: list[tuple[list[str], Path]], workers: int) -> None:
+def _pool(jobs: list[tuple], workers: int) -> None:
+    """Run ``(command, log[, done])`` jobs, ``workers`` at a time (each checked and claimed as it starts)."""
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for future in [pool.submit(_run, command, log) for command, log in jobs]:
+        for future in [pool.submit(_run, *job) for job in jobs]:
             future.result()
 
 
@@ -120,7 +144,7 @@ def authors(args: argparse.Namespace) -> None:
                        f"--dataset-dir={dataset_dir}", f"--seed={seed}", f"--out={out.resolve()}",
                        f"--save-params={(args.runs / f'seed{seed}.npz').resolve()}",
                        "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
-            jobs.append((command, args.runs / f"seed{seed}.log"))
+            jobs.append((command, args.runs / f"seed{seed}" / "run.log", out))
     _pool(jobs, args.jobs)
 
 
@@ -138,7 +162,7 @@ def _train_variants(args: argparse.Namespace, variants: list[str]) -> list[dict]
                 command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true", "eval.interval=0",
                            "eval.final=false", "logger.progress=false", *grid, *VARIANTS[variant],
                            f"hydra.run.dir={run_dir.resolve()}"]
-                jobs.append((command, run_dir / "train.log"))
+                jobs.append((command, run_dir / "train.log", run_dir / "scaling" / "scaling.csv"))
     _pool(jobs, args.jobs)
     for variant in variants:
         for seed in args.seeds:
@@ -283,14 +307,14 @@ def verifier(args: argparse.Namespace) -> None:
                 overrides = [f"{k}={v}" for k, v in grid.items()] + [
                     f"sweep.num_samples=[{','.join(map(str, counts))}]", f"sweep.verifier={rule}"]
                 jobs.append(([sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}", *overrides,
-                              f"hydra.run.dir={out.resolve()}"], out / "evaluate.log"))
+                              f"hydra.run.dir={out.resolve()}"], out / "evaluate.log", out / "scaling.csv"))
         for seed, params in theirs.items():
             out = args.authors / "verifier" / f"seed{seed}" / rule.replace(":", "_")
             if like is not None and not (out / "scaling.csv").is_file() and not args.report_only:
                 jobs.append(([sys.executable, "scripts/transplant.py", "theirs-in-ours", f"--params={params}",
                               f"--like={like.resolve()}", f"--out={out.resolve()}", f"--seed={seed}",
                               f"--verifier={rule}", "--num-steps", *map(str, args.num_steps),
-                              "--num-samples", *map(str, counts)], out / "transplant.log"))
+                              "--num-samples", *map(str, counts)], out / "transplant.log", out / "scaling.csv"))
     _pool(jobs, args.jobs)
     folders = {(variant, seed): args.runs / variant / f"seed{seed}" / "verifier" for variant, seed in sources}
     folders |= {(f"{AUTHORS} (in ours)", seed): args.authors / "verifier" / f"seed{seed}" for seed in theirs}
@@ -351,7 +375,7 @@ def checkpoints(args: argparse.Namespace) -> None:
         elif not (out / "scaling.csv").is_file() and not args.report_only:
             command = [sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}",
                        *[g.replace("eval.sweep.", "sweep.").replace("eval.", "") for g in _grid(args.num_samples, ",".join(map(str, args.num_steps)))], f"hydra.run.dir={out.resolve()}"]
-            jobs.append((command, out / "evaluate.log"))
+            jobs.append((command, out / "evaluate.log", out / "scaling.csv"))
     _pool(jobs, args.jobs)
     for step in args.steps:
         path = args.run / f"eval_step{step}" / "scaling.csv"
