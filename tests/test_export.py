@@ -88,6 +88,13 @@ def test_each_format_gives_the_eager_actors_actions(policies, exported, fmt, cas
     assert (meta["action_low"], meta["action_high"]) == ([-2.0, 0.0], [1.0, 3.0])
     assert meta["torch_version"] == torch.__version__ and meta["q_agg"] == ("mean" if num_samples > 1 else None)
     assert meta["verifier"] == ("argmax" if num_samples > 1 else None)
+    if fmt == "onnx":  # the dynamic batch dimension is named as such in the file, for onnxruntime's users
+        import onnx
+
+        graph = onnx.load(str(exported[(fmt, case)])).graph
+        dims = {v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
+                for v in (*graph.input, *graph.output)}
+        assert dims["observation"] == ["batch", OBS] and dims["action"] == ["batch", ACT]
     for batch in (1, 7):  # the batch is dynamic: traced at 2
         obs = torch.randn(batch, OBS)
         want, noise = eager_and_noise(policies[case], num_steps, num_samples, obs)

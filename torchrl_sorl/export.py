@@ -247,6 +247,9 @@ def _write(format: str, program: torch.export.ExportedProgram, args: tuple, path
         onnx_program = torch.onnx.export(program, args, dynamo=True, input_names=list(_INPUTS[: len(args)]),
                                          output_names=[_OUTPUT], verbose=False)
         onnx_program.model.metadata_props[METADATA_KEY] = text
+        graph = onnx_program.model.graph
+        for value in (*graph.inputs, *graph.outputs):  # the traced symbol (s11, ...) named as what it is
+            value.shape = type(value.shape)([dim if isinstance(dim, int) else "batch" for dim in value.shape])
         onnx_program.save(str(path))
 
 
