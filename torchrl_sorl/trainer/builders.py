@@ -55,8 +55,8 @@ def build_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any]
 
 def dataset_path(task: Mapping[str, Any]) -> Path:
     """The task's ``.npz``: ``<dataset_dir>/<dataset>.npz``, or for a locally generated one
-    ``<dataset_dir>/<dataset>-<episodes>ep-<steps>steps-seed<seed>/<dataset>.npz`` (a change of generation
-    settings never reuses a stale file).
+    ``<dataset_dir>/<dataset>-<episodes>ep-<steps>steps-seed<seed>[-noise<noise>]/<dataset>.npz`` (a change of
+    generation settings never reuses a stale file).
 
     Examples:
         >>> dataset_path({"name": "cube-single-play-singletask-task2-v0", "dataset_dir": "/d"}).as_posix()
@@ -69,13 +69,15 @@ def dataset_path(task: Mapping[str, Any]) -> Path:
         return root / f"{dataset}.npz"
     episodes = generate.get("num_episodes") or "default"
     steps = generate.get("max_episode_steps") or "default"
-    return root / f"{dataset}-{episodes}ep-{steps}steps-seed{int(generate.get('seed', 0))}" / f"{dataset}.npz"
+    noise = "" if generate.get("noise") is None else f"-noise{float(generate['noise']):g}"
+    return root / f"{dataset}-{episodes}ep-{steps}steps-seed{int(generate.get('seed', 0))}{noise}" / f"{dataset}.npz"
 
 
 def ogbench_task(dataset: Mapping[str, Any]) -> dict[str, Any]:
     """``examples/sorl/train.py``'s ``task`` block (what :func:`load_task_dataset` reads) from the keys of the
     TorchRL-native ``replay_buffer=ogbench`` (``name``, ``dataset_dir``, ``download``, ``generate``,
-    ``generate_episodes``, ``generate_max_episode_steps``, ``generate_seed``, ``generate_workers``).
+    ``generate_episodes``, ``generate_max_episode_steps``, ``generate_seed``, ``generate_workers``,
+    ``generate_noise``).
 
     Examples:
         >>> ogbench_task({"name": "x", "dataset_dir": "/d", "generate": True})["generate"]["enabled"]
@@ -85,14 +87,15 @@ def ogbench_task(dataset: Mapping[str, Any]) -> dict[str, Any]:
         "name": dataset["name"], "dataset_dir": dataset["dataset_dir"], "download": dataset.get("download", False),
         "generate": {"enabled": dataset.get("generate", False), "num_episodes": dataset.get("generate_episodes"),
                      "max_episode_steps": dataset.get("generate_max_episode_steps"),
-                     "seed": dataset.get("generate_seed", 0), "num_workers": dataset.get("generate_workers", 1)},
+                     "seed": dataset.get("generate_seed", 0), "num_workers": dataset.get("generate_workers", 1),
+                     "noise": dataset.get("generate_noise")},
     }
 
 
 def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str, device=None) -> TensorDictReplayBuffer:
     """The task's transitions as a replay buffer; generates the dataset locally once if allowed and missing.
 
-    ``task.generate`` (``num_episodes``, ``max_episode_steps``, ``seed``, ``num_workers``) makes the dataset with
+    ``task.generate`` (``num_episodes``, ``max_episode_steps``, ``seed``, ``num_workers``, ``noise``) makes the dataset with
     OGBench's own oracles when the file is absent; ``task.download=true`` fetches the official file instead.
     """
     path = dataset_path(task)
@@ -112,6 +115,7 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
             max_episode_steps=generate.get("max_episode_steps"),
             seed=int(generate.get("seed", 0)),
             num_workers=int(generate.get("num_workers", 1)),
+            noise=generate.get("noise"),
         )
     return load_ogbench(
         task["name"], dataset_path=path, storage=storage, device=device, batch_size=batch_size,

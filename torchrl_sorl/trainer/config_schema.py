@@ -318,6 +318,7 @@ class GenerateSettings:
     max_episode_steps: int | None = setting(None, optional(nullable(POSITIVE)), "null: OGBench's default")
     seed: int = setting(0, optional(integer(0)), "the generator's seed")
     num_workers: int = setting(1, optional(POSITIVE), "generator processes")
+    noise: float | None = setting(None, optional(nullable(number(0))), "the oracles' action noise; null: OGBench's (0.5 pointmaze, 0.1 manipulation)")
 
 
 @dataclass
@@ -663,6 +664,7 @@ NATIVE = {
         "generate": TRAIN["task.generate.enabled"], "generate_episodes": TRAIN["task.generate.num_episodes"],
         "generate_max_episode_steps": TRAIN["task.generate.max_episode_steps"],
         "generate_seed": TRAIN["task.generate.seed"], "generate_workers": TRAIN["task.generate.num_workers"],
+        "generate_noise": TRAIN["task.generate.noise"],
     },
     _NATIVE + "make_ogbench_training_env": {"num_envs": TRAIN["eval.num_envs"]},
     "torch.optim.Adam": _ADAM,

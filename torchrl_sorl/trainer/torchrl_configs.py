@@ -145,6 +145,7 @@ class OGBenchDatasetConfig(ConfigBase):
     generate_max_episode_steps: int | None = None
     generate_seed: int = 0
     generate_workers: int = 1
+    generate_noise: float | None = None
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_ogbench_dataset"
 
     def __post_init__(self) -> None:
@@ -275,6 +276,7 @@ def make_ogbench_dataset(
     *, name: str, dataset_dir: str, split: str = "train", download: bool = False, storage: str = "memory",
     device: str | None = None, batch_size: int = 256, generate: bool = False, generate_episodes: int | None = None,
     generate_max_episode_steps: int | None = None, generate_seed: int = 0, generate_workers: int = 1,
+    generate_noise: float | None = None,
 ) -> ReplayBuffer | None:
     """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate`` and missing;
     ``split="val"``: its ``-val`` split, ``None`` when that file does not exist.
@@ -285,7 +287,7 @@ def make_ogbench_dataset(
     task = ogbench_task({
         "name": name, "dataset_dir": dataset_dir, "download": download, "generate": generate,
         "generate_episodes": generate_episodes, "generate_max_episode_steps": generate_max_episode_steps,
-        "generate_seed": generate_seed, "generate_workers": generate_workers,
+        "generate_seed": generate_seed, "generate_workers": generate_workers, "generate_noise": generate_noise,
     })
     if split not in ("train", "val"):
         raise ValueError(f"replay_buffer.split must be 'train' or 'val', got {split!r}.")
