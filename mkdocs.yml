@@ -90,9 +90,11 @@ nav:
       - results/index.md
       - Embedded default (M x N): results/default/scaling.md
       - "Matched-budget study: optimiser modes, BC, authors": results/fidelity/fidelity.md
+      - "Best-of-N collapse study: the plan": results/fidelity/collapse_plan.md
       - "SORL, FQL and BC at the default's budget": results/baselines/baselines.md
       - Success vs M along a long run: results/long_run/long_run.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md
+      - "Sequential scaling on a CPU: the search plan": results/sequential_scaling/plan.md
       - Benchmarks: results/benchmarks.md
   - API reference:
       - api/index.md

@@ -130,3 +130,14 @@ def test_verifier_report_picks_the_rule_on_tuning_seeds_and_judges_it_on_the_oth
     assert "Picked on the tuning seeds: `lcb:1`." in text
     assert "held out, `argmax`, reference seed 1: 1 cells below N = 1" in text
     assert "held out, `lcb:1`, reference seed 2: 0 cells below N = 1, mean N > 1 success 0.95" in text
+
+
+def test_sequential_screening_report_shows_each_settings_rise(tmp_path):
+    runs = tmp_path / "runs"
+    rates = {1: 0.2, 2: 0.3, 4: 0.5, 8: 0.4, 16: 0.1}  # a rise of 0.3 (M = 4 over M = 1)
+    _write_rows(runs / "cube-3x128" / "seed0" / "eval_step15000" / "scaling.csv",
+                [{"num_steps": m, "num_samples": n, "success_rate": v} for m, v in rates.items() for n in (1, 4)])
+    study.main(["sequential", "--runs", str(runs), "--out", str(tmp_path / "out"), "--report-only"])
+    text = (tmp_path / "out" / "sequential_scaling.md").read_text()
+    assert "| cube | 3x128 | 15000 | 0 | 0.20 / 0.30 / 0.50 / 0.40 / 0.10 | +0.30 |" in text
+    assert "task.generate.noise=0.1" in text  # the declared grid is written on the page

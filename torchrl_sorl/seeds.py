@@ -148,6 +148,8 @@ def write_seed_report(
         >>> sorted(write_seed_report(cells, tempfile.mkdtemp(), series_keys=["v"], prefix="t", title="t"))
         ['csv', 'markdown', 'plot']
     """
+    if not cells:
+        raise ValueError(f"no cells to report in {out_dir}: no finished run has rows yet")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"csv": write_cells_csv(cells, out / f"{prefix}.csv", [*series_keys, x_key]),

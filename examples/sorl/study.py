@@ -16,6 +16,9 @@
     # the rule is picked on --tune-seeds and judged on the other seeds (docs/results/verifier)
     python examples/sorl/study.py verifier --runs runs/collapse --authors runs/authors --out docs/results/verifier \
         --rules argmax lcb:0.5 lcb:1 lcb:2 margin:0.02 margin:0.05 margin:0.1 --tune-seeds 0 1 2 3 4
+    # issue 20's bounded search for sequential scaling (docs/results/sequential_scaling/plan.md): 3 tasks x 2 network
+    # sizes, one run each with checkpoints at both budgets, the M x N grid on each; screening seed 0
+    python examples/sorl/study.py sequential --runs runs/sequential --out docs/results/sequential_scaling --jobs 2
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -61,6 +64,20 @@ VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.y
     # the same with FQL's own optimiser settings (the FQL authors' lr 3e-4 and tau 0.005) at the same budget
     "fql_own_lr": ["loss=fql", "optim.lr=3e-4", "optim.tau=0.005"],
 }
+# issue 20's pre-declared search grid (docs/results/sequential_scaling/plan.md): tasks whose data OGBench's own
+# oracles generate here, two network sizes, two update budgets (two checkpoints of one run)
+SEQUENTIAL_TASKS = {
+    "cube": ["ogbench=cube-single-play", "task.generate.enabled=true", "task.generate.num_episodes=300",
+             "task.dataset_dir=data_cache/generated"],
+    "scene": ["ogbench=scene-play", "task.generate.enabled=true", "task.generate.num_episodes=300",
+              "task.dataset_dir=data_cache/generated"],
+    "pointmaze_noise0.1": ["task.generate.noise=0.1"],  # the embedded default's task, its oracle 5x less noisy
+}
+SEQUENTIAL_NETWORKS = {
+    "3x128": ["network=small"],
+    "4x256": ["network.actor_hidden=[256,256,256,256]", "network.critic_hidden=[256,256,256,256]"],
+}
+SEQUENTIAL_BUDGETS = (15_000, 40_000)
 FIDELITY = ("reference", "separate", "bc")  # SORL's optimiser modes and shortcut BC
 BASELINES = ("separate", "bc", "fql", "fql_own_lr")  # SORL (the embedded default), shortcut BC, FQL (two lr/tau)
 AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/authors_reference_run.py)
@@ -364,6 +381,64 @@ def verifier(args: argparse.Namespace) -> None:
     print(paths["markdown"].read_text())
 
 
+def rises(rows: list[dict]) -> float:
+    """How far N = 1 success at the better of M = 4 and M = 8 is above M = 1 (the screening's rise)."""
+    rate = {r["num_steps"]: r["success_rate"] for r in rows if r["num_samples"] == 1}
+    return max(rate.get(4, 0.0), rate.get(8, 0.0)) - rate.get(1, 0.0)
+
+
+def sequential(args: argparse.Namespace) -> None:
+    """Issue 20's screening: every (task, network) trained once to the larger budget with a checkpoint at each
+    budget, the M x N grid evaluated on both checkpoints (50 episodes per cell)."""
+    budget, steps = max(SEQUENTIAL_BUDGETS), ",".join(map(str, args.num_steps))
+    train_jobs, eval_jobs, rows = [], [], []
+    for seed in args.seeds:
+        for task, task_overrides in SEQUENTIAL_TASKS.items():
+            for net, net_overrides in SEQUENTIAL_NETWORKS.items():
+                run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
+                done = run_dir / "checkpoints" / f"checkpoint-{budget:012d}"
+                command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true", *task_overrides,
+                           *net_overrides, f"optim.gradient_steps={budget}", "checkpoint.interval=5000",
+                           f"checkpoint.keep_last={budget // 5000}", "eval.interval=0", "eval.final=false",
+                           "eval.sweep.enabled=false", "logger.progress=false", f"hydra.run.dir={run_dir.resolve()}"]
+                train_jobs.append((command, run_dir / "train.log", done / "manifest.json"))
+                for step in SEQUENTIAL_BUDGETS:
+                    out = run_dir / f"eval_step{step}"
+                    eval_jobs.append(([sys.executable, "examples/sorl/evaluate.py",
+                                       f"checkpoint={(run_dir / 'checkpoints' / f'checkpoint-{step:012d}').resolve()}",
+                                       *[g.replace("eval.sweep.", "sweep.").replace("eval.", "")
+                                         for g in _grid(args.num_samples, steps)],
+                                       f"hydra.run.dir={out.resolve()}"], out / "evaluate.log", out / "scaling.csv"))
+                    rows.append((task, net, seed, step, out / "scaling.csv"))
+    if not args.report_only:
+        _pool(train_jobs, args.jobs)
+        _pool(eval_jobs, args.jobs)
+    found = []
+    for task, net, seed, step, path in rows:
+        if path.is_file():
+            found += _read(path, task=task, network=net, seed=seed, step=step)
+        else:
+            print(f"missing: {path}")
+    cells = aggregate_seeds(found, ["task", "network", "step", "num_samples", "num_steps"])
+    lines = ["| task | network | updates | seed | N = 1 success at M = 1 / 2 / 4 / 8 / 16 | rise (M = 4 or 8 over M = 1) |",
+             "|---|---|---|---|---|---|"]
+    for task, net, seed, step, _ in rows:
+        run = [r for r in found if (r["task"], r["network"], r["seed"], r["step"]) == (task, net, seed, step)]
+        if run:
+            ones = {r["num_steps"]: r["success_rate"] for r in run if r["num_samples"] == 1}
+            lines.append(f"| {task} | {net} | {step} | {seed} | "
+                         f"{' / '.join(f'{ones[m]:.2f}' for m in sorted(ones))} | {rises(run):+.2f} |")
+    notes = "\n".join([
+        "Screening of the pre-declared grid ([plan](plan.md)): " + "; ".join(
+            f"`{t}`: {' '.join(o)}" for t, o in SEQUENTIAL_TASKS.items()) + "; networks " + "; ".join(
+            f"`{n}`: {' '.join(o)}" for n, o in SEQUENTIAL_NETWORKS.items()) + f"; budgets {SEQUENTIAL_BUDGETS} "
+        "updates (two checkpoints of one run), 50 episodes per cell, each task's own settings otherwise.",
+        f"Regenerate: `python examples/sorl/study.py sequential --runs {args.runs} --out {args.out}`.", "", *lines])
+    paths = write_seed_report(cells, args.out, series_keys=["task", "network", "step", "num_samples"],
+                              prefix="sequential_scaling", title="Does success rise with M? The screening", notes=notes)
+    print(paths["markdown"].read_text())
+
+
 def checkpoints(args: argparse.Namespace) -> None:
     jobs, rows = [], []
     saved = saved_steps(args.run / "checkpoints")
@@ -426,20 +501,25 @@ def main(argv: list[str] | None = None) -> None:
     ve.add_argument("--rules", nargs="+", default=["lcb:0.5", "lcb:1", "lcb:2", "margin:0.02", "margin:0.05",
                                                     "margin:0.1"], help="besides argmax, the authors'")
     ve.add_argument("--tune-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    sq = sub.add_parser("sequential", help="issue 20's screening: tasks x network sizes x budgets, the M x N grid")
+    sq.add_argument("--runs", type=Path, default=Path("runs/sequential"))
+    sq.add_argument("--out", type=Path, default=Path("docs/results/sequential_scaling"))
+    sq.add_argument("--seeds", type=int, nargs="+", default=[0])
     ck = sub.add_parser("checkpoints", help="the M x N grid on the checkpoints of one run")
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
-    for p in (fid, ba, ck, au, co, ve):
+    for p in (fid, ba, ck, au, co, ve, sq):
         p.add_argument("--jobs", type=int, default=1)
         p.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="Euler steps M")
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     co.set_defaults(num_steps=[1, 2, 4, 8])  # the collapse study's grid (collapse_plan.md)
     ve.set_defaults(num_steps=[1, 2, 4])  # the issue's "M <= 4"
+    sq.set_defaults(num_samples=[1, 4, 16])
     args = parser.parse_args(argv)
     studies = {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors,
-               "collapse": collapse, "verifier": verifier}
+               "collapse": collapse, "verifier": verifier, "sequential": sequential}
     studies[args.study](args)
 
 
