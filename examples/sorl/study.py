@@ -243,6 +243,36 @@ def _runs_of(args: argparse.Namespace) -> dict[str, dict[int, list[dict]]]:
     return runs
 
 
+def _cross_evaluation(args: argparse.Namespace, runs: dict[str, dict[int, list[dict]]]) -> list[str]:
+    """Training split from acting (scripts/transplant.py): each transplanted run's cells beside the same weights
+    acting in their own code. ``<cross>/authors<seed>_in_ours/scaling.csv``: the authors' trained agent through our
+    BestOfNActor; ``<cross>/<variant><seed>_in_theirs.csv``: our checkpoint through their ``sample_actions``."""
+    pairs = []  # (title, acting in its own code, acting in the other)
+    for path in sorted(args.cross.glob("authors*_in_ours/scaling.csv")):
+        seed = int(path.parent.name.removeprefix("authors").removesuffix("_in_ours"))
+        if seed in runs.get(AUTHORS, {}):
+            pairs.append((f"the authors' seed {seed}, acting in their code / in ours", runs[AUTHORS][seed], _read(path)))
+    for path in sorted(args.cross.glob("*_in_theirs.csv")):
+        stem = path.name.removesuffix("_in_theirs.csv")
+        variant = stem.rstrip("0123456789")
+        seed = int(stem[len(variant):])
+        if seed in runs.get(variant, {}):
+            pairs.append((f"our {variant} seed {seed}, acting in our code / in theirs", runs[variant][seed], _read(path)))
+    if not pairs:
+        return []
+    lines = ["", "Cross-evaluation: the same trained weights acting through each code (M rows, N columns; "
+             "own code / other code):"]
+    for title, own, other in pairs:
+        rate = [{(r["num_steps"], r["num_samples"]): r["success_rate"] for r in rows} for rows in (own, other)]
+        steps = sorted({m for m, _ in rate[1]})
+        samples = sorted({n for _, n in rate[1]})
+        lines += ["", f"{title}:", "", "| M | " + " | ".join(f"N={n}" for n in samples) + " |",
+                  "|---|" + "---|" * len(samples)]
+        lines += [f"| {m} | " + " | ".join(f"{rate[0].get((m, n), float('nan')):.2f} / {rate[1][m, n]:.2f}"
+                                          for n in samples) + " |" for m in steps]
+    return lines
+
+
 def collapse(args: argparse.Namespace) -> None:
     """How often does best-of-N collapse in each code? Counts, Fisher's exact test, per-cell intervals."""
     runs = _runs_of(args)
@@ -264,6 +294,7 @@ def collapse(args: argparse.Namespace) -> None:
         two, one = fisher_exact(counts[code], len(ours) - counts[code], counts[AUTHORS], len(theirs) - counts[AUTHORS])
         lines.append(f"| {code} | {counts[code]} / {len(ours)} | {counts[AUTHORS]} / {len(theirs)} | {two:.3f} | "
                      f"{one:.3f} |")
+    lines += _cross_evaluation(args, runs)
     rows = [{**row, "variant": code, "seed": seed} for code, by_seed in runs.items()
             for seed, seed_rows in by_seed.items() for row in seed_rows]
     cells = aggregate_seeds(rows, ["variant", "num_samples", "num_steps"])
@@ -271,7 +302,7 @@ def collapse(args: argparse.Namespace) -> None:
         f"{DEFAULT_SETTING}, 50 episodes per cell; ours: `{args.runs}` (" + _settings(args.variants) + "); "
         f"`{AUTHORS}`: the authors' JAX code on the same data and settings (`{args.authors}`).",
         f"Regenerate: `python examples/sorl/study.py collapse --runs {args.runs} --authors {args.authors} "
-        f"--out {args.out}` (the runs: collapse_plan.md).", "", *lines])
+        f"--cross {args.cross} --out {args.out}` (the runs: collapse_plan.md).", "", *lines])
     paths = write_seed_report(cells, args.out, series_keys=["variant", "num_samples"], prefix="collapse",
                               title="Best-of-N collapse: ours and the authors' code over 10 seeds", notes=notes)
     print(paths["markdown"].read_text())
@@ -493,6 +524,7 @@ def main(argv: list[str] | None = None) -> None:
     co.add_argument("--authors", type=Path, default=Path("runs/authors"))
     co.add_argument("--out", type=Path, default=Path("docs/results/fidelity"))
     co.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=["reference", "separate"])
+    co.add_argument("--cross", type=Path, default=Path("runs/cross"), help="scripts/transplant.py's evaluations")
     ve = sub.add_parser("verifier", help="best-of-N ranking rules on the collapse study's checkpoints")
     ve.add_argument("--runs", type=Path, default=Path("runs/collapse"))
     ve.add_argument("--authors", type=Path, default=Path("runs/authors"))
