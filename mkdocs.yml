@@ -91,6 +91,7 @@ nav:
       - Embedded default (M x N): results/default/scaling.md
       - "Matched-budget study: optimiser modes, BC, authors": results/fidelity/fidelity.md
       - "Best-of-N collapse study: the plan": results/fidelity/collapse_plan.md
+      - "Best-of-N collapse study: results so far": results/fidelity/collapse.md
       - "SORL, FQL and BC at the default's budget": results/baselines/baselines.md
       - Success vs M along a long run: results/long_run/long_run.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md

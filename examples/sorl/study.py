@@ -278,7 +278,10 @@ def collapse(args: argparse.Namespace) -> None:
     runs = _runs_of(args)
     theirs = runs.get(AUTHORS, {})
     counts = {code: sum(bool(collapse_cells(rows)) for rows in by_seed.values()) for code, by_seed in runs.items()}
-    lines = [f"Rule (declared in collapse_plan.md): a run collapses when some cell with M in {COLLAPSE_STEPS} and N "
+    planned = ", ".join(f"{code} {len(set(runs.get(code, {})) & set(args.seeds))} of {len(args.seeds)}"
+                        for code in (*args.variants, AUTHORS))
+    lines = [f"Finished runs of the planned seeds {args.seeds[0]}-{args.seeds[-1]}: {planned}.", "",
+             f"Rule (declared in collapse_plan.md): a run collapses when some cell with M in {COLLAPSE_STEPS} and N "
              f"in {COLLAPSE_SAMPLES} has success <= {FAILING} while its N = 1 success at that M is >= {WORKING}.", "",
              "| code | seeds | collapsed | collapsed runs (seed: M, N, success / N = 1) |", "|---|---|---|---|"]
     for code, by_seed in runs.items():
@@ -304,7 +307,7 @@ def collapse(args: argparse.Namespace) -> None:
         f"Regenerate: `python examples/sorl/study.py collapse --runs {args.runs} --authors {args.authors} "
         f"--cross {args.cross} --out {args.out}` (the runs: collapse_plan.md).", "", *lines])
     paths = write_seed_report(cells, args.out, series_keys=["variant", "num_samples"], prefix="collapse",
-                              title="Best-of-N collapse: ours and the authors' code over 10 seeds", notes=notes)
+                              title="Best-of-N collapse: ours and the authors' code", notes=notes)
     print(paths["markdown"].read_text())
 
 
@@ -524,6 +527,7 @@ def main(argv: list[str] | None = None) -> None:
     co.add_argument("--authors", type=Path, default=Path("runs/authors"))
     co.add_argument("--out", type=Path, default=Path("docs/results/fidelity"))
     co.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=["reference", "separate"])
+    co.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="the planned seeds")
     co.add_argument("--cross", type=Path, default=Path("runs/cross"), help="scripts/transplant.py's evaluations")
     ve = sub.add_parser("verifier", help="best-of-N ranking rules on the collapse study's checkpoints")
     ve.add_argument("--runs", type=Path, default=Path("runs/collapse"))
