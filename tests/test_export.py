@@ -256,7 +256,8 @@ def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
 
     def evaluate(checkpoint: Path, name: str) -> list[dict]:
         cfg = {"checkpoint": str(checkpoint), "seed": 0, "device": "cpu", "output_dir": str(tmp_path / name),
-               "num_envs": 1, "sweep": {"enabled": True, "num_steps": [2], "num_samples": [2], "num_episodes": 1}}
+               "num_envs": 1, "sweep": {"enabled": True, "num_steps": [2], "num_samples": [2], "num_episodes": 1,
+                                        "verifier": "argmax"}}
         rows, report = evaluate_checkpoint(cfg)
         assert report["markdown"].is_file()
         return rows

@@ -62,7 +62,7 @@ USER_ERRORS = (ConfigError, CheckpointError, CheckpointMismatchError)
 
 @contextlib.contextmanager
 def exit_on_user_error(reraise: bool = False) -> Iterator[None]:
-    """A config or checkpoint error (:data:`USER_ERRORS`) ends an entry script with ``error: <message>`` on stderr
+    """A config or checkpoint error (``USER_ERRORS``) ends an entry script with ``error: <message>`` on stderr
     and exit code 2: the message says what to change, a traceback would only hide it. ``reraise=True`` (one job of
     a Hydra multirun, whose launcher runs the others) logs it and raises it instead.
 
