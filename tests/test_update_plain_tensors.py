@@ -9,9 +9,11 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tests.helpers import ACTION_DIM, OBS_DIM, make_batch
 from tests.test_learning import STEPS, bimodal_dataset, make_loss, mode_stats
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+from torchrl_sorl.compiling import cpu_has_bf16_units
 from torchrl_sorl.trainer import SORLUpdater
 
 LR, TAU = 1e-3, 0.1
+BF16_EMULATED_IS_SLOW = pytest.mark.slow if not cpu_has_bf16_units() else pytest.mark.usefixtures()
 
 
 def make_updater(optimizer: str, detach_next_action: bool = True, q_agg: str = "mean", fused: bool = False,
@@ -95,8 +97,11 @@ def test_bf16_update_runs_and_stays_close_to_fp32(optimizer):
         torch.testing.assert_close(bf16.loss.state_dict()[key], value, atol=5e-3, rtol=0.05, msg=key)
 
 
+@BF16_EMULATED_IS_SLOW
 def test_bf16_fused_update_learns():
-    """test_learning's behaviour-cloning check, trained by the whole fused bf16 update (critic included)."""
+    """test_learning's behaviour-cloning check, trained by the whole fused bf16 update (critic included). On a CPU
+    without bf16 units bf16 is emulated (the same rounding, about 5x slower: 80 s of the suite), so there it runs
+    with ``-m slow`` only; test_bf16_update_runs_and_stays_close_to_fp32 above still runs everywhere."""
     torch.manual_seed(0)
     loss = make_loss(q_loss_coef=0.0)
     loss.make_value_estimator(gamma=0.99)

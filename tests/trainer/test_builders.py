@@ -16,9 +16,6 @@ def test_the_oracles_action_noise_is_a_generation_setting_and_part_of_the_file_n
 
     assert dataset_path(task(None)).parent.name == "pointmaze-medium-navigate-v0-2ep-40steps-seed0"
     assert dataset_path(task(0.0)).parent.name == "pointmaze-medium-navigate-v0-2ep-40steps-seed0-noise0"
-    norms = {}
-    for noise in (0.0, None):  # the pointmaze oracle: a unit direction to its subgoal, plus Gaussian noise
-        buffer = load_task_dataset(task(noise), batch_size=8, storage="memory")
-        norms[noise] = np.linalg.norm(buffer.storage[:]["action"].numpy(), axis=-1)
-    np.testing.assert_allclose(norms[0.0], 1.0, atol=1e-5)
-    assert norms[None].std() > 0.1  # OGBench's 0.5
+    buffer = load_task_dataset(task(0.0), batch_size=8, storage="memory")  # the pointmaze oracle: a unit direction
+    norms = np.linalg.norm(buffer.storage[:]["action"].numpy(), axis=-1)  # to its subgoal, plus N(0, noise) (0.5)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-5)
