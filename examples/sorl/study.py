@@ -54,6 +54,21 @@ def _grid(num_samples: list[int], num_steps: str = "1,2,4,8,16") -> list[str]:
     samples = ",".join(map(str, num_samples))
     return [f"eval.sweep.num_steps=[{num_steps}]", f"eval.sweep.num_samples=[{samples}]",
             "eval.sweep.num_episodes=50", "eval.num_envs=50"]
+
+
+def _evaluate_job(checkpoint: Path, out: Path, num_samples: list[int], num_steps: list[int],
+                  *extra: str) -> tuple[list[str], Path, Path]:
+    """``examples/sorl/evaluate.py`` on ``checkpoint`` over :func:`_grid`'s sweep (its keys as evaluate.yaml names
+    them) into ``out``: a ``(command, log, done)`` job for :func:`_pool`."""
+    grid = [g.replace("eval.sweep.", "sweep.").replace("eval.", "")
+            for g in _grid(num_samples, ",".join(map(str, num_steps)))]
+    return ([sys.executable, "examples/sorl/evaluate.py", f"checkpoint={checkpoint.resolve()}", *grid, *extra,
+             f"hydra.run.dir={out.resolve()}"], out / "evaluate.log", out / "scaling.csv")
+
+
+def _rule_dir(rule: str) -> str:
+    """A ranking rule's folder name (``lcb:0.5`` -> ``lcb_0.5``: no ``:`` in paths)."""
+    return rule.replace(":", "_")
 VARIANTS = {  # the embedded default's setting otherwise (conf/ogbench/default.yaml)
     "reference": ["optim.optimizer_mode=reference", "loss.detach_next_action=false"],
     "separate": ["optim.optimizer_mode=separate", "loss.detach_next_action=true"],
@@ -341,8 +356,6 @@ def _harm(rows: list[dict]) -> tuple[int, float]:
 
 def verifier(args: argparse.Namespace) -> None:
     """Best-of-N's ranking rules on the same trained checkpoints: N = 1 once (no ranking), every rule at N > 1."""
-    grid = {"sweep.num_steps": f"[{','.join(map(str, args.num_steps))}]", "sweep.num_episodes": "50",
-            "num_envs": "50"}
     samples = [n for n in args.num_samples if n > 1]
     jobs, sources = [], {}
     for variant in args.variants:
@@ -353,14 +366,11 @@ def verifier(args: argparse.Namespace) -> None:
     for rule in ["argmax", *args.rules]:
         counts = [1, *samples] if rule == "argmax" else samples  # N = 1 does not rank: evaluated once, with argmax
         for (variant, seed), ckpt in sources.items():
-            out = args.runs / variant / f"seed{seed}" / "verifier" / rule.replace(":", "_")
+            out = args.runs / variant / f"seed{seed}" / "verifier" / _rule_dir(rule)
             if not (out / "scaling.csv").is_file() and not args.report_only:
-                overrides = [f"{k}={v}" for k, v in grid.items()] + [
-                    f"sweep.num_samples=[{','.join(map(str, counts))}]", f"sweep.verifier={rule}"]
-                jobs.append(([sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}", *overrides,
-                              f"hydra.run.dir={out.resolve()}"], out / "evaluate.log", out / "scaling.csv"))
+                jobs.append(_evaluate_job(ckpt, out, counts, args.num_steps, f"sweep.verifier={rule}"))
         for seed, params in theirs.items():
-            out = args.authors / "verifier" / f"seed{seed}" / rule.replace(":", "_")
+            out = args.authors / "verifier" / f"seed{seed}" / _rule_dir(rule)
             if like is not None and not (out / "scaling.csv").is_file() and not args.report_only:
                 jobs.append(([sys.executable, "scripts/transplant.py", "theirs-in-ours", f"--params={params}",
                               f"--like={like.resolve()}", f"--out={out.resolve()}", f"--seed={seed}",
@@ -377,7 +387,7 @@ def verifier(args: argparse.Namespace) -> None:
             continue
         ones = [r for r in _read(base) if r["num_samples"] == 1]
         for rule in ["argmax", *args.rules]:
-            path = folder / rule.replace(":", "_") / "scaling.csv"
+            path = folder / _rule_dir(rule) / "scaling.csv"
             if path.is_file():
                 rows += [{**r, "code": code, "seed": seed, "rule": rule, "held_out": seed not in args.tune_seeds}
                          for r in ones + [r for r in _read(path) if r["num_samples"] > 1]]
@@ -424,7 +434,7 @@ def rises(rows: list[dict]) -> float:
 def sequential(args: argparse.Namespace) -> None:
     """Issue 20's screening: every (task, network) trained once to the larger budget with a checkpoint at each
     budget, the M x N grid evaluated on both checkpoints (50 episodes per cell)."""
-    budget, steps = max(SEQUENTIAL_BUDGETS), ",".join(map(str, args.num_steps))
+    budget = max(SEQUENTIAL_BUDGETS)
     train_jobs, eval_jobs, rows = [], [], []
     for seed in args.seeds:
         for task, task_overrides in SEQUENTIAL_TASKS.items():
@@ -438,11 +448,8 @@ def sequential(args: argparse.Namespace) -> None:
                 train_jobs.append((command, run_dir / "train.log", done / "manifest.json"))
                 for step in SEQUENTIAL_BUDGETS:
                     out = run_dir / f"eval_step{step}"
-                    eval_jobs.append(([sys.executable, "examples/sorl/evaluate.py",
-                                       f"checkpoint={(run_dir / 'checkpoints' / f'checkpoint-{step:012d}').resolve()}",
-                                       *[g.replace("eval.sweep.", "sweep.").replace("eval.", "")
-                                         for g in _grid(args.num_samples, steps)],
-                                       f"hydra.run.dir={out.resolve()}"], out / "evaluate.log", out / "scaling.csv"))
+                    eval_jobs.append(_evaluate_job(run_dir / "checkpoints" / f"checkpoint-{step:012d}", out,
+                                                   args.num_samples, args.num_steps))
                     rows.append((task, net, seed, step, out / "scaling.csv"))
     if not args.report_only:
         _pool(train_jobs, args.jobs)
@@ -482,9 +489,7 @@ def checkpoints(args: argparse.Namespace) -> None:
         if ckpt is None:
             print(f"no checkpoint of step {step} in {args.run / 'checkpoints'} (it holds {sorted(saved)})")
         elif not (out / "scaling.csv").is_file() and not args.report_only:
-            command = [sys.executable, "examples/sorl/evaluate.py", f"checkpoint={ckpt.resolve()}",
-                       *[g.replace("eval.sweep.", "sweep.").replace("eval.", "") for g in _grid(args.num_samples, ",".join(map(str, args.num_steps)))], f"hydra.run.dir={out.resolve()}"]
-            jobs.append((command, out / "evaluate.log", out / "scaling.csv"))
+            jobs.append(_evaluate_job(ckpt, out, args.num_samples, args.num_steps))
     _pool(jobs, args.jobs)
     for step in args.steps:
         path = args.run / f"eval_step{step}" / "scaling.csv"

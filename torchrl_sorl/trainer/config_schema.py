@@ -46,7 +46,7 @@ from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
-           "default_of", "flatten", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
+           "default_of", "flatten", "fql_sweep_problems", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
            "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
 
@@ -537,13 +537,24 @@ def one_step_problem(key: str, value: Any) -> str | None:
     return f"{key}={value!r}: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]"
 
 
+def fql_sweep_problems(sweep: Mapping[str, Any], prefix: str) -> list[str]:
+    """What an M x N sweep (its keys under ``prefix``) asks of FQL that it cannot do: M other than 1, or a ranking
+    rule other than its critic's argmax.
+
+    >>> fql_sweep_problems({"num_steps": [1], "verifier": "lcb:1"}, "sweep.")
+    ["sweep.verifier='lcb:1': loss=fql's best-of-N ranks by its critic's argmax; allowed: 'argmax'"]
+    """
+    problems = [p for p in [one_step_problem(f"{prefix}num_steps", sweep["num_steps"])] if p]
+    if sweep["verifier"] != "argmax":
+        problems.append(f"{prefix}verifier={sweep['verifier']!r}: loss=fql's best-of-N ranks by its critic's argmax; "
+                        "allowed: 'argmax'")
+    return problems
+
+
 def _fql_problems(cfg: Mapping[str, Any]) -> list[str]:
     """FQL acts in one step (M = 1 only) and has no compiled or fused update."""
-    steps = {"eval.num_steps": cfg["eval"]["num_steps"], "eval.sweep.num_steps": cfg["eval"]["sweep"]["num_steps"]}
-    problems = [p for p in (one_step_problem(key, value) for key, value in steps.items()) if p]
-    if cfg["eval"]["sweep"]["verifier"] != "argmax":
-        problems.append(f"eval.sweep.verifier={cfg['eval']['sweep']['verifier']!r}: loss=fql's best-of-N ranks by its "
-                        "critic's argmax; allowed: 'argmax'")
+    problems = [p for p in [one_step_problem("eval.num_steps", cfg["eval"]["num_steps"])] if p]
+    problems += fql_sweep_problems(cfg["eval"]["sweep"], "eval.sweep.")
     fast = {f"compile.{k}": v for k, v in cfg["compile"].items() if k in ("enabled", "fused", "cudagraph") and v is True}
     if cfg["compile"].get("precision", "fp32") != "fp32":
         fast["compile.precision"] = cfg["compile"]["precision"]

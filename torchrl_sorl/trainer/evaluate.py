@@ -26,7 +26,7 @@ from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.config_schema import (
     ConfigError,
-    one_step_problem,
+    fql_sweep_problems,
     validate_evaluate_config,
 )
 from torchrl_sorl.trainer.loop import scaling_sweep
@@ -90,10 +90,7 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
     loss = rebuild_loss(state["config"], env)
     if method_of(loss) == "fql":
-        problems = [p for p in [one_step_problem("sweep.num_steps", cfg["sweep"]["num_steps"])] if p]
-        if cfg["sweep"]["verifier"] != "argmax":
-            problems.append(f"sweep.verifier={cfg['sweep']['verifier']!r}: FQL's best-of-N ranks by its critic's "
-                            "argmax; allowed: 'argmax'")
+        problems = fql_sweep_problems(cfg["sweep"], "sweep.")
         if problems:
             raise ConfigError(f"invalid evaluation config ({len(problems)} problem(s)):\n  "
                               + "\n  ".join(f"{p} (the checkpoint is FQL's)" for p in problems))
