@@ -36,31 +36,6 @@ NETWORKS = (
 )
 
 
-def flax_mlp_state(flat: Mapping[str, np.ndarray], prefix: str, mlp: nn.Sequential) -> dict[str, torch.Tensor]:
-    """``mlp``'s state dict names (``"<i>.weight"``, ...) -> the Flax MLP ``prefix``'s arrays (a leading ensemble
-    axis, where Flax has one, is kept: kernels are transposed on their last two axes).
-
-    Examples:
-        >>> mlp = nn.Sequential(nn.Linear(3, 4), nn.GELU(), nn.LayerNorm(4), nn.Linear(4, 1))
-        >>> flat = {"m/Dense_0/kernel": np.ones((3, 4)), "m/Dense_0/bias": np.zeros(4), "m/LayerNorm_0/scale":
-        ...         np.ones(4), "m/LayerNorm_0/bias": np.zeros(4), "m/Dense_1/kernel": np.ones((4, 1)),
-        ...         "m/Dense_1/bias": np.zeros(1)}
-        >>> {k: tuple(v.shape) for k, v in flax_mlp_state(flat, "m", mlp).items()}["3.weight"]
-        (1, 4)
-    """
-    state, dense, norm = {}, 0, 0
-    for index, layer in enumerate(mlp):
-        if isinstance(layer, nn.Linear):
-            state[f"{index}.weight"] = torch.from_numpy(np.asarray(flat[f"{prefix}/Dense_{dense}/kernel"])).transpose(-1, -2)
-            state[f"{index}.bias"] = torch.from_numpy(np.asarray(flat[f"{prefix}/Dense_{dense}/bias"]))
-            dense += 1
-        elif isinstance(layer, nn.LayerNorm):
-            state[f"{index}.weight"] = torch.from_numpy(np.asarray(flat[f"{prefix}/LayerNorm_{norm}/scale"]))
-            state[f"{index}.bias"] = torch.from_numpy(np.asarray(flat[f"{prefix}/LayerNorm_{norm}/bias"]))
-            norm += 1
-    return {name: value.float().contiguous() for name, value in state.items()}
-
-
 def _flax_names(mlp: nn.Sequential, prefix: str) -> dict[str, str]:
     """Our ``"<i>.weight"`` / ``"<i>.bias"`` -> the Flax path (kernels need a transpose)."""
     names, dense, norm = {}, 0, 0
@@ -73,6 +48,25 @@ def _flax_names(mlp: nn.Sequential, prefix: str) -> dict[str, str]:
                       f"{index}.bias": f"{prefix}/LayerNorm_{norm}/bias"}
             norm += 1
     return names
+
+
+def flax_mlp_state(flat: Mapping[str, np.ndarray], prefix: str, mlp: nn.Sequential) -> dict[str, torch.Tensor]:
+    """``mlp``'s state dict names (``"<i>.weight"``, ...) -> the Flax MLP ``prefix``'s arrays (a leading ensemble
+    axis, where Flax has one, is kept: kernels are transposed on their last two axes).
+
+    Examples:
+        >>> mlp = nn.Sequential(nn.Linear(3, 4), nn.GELU(), nn.LayerNorm(4), nn.Linear(4, 1))
+        >>> flat = {"m/Dense_0/kernel": np.ones((3, 4)), "m/Dense_0/bias": np.zeros(4), "m/LayerNorm_0/scale":
+        ...         np.ones(4), "m/LayerNorm_0/bias": np.zeros(4), "m/Dense_1/kernel": np.ones((4, 1)),
+        ...         "m/Dense_1/bias": np.zeros(1)}
+        >>> {k: tuple(v.shape) for k, v in flax_mlp_state(flat, "m", mlp).items()}["3.weight"]
+        (1, 4)
+    """
+    state = {}
+    for name, path in _flax_names(mlp, prefix).items():
+        value = torch.from_numpy(np.asarray(flat[path]))
+        state[name] = (value.transpose(-1, -2) if path.endswith("kernel") else value).float().contiguous()
+    return state
 
 
 def _module(loss: nn.Module, path: str) -> nn.Sequential:
