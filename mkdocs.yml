@@ -105,7 +105,7 @@ nav:
       - Data: api/data.md
       - Trainer: api/trainer.md
       - TorchRL trainer: api/algorithms.md
-      - Evaluation: api/evaluation.md
+      - Environments and evaluation: api/evaluation.md
       - Export: api/export.md
       - Scaling report: api/scaling.md
       - Sweep results: api/results.md

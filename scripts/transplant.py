@@ -100,7 +100,7 @@ def flax_from_loss(loss: nn.Module) -> dict[str, np.ndarray]:
 def _trained_loss(checkpoint: Path):
     """A checkpoint's loss, its config and the evaluation environment (the task it trained on)."""
     from torchrl_sorl.checkpoint import read_checkpoint, resolve_checkpoint
-    from torchrl_sorl.evaluation import make_ogbench_env
+    from torchrl_sorl.envs import make_ogbench_env
     from torchrl_sorl.trainer.evaluate import load_trained_loss, task_of
 
     path = resolve_checkpoint(checkpoint)

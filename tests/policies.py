@@ -8,6 +8,7 @@ from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import RandomPolicy
 
 
 class CubeOraclePolicy(TensorDictModuleBase):
@@ -54,3 +55,15 @@ class CountingPolicy(TensorDictModuleBase):
         self.states += batch.numel() if batch else 1
         tensordict.set("action", torch.zeros(*batch, self.action_dim))
         return tensordict
+
+
+class RecordingRandomPolicy(RandomPolicy):
+    """A random policy that keeps every observation it is called on."""
+
+    def __init__(self, action_spec):
+        super().__init__(action_spec)
+        self.seen: list[torch.Tensor] = []
+
+    def __call__(self, tensordict):
+        self.seen.append(tensordict["observation"].clone())
+        return super().__call__(tensordict)

@@ -1,55 +1,15 @@
 from __future__ import annotations
 
-import gymnasium
 import pytest
 import torch
 from PIL import Image
 from torchrl.envs.utils import RandomPolicy
 
-from tests.policies import CountingPolicy, CubeOraclePolicy
-from torchrl_sorl.evaluation import (
-    episode_limit,
-    evaluate_policy,
-    make_ogbench_env,
-    ogbench_env_id,
-    record_video,
-)
+from tests.policies import CountingPolicy, CubeOraclePolicy, RecordingRandomPolicy
+from torchrl_sorl.envs import episode_limit, make_ogbench_env
+from torchrl_sorl.evaluation import evaluate_policy, record_video
 
 CUBE = "cube-single-play-singletask-task2-v0"
-
-
-def test_env_ids_and_episode_limits():
-    assert ogbench_env_id(CUBE) == "cube-single-singletask-task2-v0"
-    assert ogbench_env_id("cube-single-singletask-task2-v0") == "cube-single-singletask-task2-v0"
-    assert ogbench_env_id("scene-play-singletask-v0") == "scene-singletask-v0"
-    with pytest.raises(ValueError, match="single-task"):
-        ogbench_env_id("cube-single-play-v1")
-    limits = {
-        "antmaze-large-navigate-singletask-task1-v0": 1000,
-        "antmaze-giant-navigate-singletask-task1-v0": 1000,
-        "humanoidmaze-medium-navigate-singletask-task1-v0": 2000,
-        "humanoidmaze-large-navigate-singletask-task1-v0": 2000,
-        "antsoccer-arena-navigate-singletask-task4-v0": 1000,
-        "cube-single-play-singletask-task2-v0": 200,
-        "cube-double-play-singletask-task2-v0": 500,
-        "scene-play-singletask-task2-v0": 750,
-        "puzzle-3x3-play-singletask-task4-v0": 500,
-        "pointmaze-medium-navigate-singletask-task1-v0": 1000,
-    }
-    for name, limit in limits.items():
-        assert episode_limit(name) == limit, name
-        assert gymnasium.spec(ogbench_env_id(name)).max_episode_steps == limit
-
-
-def test_env_specs_and_success_key():
-    env = make_ogbench_env(CUBE, seed=0)
-    td = env.reset()
-    assert td["observation"].dtype == torch.float32
-    assert td["success"].dtype == torch.bool and not td["success"].any()
-    rollout = env.rollout(3)
-    assert rollout["next", "observation"].dtype == torch.float32
-    assert rollout["next", "success"].shape == (3, 1)
-    env.close()
 
 
 def test_oracle_scores_high_random_near_zero():
@@ -92,18 +52,6 @@ def test_batched_env_quota_and_limits():
     env.close()
 
 
-class _RecordingRandomPolicy(RandomPolicy):
-    """A random policy that keeps every observation it is called on."""
-
-    def __init__(self, action_spec):
-        super().__init__(action_spec)
-        self.seen: list[torch.Tensor] = []
-
-    def __call__(self, tensordict):
-        self.seen.append(tensordict["observation"].clone())
-        return super().__call__(tensordict)
-
-
 @pytest.mark.parametrize("num_envs", [1, 2])
 def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng(num_envs):
     """The same seed gives the same episodes (start states included) whatever the env did before, and the
@@ -114,15 +62,15 @@ def test_seeded_evaluation_is_reproducible_and_keeps_caller_rng(num_envs):
     torch.manual_seed(123)
     expected_draw = torch.rand(3)
     torch.manual_seed(123)
-    first = _RecordingRandomPolicy(env.action_spec)
+    first = RecordingRandomPolicy(env.action_spec)
     evaluate_policy(first, env, num_episodes=num_envs, seed=7)
     assert torch.equal(torch.rand(3), expected_draw)
     env.rollout(37)  # the env moves on between evaluations, as between a run's periodic evaluations
-    second = _RecordingRandomPolicy(env.action_spec)
+    second = RecordingRandomPolicy(env.action_spec)
     evaluate_policy(second, env, num_episodes=num_envs, seed=7)
     assert len(first.seen) == len(second.seen) > 100
     assert all(torch.equal(a, b) for a, b in zip(first.seen, second.seen, strict=True))
-    other = _RecordingRandomPolicy(env.action_spec)
+    other = RecordingRandomPolicy(env.action_spec)
     evaluate_policy(other, env, num_episodes=num_envs, seed=8)
     assert not torch.equal(other.seen[0], first.seen[0])
     env.close()
@@ -159,27 +107,4 @@ def test_torchrl_actor_on_batched_env():
     assert out["num_episodes"] == 2
     assert out["episode_length_mean"] == episode_limit(CUBE)
     assert out["success_rate"] == 0.0
-    env.close()
-
-
-@pytest.mark.parametrize(
-    "name, obs_dim, action_dim",
-    [
-        ("antmaze-large-navigate-singletask-task1-v0", 29, 8),
-        ("antmaze-giant-navigate-singletask-task1-v0", 29, 8),
-        ("humanoidmaze-medium-navigate-singletask-task1-v0", 69, 21),
-        ("humanoidmaze-large-navigate-singletask-task1-v0", 69, 21),
-        ("antsoccer-arena-navigate-singletask-task4-v0", 42, 8),
-        ("cube-double-play-singletask-task2-v0", 37, 5),
-        ("scene-play-singletask-task2-v0", 40, 5),
-        ("pointmaze-medium-navigate-singletask-task1-v0", 2, 2),
-    ],
-)
-def test_every_paper_environment_builds(name, obs_dim, action_dim):
-    env = make_ogbench_env(name, seed=0)
-    rollout = env.rollout(2)
-    assert rollout["next", "observation"].shape == (2, obs_dim)
-    assert rollout["next", "observation"].dtype == torch.float32
-    assert rollout["action"].shape == (2, action_dim)
-    assert rollout["next", "success"].dtype == torch.bool
     env.close()

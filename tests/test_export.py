@@ -271,7 +271,7 @@ def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
     # seeded 50-step rollout, checkpoint's acting policy against the file's, say more
     from torchrl_sorl.acting import acting_policy
     from torchrl_sorl.checkpoint import read_checkpoint, resolve_checkpoint
-    from torchrl_sorl.evaluation import make_ogbench_env
+    from torchrl_sorl.envs import make_ogbench_env
     from torchrl_sorl.trainer.evaluate import load_trained_loss
 
     path = resolve_checkpoint(run / "checkpoints")

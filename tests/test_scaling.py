@@ -7,7 +7,7 @@ import pytest
 from torchrl.envs.utils import RandomPolicy
 
 from tests.policies import CubeOraclePolicy
-from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 
 

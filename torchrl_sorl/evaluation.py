@@ -1,4 +1,4 @@
-"""OGBench environments for TorchRL and success-rate evaluation of any TorchRL policy.
+"""Success-rate evaluation of any TorchRL policy on OGBench's envs (``torchrl_sorl.envs``), and videos.
 
 SORL (Espinosa-Dice et al., 2025, arXiv 2505.22866) reports OGBench's own metric: the fraction of episodes whose
 last step has ``info["success"]``, where an episode ends at success or at the environment's step limit.
@@ -7,154 +7,24 @@ last step has ``info["success"]``, where an episode ends at success or at the en
 from __future__ import annotations
 
 import contextlib
-import functools
 import logging
 import math
 import time
-import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Categorical, Composite
-from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, ParallelEnv, SerialEnv, TransformedEnv
-from torchrl.envs.gym_like import BaseInfoDictReader
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.record import PixelRenderTransform
 
-from torchrl_sorl.data.ogbench import ogbench_env_id
-
-__all__ = [
-    "OGBenchSuccessReader",
-    "episode_limit",
-    "evaluate_policy",
-    "make_ogbench_env",
-    "ogbench_env_id",
-    "record_video",
-]
+__all__ = ["evaluate_policy", "record_video"]
 
 logger = logging.getLogger(__name__)
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 """A TorchRL policy: usually a ``TensorDictModuleBase`` reading ``"observation"`` and writing ``"action"``."""
-
-# OGBench's manipulation envs build a new float32 ``Box`` from float64 bounds on every ``action_space`` access
-# (also inside ``reset``); gymnasium warns about the cast each time. The warning is harmless and silenced locally.
-_BOX_CAST_WARNING = r".*precision lowered by casting to float32"
-
-
-def episode_limit(name: str) -> int:
-    """The episode step limit OGBench registers for a task (dataset-style name or env id).
-
-    >>> episode_limit("cube-single-play-singletask-task2-v0")
-    200
-    """
-    import gymnasium
-
-    return int(gymnasium.spec(ogbench_env_id(name)).max_episode_steps)
-
-
-class OGBenchSuccessReader(BaseInfoDictReader):
-    """Writes ``info["success"]`` as a boolean ``"success"`` entry of shape ``[1]`` (False when absent, e.g. at reset).
-
-    >>> reader = OGBenchSuccessReader()
-    >>> from tensordict import TensorDict
-    >>> reader({"success": 1.0}, TensorDict())["success"]
-    tensor([True])
-    """
-
-    def __init__(self) -> None:
-        self._info_spec = Composite(success=Categorical(2, shape=(1,), dtype=torch.bool))
-
-    def __call__(self, info_dict: dict[str, Any], tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set("success", torch.tensor([bool(info_dict.get("success", False))]))
-        return tensordict
-
-    @property
-    def info_spec(self) -> Composite:
-        return self._info_spec
-
-
-def _quiet_box_cast(method: Callable[..., Any]) -> Callable[..., Any]:
-    @functools.wraps(method)
-    def quiet(*args: Any, **kwargs: Any) -> Any:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=_BOX_CAST_WARNING, category=UserWarning)
-            return method(*args, **kwargs)
-
-    return quiet
-
-
-def _seed_action_space_on_reset(gym_env: Any) -> Any:
-    """Make ``reset(seed=s)`` reproducible: OGBench's reset takes a few ``action_space.sample()`` steps to settle
-    the simulator, and gymnasium's ``reset(seed=)`` reseeds the env's ``np_random`` but not its action space, so
-    without this the same seed gave another start state on every evaluation."""
-    reset = gym_env.reset
-
-    @functools.wraps(reset)
-    def seeded_reset(*args: Any, seed: int | None = None, **kwargs: Any) -> Any:
-        if seed is not None:
-            gym_env.unwrapped.action_space.seed(seed)
-        return reset(*args, seed=seed, **kwargs)
-
-    gym_env.reset = seeded_reset
-    return gym_env
-
-
-def _make_single_env(env_id: str, device: torch.device | str | None, render: bool) -> EnvBase:
-    import gymnasium
-    import ogbench  # noqa: F401  (registers the environments)
-
-    make = _quiet_box_cast(gymnasium.make)
-    gym_env = _seed_action_space_on_reset(make(env_id))
-    gym_env.reset = _quiet_box_cast(gym_env.reset)
-    gym_env.step = _quiet_box_cast(gym_env.step)
-    env = _quiet_box_cast(GymWrapper)(gym_env, device=device)
-    env.set_info_dict_reader(OGBenchSuccessReader())
-    env = TransformedEnv(env, DoubleToFloat())
-    if render:
-        # OGBench envs render through ``env.render()`` and declare no ``render_modes``, so gym's pixel wrapper
-        # does not apply; TorchRL's render transform calls ``render()`` after every reset and step.
-        env.append_transform(PixelRenderTransform())
-    return env
-
-
-def make_ogbench_env(
-    name: str,
-    *,
-    num_envs: int = 1,
-    seed: int | None = None,
-    device: torch.device | str | None = None,
-    render: bool = False,
-    parallel: bool = False,
-) -> EnvBase:
-    """An OGBench single-task environment as a TorchRL env.
-
-    Float32 ``"observation"``, ``"action"`` in [-1, 1], ``"success"`` read from ``info`` and OGBench's own episode
-    limit (``truncated``); OGBench's single-task envs terminate at success. With ``num_envs > 1`` the copies run in
-    a :class:`~torchrl.envs.SerialEnv` (batch size ``[num_envs]``; one policy call serves every copy), or in a
-    :class:`~torchrl.envs.ParallelEnv` with ``parallel=True`` (worker processes; only worth it with spare cores).
-    ``render=True`` adds ``"pixels"`` (needs ``MUJOCO_GL=egl`` on a headless machine).
-
-    >>> env = make_ogbench_env("cube-single-play-singletask-task2-v0", seed=0)
-    >>> env.reset()["observation"].dtype
-    torch.float32
-    """
-    env_id = ogbench_env_id(name)
-    factory = functools.partial(_make_single_env, env_id, device, render)
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if num_envs == 1:
-        env = factory()
-    else:
-        batched_cls = ParallelEnv if parallel else SerialEnv
-        env = batched_cls(num_envs, factory, device=device)
-    if seed is not None:
-        env.set_seed(seed)
-    return env
 
 
 def _sync() -> None:
@@ -248,6 +118,7 @@ def evaluate_policy(
     policy's torch RNG is forked, so the evaluation is reproducible and leaves the caller's torch RNG untouched.
 
     >>> from torchrl.envs.utils import RandomPolicy
+    >>> from torchrl_sorl.envs import make_ogbench_env
     >>> env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0")
     >>> out = evaluate_policy(RandomPolicy(env.action_spec), env, num_episodes=1, seed=0)
     >>> out["num_episodes"]
@@ -288,6 +159,7 @@ def record_video(
     GIF through Pillow (a matplotlib dependency), so no video codec is needed. MuJoCo's CPU EGL rendering of the
     manipulation scenes is slow (about 0.5 s per frame on the 2-core test machine; mazes are much faster).
 
+    >>> from torchrl_sorl.envs import make_ogbench_env
     >>> env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", render=True)
     >>> from torchrl.envs.utils import RandomPolicy
     >>> import tempfile

@@ -47,7 +47,7 @@ def run_scaling_sweep(
     entries (e.g. ``{"max_k_backprop": 2}``) are copied into every row.
 
     >>> from torchrl.envs.utils import RandomPolicy
-    >>> from torchrl_sorl.evaluation import make_ogbench_env
+    >>> from torchrl_sorl.envs import make_ogbench_env
     >>> env = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0")
     >>> rows = run_scaling_sweep(lambda m, n: RandomPolicy(env.action_spec), env,
     ...                          num_steps=(1, 2), num_samples=(1,), num_episodes=1)

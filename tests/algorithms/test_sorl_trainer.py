@@ -359,7 +359,7 @@ def test_non_finite_loss_stops_before_a_checkpoint_is_written(tmp_path):
 
     from torchrl_sorl.algorithms import SORLEvaluationHook
     from torchrl_sorl.checkpoint import NonFiniteLossError
-    from torchrl_sorl.evaluation import make_ogbench_env
+    from torchrl_sorl.envs import make_ogbench_env
 
     data = _transitions()
     data["next", "reward"][:] = float("nan")

@@ -31,7 +31,7 @@ def test_every_task_config_composes_and_its_environment_is_created():
     import gymnasium
 
     from torchrl_sorl.data import OGBenchName
-    from torchrl_sorl.evaluation import make_ogbench_env, ogbench_env_id
+    from torchrl_sorl.envs import make_ogbench_env, ogbench_env_id
 
     assert len(TASKS) == 8 * 5 + 4 * 5 + 1
     families = {}

@@ -47,7 +47,7 @@ class SORLEvaluationHook(TrainerHookBase):
     phases of an offline-to-online trainer) and ``shutdown``.
 
     Examples:
-        >>> from torchrl_sorl.evaluation import make_ogbench_env
+        >>> from torchrl_sorl.envs import make_ogbench_env
         >>> hook = SORLEvaluationHook(make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0"),
         ...                           interval=1000, num_steps=(1, 8), num_episodes=5)
         >>> hook.num_steps

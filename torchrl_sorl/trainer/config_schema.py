@@ -35,7 +35,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
-from torchrl_sorl.evaluation import ogbench_env_id
+from torchrl_sorl.data.ogbench import ogbench_env_id
 from torchrl_sorl.export import FORMATS
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.verifier import Verifier

@@ -20,7 +20,7 @@ from torchrl_sorl.checkpoint import (
     resolve_checkpoint,
     verify_checkpoint,
 )
-from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import load_exported
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report

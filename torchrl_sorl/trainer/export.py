@@ -16,7 +16,7 @@ from torchrl.checkpoint import Checkpoint
 
 from torchrl_sorl.acting import acting_policy
 from torchrl_sorl.checkpoint import DIGEST_KEY, read_checkpoint, resolve_checkpoint
-from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import export_policy
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
 from torchrl_sorl.trainer.evaluate import load_trained_loss, rebuild_loss, task_of

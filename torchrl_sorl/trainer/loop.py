@@ -32,7 +32,8 @@ from torchrl_sorl.checkpoint import (
     dataset_fingerprint,
     parameter_shapes,
 )
-from torchrl_sorl.evaluation import make_ogbench_env, record_video
+from torchrl_sorl.envs import make_ogbench_env
+from torchrl_sorl.evaluation import record_video
 from torchrl_sorl.interrupts import interrupts_kept, stop_requested_by_signal
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import (

@@ -41,7 +41,7 @@ from torchrl_sorl.algorithms.hooks import (
 )
 from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
 from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flow
-from torchrl_sorl.evaluation import make_ogbench_env
+from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset, ogbench_task
