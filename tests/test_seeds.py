@@ -10,7 +10,13 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from torchrl_sorl.seeds import aggregate_seeds, fisher_exact, t_interval, write_seed_report
+from torchrl_sorl.seeds import (
+    aggregate_seeds,
+    fisher_exact,
+    t_interval,
+    wilson_interval,
+    write_seed_report,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "sorl"))
 import study  # noqa: E402
@@ -51,9 +57,9 @@ def test_seed_report_files(tmp_path):
 def _write_rows(path, rows):
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=["num_steps", "num_samples", "success_rate"])
+        writer = csv.DictWriter(file, fieldnames=["num_steps", "num_samples", "success_rate", "num_episodes"])
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows([{"num_episodes": 50, **row} for row in rows])
 
 
 def test_fidelity_report_only_reads_runs_and_names_missing_ones(tmp_path, capsys):
@@ -111,25 +117,48 @@ def test_collapse_report_counts_runs_by_the_declared_rule(tmp_path):
     assert f"| reference | 1 / 4 | 0 / 3 | {two:.3f} | {one:.3f} |" in text
 
 
+def test_wilson_interval_by_hand():
+    # 45 of 50: centre (0.9 + 1.96^2 / 100) / (1 + 1.96^2 / 50), half-width 1.96 / (1 + 1.96^2 / 50) * sqrt(...)
+    z = 1.96
+    centre = (0.9 + z * z / 100) / (1 + z * z / 50)
+    half = z / (1 + z * z / 50) * (0.9 * 0.1 / 50 + z * z / 10_000) ** 0.5
+    assert wilson_interval(0.9, 50) == pytest.approx((centre - half, centre + half))
+    assert wilson_interval(1.0, 50)[1] == 1.0 and wilson_interval(0.0, 50)[0] == 0.0
+    with pytest.raises(ValueError, match="n >= 1"):
+        wilson_interval(0.5, 0)
+
+
 def test_verifier_report_picks_the_rule_on_tuning_seeds_and_judges_it_on_the_others(tmp_path):
     runs = tmp_path / "runs"
 
     def write(seed: int, rule: str, rates: dict) -> None:
-        (runs / "reference" / f"seed{seed}" / "checkpoints").mkdir(parents=True, exist_ok=True)
+        finished = runs / "reference" / f"seed{seed}" / "scaling" / "scaling.csv"  # only finished runs count
+        _write_rows(finished, [{"num_steps": 1, "num_samples": 1, "success_rate": 0.0}])
         _write_rows(runs / "reference" / f"seed{seed}" / "verifier" / rule.replace(":", "_") / "scaling.csv",
                     [{"num_steps": m, "num_samples": n, "success_rate": v} for (m, n), v in rates.items()])
 
+    # N = 1 at 0.9 (Wilson 95% low 0.786 over 50 episodes) at M = 1, 0.6 (low 0.46) at M = 2
     for seed in (0, 1, 2):
-        write(seed, "argmax", {(1, 1): 0.9, (1, 4): 0.2 if seed < 2 else 0.9})  # argmax collapses in seeds 0, 1
-        write(seed, "lcb:1", {(1, 4): 0.95})
+        write(seed, "argmax", {(1, 1): 0.9, (2, 1): 0.6, (1, 4): 0.2 if seed < 2 else 0.8, (2, 4): 0.7})
+        write(seed, "lcb:1", {(1, 4): 0.8 if seed else 0.95, (2, 4): 0.5})  # 0.8 >= 0.786: not harmed
+    write(3, "argmax", {(1, 1): 0.9, (2, 1): 0.6})  # a run whose lcb:1 is missing: lcb:1 is not judged
+    (runs / "reference" / "seed4" / "verifier" / "argmax").mkdir(parents=True)  # unfinished: left out
     study.main(["verifier", "--runs", str(runs), "--authors", str(tmp_path / "none"), "--out", str(tmp_path / "out"),
-                "--variants", "reference", "--rules", "lcb:1", "--tune-seeds", "0", "--num-steps", "1",
+                "--variants", "reference", "--rules", "lcb:1", "--tune-seeds", "0", "--num-steps", "1", "2",
                 "--num-samples", "1", "4", "--report-only"])
     text = (tmp_path / "out" / "verifier.md").read_text()
-    assert "| argmax | 1 | 0.200 |" in text and "| lcb:1 | 0 | 0.950 |" in text
-    assert "Picked on the tuning seeds: `lcb:1`." in text
-    assert "held out, `argmax`, reference seed 1: 1 cells below N = 1" in text
-    assert "held out, `lcb:1`, reference seed 2: 0 cells below N = 1, mean N > 1 success 0.95" in text
+    assert "| `argmax` | 1 | 0.450 |" in text and "| `lcb:1` | 0 | 0.725 |" in text
+    assert "Picked on the tuning runs: `lcb:1`." in text
+    assert "held out: reference seed 1, reference seed 2, reference seed 3." in text
+    assert "| `argmax` | 1 / 0 / 0 | M=2 N=4: 0.70 vs 0.60 | no |" in text  # seed 3 has no N = 4 cell: 0 harmed
+    assert "`lcb:1` (picked)" not in text  # seed 3 lacks it: not judged until every held-out run has it
+
+    write(3, "lcb:1", {(1, 4): 0.9, (2, 4): 0.7})
+    study.main(["verifier", "--runs", str(runs), "--authors", str(tmp_path / "none"), "--out", str(tmp_path / "out"),
+                "--variants", "reference", "--rules", "lcb:1", "--tune-seeds", "0", "--num-steps", "1", "2",
+                "--num-samples", "1", "4", "--report-only"])
+    text = (tmp_path / "out" / "verifier.md").read_text()
+    assert "| `lcb:1` (picked) | 0 / 0 / 0 | M=2 N=4: 0.57 vs 0.60 | no |" in text  # (a) met, (b) not
 
 
 def test_sequential_screening_report_shows_each_settings_rise(tmp_path):

@@ -14,7 +14,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["aggregate_seeds", "fisher_exact", "plot_cells", "t_interval", "write_cells_csv", "write_seed_report"]
+__all__ = ["aggregate_seeds", "fisher_exact", "plot_cells", "t_interval", "wilson_interval", "write_cells_csv",
+           "write_seed_report"]
 
 # two-sided 95% quantiles of Student's t, by degrees of freedom (beyond 30 the normal 1.96 is within 4%)
 _T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -38,6 +39,21 @@ def t_interval(values: Sequence[float]) -> tuple[float, float]:
     df = len(values) - 1
     quantile = _T_975[df - 1] if df <= len(_T_975) else 1.96
     return mean, quantile * statistics.stdev(values) / math.sqrt(len(values))
+
+
+def wilson_interval(rate: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95% Wilson score interval ``(low, high)`` of a success rate over ``n`` episodes (Wilson, 1927): one
+    cell of one run, where the Student-t interval over seeds does not apply.
+
+    Examples:
+        >>> [round(x, 3) for x in wilson_interval(0.9, 50)]
+        [0.786, 0.957]
+    """
+    if n < 1 or not 0.0 <= rate <= 1.0:
+        raise ValueError(f"wilson_interval needs n >= 1 and a rate in [0, 1], got {rate}, {n}")
+    centre = (rate + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(rate * (1 - rate) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def fisher_exact(a: int, b: int, c: int, d: int) -> tuple[float, float]:

@@ -43,7 +43,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from torchrl_sorl.checkpoint import saved_steps
-from torchrl_sorl.seeds import aggregate_seeds, fisher_exact, write_seed_report
+from torchrl_sorl.seeds import aggregate_seeds, fisher_exact, wilson_interval, write_seed_report
 
 ROOT = Path(__file__).resolve().parents[2]
 NUM_SAMPLES = [1, 4, 8, 16]
@@ -346,21 +346,40 @@ def baselines(args: argparse.Namespace) -> None:
 
 
 def _harm(rows: list[dict]) -> tuple[int, float]:
-    """A rule's cost on one run: how many (M, N > 1) cells fall more than 0.1 below N = 1 at that M, and the mean
-    success of its N > 1 cells."""
-    base = {r["num_steps"]: r["success_rate"] for r in rows if r["num_samples"] == 1}
-    scaled = [r for r in rows if r["num_samples"] > 1 and r["num_steps"] in base]
-    below = sum(r["success_rate"] < base[r["num_steps"]] - 0.1 for r in scaled)
+    """A rule's cost on one run (verifier/plan.md): its harmed cells, (M, N > 1) cells whose success is below the
+    95% Wilson interval of the run's N = 1 success at that M, and the mean success of its N > 1 cells."""
+    low = {r["num_steps"]: wilson_interval(r["success_rate"], int(r["num_episodes"]))[0]
+           for r in rows if r["num_samples"] == 1}
+    scaled = [r for r in rows if r["num_samples"] > 1 and r["num_steps"] in low]
+    below = sum(r["success_rate"] < low[r["num_steps"]] for r in scaled)
     return below, sum(r["success_rate"] for r in scaled) / max(len(scaled), 1)
+
+
+def _judge(rows: list[dict], rule: str) -> tuple[list[int], list[str], bool]:
+    """The plan's judgement of ``rule`` on held-out ``rows``: harmed cells per run, and for each (M, N > 1) cell
+    whose mean N = 1 success is below 0.9, the rule's mean against it; True when no cell is harmed and every such
+    mean is above N = 1."""
+    runs = sorted({(r["code"], r["seed"]) for r in rows})
+    harmed = [_harm([r for r in rows if (r["code"], r["seed"]) == run and r["rule"] == rule])[0] for run in runs]
+
+    def mean(m: int, n: int) -> float:
+        values = [r["success_rate"] for r in rows if (r["num_steps"], r["num_samples"]) == (m, n)
+                  and r["rule"] == (rule if n > 1 else "argmax")]
+        return sum(values) / len(values)
+
+    weak = [(m, n) for m in sorted({r["num_steps"] for r in rows}) if mean(m, 1) < 0.9
+            for n in sorted({r["num_samples"] for r in rows if r["num_samples"] > 1})]
+    text = [f"M={m} N={n}: {mean(m, n):.2f} vs {mean(m, 1):.2f}" for m, n in weak]
+    return harmed, text, not any(harmed) and all(mean(m, n) > mean(m, 1) for m, n in weak)
 
 
 def verifier(args: argparse.Namespace) -> None:
     """Best-of-N's ranking rules on the same trained checkpoints: N = 1 once (no ranking), every rule at N > 1."""
     samples = [n for n in args.num_samples if n > 1]
     jobs, sources = [], {}
-    for variant in args.variants:
-        for path in sorted((args.runs / variant).glob("seed*/checkpoints")):
-            sources[variant, int(path.parent.name.removeprefix("seed"))] = path
+    for variant in args.variants:  # finished runs only: their latest checkpoint is the final one
+        for path in sorted((args.runs / variant).glob("seed*/scaling/scaling.csv")):
+            sources[variant, int(path.parent.parent.name.removeprefix("seed"))] = path.parent.parent / "checkpoints"
     like = next(iter(sources.values()), None)
     theirs = {int(p.stem.removeprefix("seed")): p for p in sorted(args.authors.glob("seed*.npz"))}
     for rule in ["argmax", *args.rules]:
@@ -368,15 +387,16 @@ def verifier(args: argparse.Namespace) -> None:
         for (variant, seed), ckpt in sources.items():
             out = args.runs / variant / f"seed{seed}" / "verifier" / _rule_dir(rule)
             if not (out / "scaling.csv").is_file() and not args.report_only:
-                jobs.append(_evaluate_job(ckpt, out, counts, args.num_steps, f"sweep.verifier={rule}"))
+                jobs.append((seed not in args.tune_seeds,
+                             _evaluate_job(ckpt, out, counts, args.num_steps, f"sweep.verifier={rule}")))
         for seed, params in theirs.items():
             out = args.authors / "verifier" / f"seed{seed}" / _rule_dir(rule)
             if like is not None and not (out / "scaling.csv").is_file() and not args.report_only:
-                jobs.append(([sys.executable, "scripts/transplant.py", "theirs-in-ours", f"--params={params}",
+                jobs.append((seed not in args.tune_seeds, ([sys.executable, "scripts/transplant.py", "theirs-in-ours", f"--params={params}",
                               f"--like={like.resolve()}", f"--out={out.resolve()}", f"--seed={seed}",
                               f"--verifier={rule}", "--num-steps", *map(str, args.num_steps),
-                              "--num-samples", *map(str, counts)], out / "transplant.log", out / "scaling.csv"))
-    _pool(jobs, args.jobs)
+                              "--num-samples", *map(str, counts)], out / "transplant.log", out / "scaling.csv")))
+    _pool([job for _, job in sorted(jobs, key=lambda held_job: held_job[0])], args.jobs)  # the tuning runs first
     folders = {(variant, seed): args.runs / variant / f"seed{seed}" / "verifier" for variant, seed in sources}
     folders |= {(f"{AUTHORS} (in ours)", seed): args.authors / "verifier" / f"seed{seed}" for seed in theirs}
     rows = []
@@ -393,26 +413,34 @@ def verifier(args: argparse.Namespace) -> None:
                          for r in ones + [r for r in _read(path) if r["num_samples"] > 1]]
             else:
                 print(f"missing: {path}")
-    tuned = {}
+    rules = ["argmax", *args.rules]
     tuning_runs = sorted({(r["code"], r["seed"]) for r in rows if not r["held_out"]})
-    for rule in ["argmax", *args.rules]:
+    tuned = {}
+    def covers(rule: str, runs: list[tuple]) -> bool:  # a rule is ranked or judged once every run has it
+        return bool(runs) and {(r["code"], r["seed"]) for r in rows if r["rule"] == rule} >= set(runs)
+
+    for rule in (r for r in rules if covers(r, tuning_runs)):
         per_run = [_harm([r for r in rows if (r["code"], r["seed"], r["rule"]) == (*run, rule)]) for run in tuning_runs]
-        if per_run:
-            tuned[rule] = (sum(b for b, _ in per_run), -sum(m for _, m in per_run) / len(per_run))
+        tuned[rule] = (sum(b for b, _ in per_run), -sum(m for _, m in per_run) / len(per_run))
     best = min(tuned, key=tuned.get) if tuned else None
-    lines = [f"Rules: {', '.join(['argmax', *args.rules])}; `argmax` is the authors' (the highest aggregated Q). "
-             f"Tuning seeds: {', '.join(map(str, args.tune_seeds))}; the rest are held out. A rule's cost on a "
-             "run: the number of (M, N > 1) cells more than 0.1 below that run's N = 1 at the same M; ties go to "
-             "the higher mean success at N > 1.", "", "| rule | cells below N = 1 (tuning runs) | mean success, N > 1 |",
-             "|---|---|---|", *(f"| {r} | {b} | {-m:.3f} |" for r, (b, m) in tuned.items()), "",
-             f"Picked on the tuning seeds: `{best}`.", ""]
-    held = [r for r in rows if r["held_out"] and r["rule"] in ("argmax", best)]
-    for rule in dict.fromkeys(["argmax", best]):
-        for code in sorted({r["code"] for r in held}):
-            for seed in sorted({r["seed"] for r in held if r["code"] == code}):
-                below, mean = _harm([r for r in held if (r["code"], r["seed"], r["rule"]) == (code, seed, rule)])
-                lines.append(f"- held out, `{rule}`, {code} seed {seed}: {below} cells below N = 1, "
-                             f"mean N > 1 success {mean:.2f}")
+    held = [r for r in rows if r["held_out"]]
+    held_runs = sorted({(r["code"], r["seed"]) for r in held})
+    lines = [f"Rules: {', '.join(rules)}; `argmax` is the authors' (the highest ensemble-mean Q). Tuning runs: "
+             + (", ".join(f"{c} seed {s}" for c, s in tuning_runs) or "none") + "; held out: "
+             + (", ".join(f"{c} seed {s}" for c, s in held_runs) or "none") + ". A harmed cell: an (M, N > 1) "
+             "success below the 95% Wilson interval of the same run's N = 1 success at that M ([plan](plan.md)).",
+             "", "| rule | harmed cells (tuning runs) | mean success, N > 1 (tuning runs) |", "|---|---|---|",
+             *(f"| `{r}` | {b} | {-m:.3f} |" for r, (b, m) in tuned.items()), "",
+             f"Picked on the tuning runs: `{best}`.", ""]
+    if held:
+        lines += ["Held-out judgement: (a) no harmed cell in any held-out run; (b) where the held-out mean at N = 1 "
+                  "is below 0.9, the rule's mean is above it.", "",
+                  "| rule | harmed cells per held-out run | (b) cells: rule mean vs N = 1 mean | meets (a) and (b) |",
+                  "|---|---|---|---|"]
+        for rule in (r for r in rules if covers(r, held_runs)):
+            harmed, weak, ok = _judge(held, rule)
+            lines.append(f"| `{rule}`{' (picked)' if rule == best else ''} | {' / '.join(map(str, harmed))} | "
+                         f"{'; '.join(weak) or 'none below 0.9'} | {'yes' if ok else 'no'} |")
     cells = aggregate_seeds([r for r in rows if r["held_out"]], ["rule", "code", "num_samples", "num_steps"])
     notes = "\n".join([f"{DEFAULT_SETTING}; each rule evaluated on the same trained checkpoints (ours: `{args.runs}`; "
                        f"the authors' through `scripts/transplant.py theirs-in-ours`), 50 episodes per cell.",
