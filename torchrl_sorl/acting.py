@@ -19,6 +19,7 @@ from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.baselines import fql_policy
+from torchrl_sorl.compiling import say_once
 from torchrl_sorl.evaluation import evaluate_policy
 from torchrl_sorl.modules import BestOfNActor, FastPolicy
 from torchrl_sorl.objectives import SORLLoss
@@ -26,7 +27,6 @@ from torchrl_sorl.objectives import SORLLoss
 __all__ = ["acting_policy", "as_list", "evaluate_steps", "make_policy", "policy_maker"]
 
 _log = logging.getLogger(__name__)
-_SAID_SLOW: set[int] = set()  # losses whose policies were said to act through the modules
 
 
 def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: str = "argmax") -> TensorDictModuleBase:
@@ -54,9 +54,8 @@ def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: st
     try:
         return FastPolicy(policy, compile=False)
     except (TypeError, ValueError) as error:
-        if id(loss) not in _SAID_SLOW:
-            _SAID_SLOW.add(id(loss))
-            _log.warning("acting through the TorchRL modules: no plain-tensor form (%s)", error)
+        say_once(_log, ("acting through the modules", id(loss)),
+                 "acting through the TorchRL modules: no plain-tensor form (%s)", error)
         return policy
 
 

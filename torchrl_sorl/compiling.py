@@ -10,13 +10,28 @@ they raise the limit when they compile.
 from __future__ import annotations
 
 import logging
+from collections.abc import Hashable
 
 import torch
 
-__all__ = ["allow_compiled_graphs", "cpu_has_bf16_units", "say_if_bf16_is_slow"]
+__all__ = ["allow_compiled_graphs", "cpu_has_bf16_units", "say_if_bf16_is_slow", "say_once"]
 
 _log = logging.getLogger(__name__)
-_SAID_BF16: set[str] = set()  # who was told that bf16 is slow on this CPU
+_SAID: set[Hashable] = set()  # the keys say_once has logged
+
+
+def say_once(log: logging.Logger, key: Hashable, message: str, *args: object) -> None:
+    """``log.warning(message, *args)`` the first time this process sees ``key``: a fast path's fallback or a slow
+    setting is said once, not at every call.
+
+    Examples:
+        >>> say_once(_log, ("example", 1), "said once")
+        >>> ("example", 1) in _SAID
+        True
+    """
+    if key not in _SAID:
+        _SAID.add(key)
+        log.warning(message, *args)
 
 
 def allow_compiled_graphs(count: int) -> None:
@@ -49,9 +64,8 @@ def say_if_bf16_is_slow(who: str, device: torch.device | str) -> None:
     Examples:
         >>> say_if_bf16_is_slow("FastPolicy", "cuda")  # says nothing off the CPU
     """
-    if torch.device(device).type != "cpu" or who in _SAID_BF16 or cpu_has_bf16_units():
+    if torch.device(device).type != "cpu" or cpu_has_bf16_units():
         return
-    _SAID_BF16.add(who)
-    _log.warning("%s: precision='bf16' on a CPU without bf16 units (no avx512_bf16 / AMX): it runs emulated, "
+    say_once(_log, ("bf16 is slow", who), "%s: precision='bf16' on a CPU without bf16 units (no avx512_bf16 / AMX): it runs emulated, "
                  "several times slower than fp32 (about 5x for the update in benchmarks/RESULTS.md); "
                  "precision='fp32' is faster here", who)

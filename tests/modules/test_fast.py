@@ -114,7 +114,7 @@ def test_bf16_on_a_cpu_without_bf16_units_says_once_that_it_is_slower(caplog, mo
 
     if compiling.cpu_has_bf16_units():
         pytest.skip("this CPU has bf16 units: nothing to say")
-    monkeypatch.setattr(compiling, "_SAID_BF16", set())  # other tests may have said it already
+    monkeypatch.setattr(compiling, "_SAID", set())  # other tests may have said it already
     for _ in range(2):
         FastPolicy(make_actor(), compile=False, precision="bf16")
         actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
