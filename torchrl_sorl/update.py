@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+from collections.abc import Callable
 from functools import partial
 from typing import Literal
 
@@ -30,8 +31,8 @@ from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.objectives.sorl import SORLNetworks, _next, summed_actor_terms
 
-__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "OptimizerStates", "SORLUpdater", "adam_options",
-           "batch_entries", "clip_global_norm_", "global_norm", "plain_tensor_networks"]
+__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "OptimizerStates", "SORLUpdater", "StateCopy", "adam_options",
+           "batch_entries", "clip_global_norm_", "global_norm", "plain_tensor_networks", "refuse_non_finite"]
 
 OPTIMIZER_MODES = ("reference", "separate")
 PRECISIONS = ("fp32", "bf16")
@@ -166,12 +167,21 @@ def batch_entries(loss: SORLLoss, batch: TensorDictBase) -> dict[NestedKey, torc
     return entries
 
 
-class _StateCopy:
+class StateCopy:
     """A copy of what an update writes (parameters, buffers, targets, optimiser states), to put back in place.
 
     ``save`` copies into buffers kept between updates (remade only when the optimisers' state tensors were
     replaced, e.g. by ``load_state_dict``); ``restore`` copies them back and drops the optimiser states that the
     update created.
+
+    Examples:
+        >>> weight = torch.zeros(2)
+        >>> copy = StateCopy([weight], [])
+        >>> copy.save()
+        >>> _ = weight.add_(1.0)
+        >>> copy.restore()
+        >>> weight
+        tensor([0., 0.])
     """
 
     def __init__(self, tensors: list[torch.Tensor], optimizers: list[torch.optim.Optimizer]) -> None:
@@ -345,7 +355,7 @@ class SORLUpdater(OptimizerStates):
             self._actor_forward = torch.compile(self._actor_forward, dynamic=False)
         self._graphs: dict[tuple[str, int, int], object] = {}
         self.check_finite = check_finite
-        self._saved = _StateCopy(self._sources + self._targets, list(self.optimizers.values()))
+        self._saved = StateCopy(self._sources + self._targets, list(self.optimizers.values()))
 
     def _adam(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, betas=betas, **self._adam_options)
@@ -518,23 +528,12 @@ class SORLUpdater(OptimizerStates):
         return int(state["step"]) // per_update if state else 0
 
     def _refuse_non_finite(self, batch: TensorDictBase, entries: dict, terms: dict[str, torch.Tensor]) -> None:
-        """One fused check (one host sync) of the batch's entries and the update's terms; on failure, the state
-        saved before the update is put back and :class:`NonFiniteUpdateError` raised."""
-        values = [*entries.values(), *terms.values()]
-        if bool(torch.stack([v.isfinite().all() for v in values]).all()):
-            return
-        self._saved.restore()
-        for zero in self._zeros.values():  # the joint clip scaled them in place (NaN * 0)
-            zero.zero_()
-        step = self.completed_updates + 1
-        rows = [_first_bad_row(key, value, batch.batch_size) for key, value in entries.items()
-                if not bool(value.isfinite().all())]
-        undone = ("; the update was undone: parameters, targets and optimiser states are as before it "
-                  "(SORLUpdater(check_finite=False) skips this check)")
-        if rows:
-            raise NonFiniteUpdateError(f"non-finite batch at step {step}: " + ", ".join(rows) + undone)
-        bad = [f"{key}={float(value):g}" for key, value in terms.items() if not bool(value.isfinite().all())]
-        raise NonFiniteUpdateError(f"non-finite loss at step {step}: " + ", ".join(bad) + undone)
+        def undo() -> None:
+            self._saved.restore()
+            for zero in self._zeros.values():  # the joint clip scaled them in place (NaN * 0)
+                zero.zero_()
+
+        refuse_non_finite(batch, entries, terms, undo, lambda: self.completed_updates, "SORLUpdater")
 
     def _graphed(self, update, critic_k: int, actor_k: int):
         """One ``CudaGraphModule`` per ``(mode, critic k, actor k)``, built on first use."""
@@ -550,6 +549,35 @@ class SORLUpdater(OptimizerStates):
     def _restorable(self, saved: dict) -> dict:
         # keep this updater's Adam implementation (fused or not) whatever saved it
         return {**saved, "param_groups": [{**group, **self._adam_options} for group in saved["param_groups"]]}
+
+
+def refuse_non_finite(batch: TensorDictBase, entries: dict[NestedKey, torch.Tensor], terms: dict[str, torch.Tensor],
+                      undo: Callable[[], None], completed: Callable[[], int], updater: str) -> None:
+    """The finite-update guard's check, one fused test (one host sync) of the batch's ``entries`` and the update's
+    ``terms`` (losses, gradient norms); on failure ``undo()`` puts the saved state back and
+    :class:`NonFiniteUpdateError` names the update (``completed()`` after the undo, plus one), the first bad row of
+    each bad key, or each bad term.
+
+    Examples:
+        >>> batch = TensorDict({"observation": torch.tensor([[0.0], [float("nan")]])}, batch_size=[2])
+        >>> refuse_non_finite(batch, {"observation": batch["observation"]}, {}, lambda: None, lambda: 0, "SORLUpdater")
+        Traceback (most recent call last):
+        ...
+        torchrl_sorl.update.NonFiniteUpdateError: non-finite batch at step 1: key 'observation' row 1 holds nan ...
+    """
+    values = [*entries.values(), *terms.values()]
+    if bool(torch.stack([v.isfinite().all() for v in values]).all()):
+        return
+    undo()
+    step = completed() + 1
+    rows = [_first_bad_row(key, value, batch.batch_size) for key, value in entries.items()
+            if not bool(value.isfinite().all())]
+    undone = ("; the update was undone: parameters, targets and optimiser states are as before it "
+              f"({updater}(check_finite=False) skips this check)")
+    if rows:
+        raise NonFiniteUpdateError(f"non-finite batch at step {step}: " + ", ".join(rows) + undone)
+    bad = [f"{key}={float(value):g}" for key, value in terms.items() if not bool(value.isfinite().all())]
+    raise NonFiniteUpdateError(f"non-finite loss at step {step}: " + ", ".join(bad) + undone)
 
 
 def _first_bad_row(key: NestedKey, value: torch.Tensor, batch_size: torch.Size) -> str:

@@ -147,3 +147,37 @@ def test_updater_refuses_the_other_mode_s_state():
     loss = _loss()
     with pytest.raises(ValueError, match="saved with the other optimizer mode"):
         FQLUpdater(loss, optimizer="separate").load_state_dict(FQLUpdater(_loss()).state_dict())
+
+
+@pytest.mark.parametrize("mode", ["reference", "separate"])
+@pytest.mark.parametrize("bad", ["batch", "reward_scale"])
+def test_a_non_finite_update_is_refused_and_changes_nothing(mode, bad):
+    """SORLUpdater's finite-update guard on FQL: a NaN row, or a finite batch whose losses overflow, is refused
+    by name and leaves the networks, the target and Adam's state as they were (one good update first, so Adam
+    has state to keep)."""
+    from torchrl_sorl.update import NonFiniteUpdateError
+
+    loss = _loss()
+    updater = FQLUpdater(loss, lr=1e-2, optimizer=mode)
+    updater.step(make_batch(n=7, seed=1))
+    before = {k: v.detach().clone() for k, v in loss.state_dict().items()}
+    adam = [{k: v.clone() if torch.is_tensor(v) else v for k, v in state.items()}
+            for opt in updater.optimizers.values() for state in opt.state.values()]
+    batch = make_batch(n=7, seed=2)
+    if bad == "batch":
+        batch["observation"][3, 1] = float("nan")
+        match = r"non-finite batch at step 2: key 'observation' row 3 holds nan"
+    else:
+        batch["next", "reward"] *= 1e38  # finite, but the TD error squared overflows
+        match = r"non-finite loss at step 2: critic/loss=inf"
+    with pytest.raises(NonFiniteUpdateError, match=match):
+        updater.step(batch)
+    for key, value in loss.state_dict().items():
+        assert torch.equal(value, before[key]), key
+    after = [state for opt in updater.optimizers.values() for state in opt.state.values()]
+    assert len(after) == len(adam)
+    for saved, state in zip(adam, after, strict=True):
+        assert all(torch.equal(saved[k], state[k]) for k in saved), "Adam state changed"
+    assert updater.completed_updates == 1
+    updater.step(make_batch(n=7, seed=3))  # and it goes on
+    assert updater.completed_updates == 2

@@ -23,8 +23,10 @@ from torchrl_sorl.modules.verifier import select_best
 from torchrl_sorl.update import (
     OPTIMIZER_MODES,
     OptimizerStates,
+    StateCopy,
     _trainable,
     clip_global_norm_,
+    refuse_non_finite,
 )
 
 __all__ = ["FQLBestOfN", "FQLUpdater", "fql_loss_terms", "fql_policy", "make_fql_actor", "make_fql_critic",
@@ -136,8 +138,10 @@ class FQLUpdater(OptimizerStates):
     - ``"separate"``: one Adam per network, each clipped on its own, the target averages towards the updated
       critic (TorchRL's ``SoftUpdate`` after the step). Without clipping the Adam steps are the same as above.
 
-    ``grad_clip_norm=None`` (the reference) does not clip. Same interface as
-    :class:`~torchrl_sorl.trainer.SORLUpdater`: ``step``, ``state_dict``, ``load_state_dict``.
+    ``grad_clip_norm=None`` (the reference) does not clip. ``check_finite=True`` (default) is
+    :class:`~torchrl_sorl.trainer.SORLUpdater`'s finite-update guard: an update whose batch, losses or gradient
+    norms are non-finite is undone (parameters, target and Adam states as before it) and refused with
+    ``NonFiniteUpdateError``. Same interface as ``SORLUpdater``: ``step``, ``state_dict``, ``load_state_dict``.
 
     Examples:
         >>> loss = make_fql_loss(3, 2, actor_hidden=(8,), critic_hidden=(8,))
@@ -155,6 +159,7 @@ class FQLUpdater(OptimizerStates):
         grad_clip_norm: float | None = None,
         tau: float = 0.005,
         optimizer: Literal["reference", "separate"] = "reference",
+        check_finite: bool = True,
     ) -> None:
         if optimizer not in OPTIMIZER_MODES:
             raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
@@ -172,9 +177,25 @@ class FQLUpdater(OptimizerStates):
         self.optimizers = {name: torch.optim.Adam(params, lr=lr, betas=betas) for name, params in groups.items()}
         self.groups = groups
         self.target_updater = SoftUpdate(loss, tau=tau)
+        self.check_finite = check_finite
+        targets = list(loss.target_qvalue_network_params.values(True, True))
+        self._saved = StateCopy([p for params in self.params.values() for p in params] + targets,
+                                 list(self.optimizers.values()))
+
+    @property
+    def completed_updates(self) -> int:
+        """Updates this updater's Adam state has taken (each optimiser steps once per update)."""
+        opt = next(iter(self.optimizers.values()))
+        state = opt.state.get(opt.param_groups[0]["params"][0])
+        return int(state["step"]) if state else 0
 
     def step(self, batch: TensorDictBase) -> TensorDict:
-        """One update on ``batch``; returns detached metrics (``flow/...``, ``actor/...``, ``critic/...``)."""
+        """One update on ``batch``; returns detached metrics (``flow/...``, ``actor/...``, ``critic/...``).
+
+        Raises ``NonFiniteUpdateError`` (state unchanged) on a non-finite batch, loss or gradient norm when
+        ``check_finite``."""
+        if self.check_finite:
+            self._saved.save()
         pre_critic = self.loss.qvalue_network_params.detach().clone() if self.mode == "reference" else None
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
@@ -191,6 +212,10 @@ class FQLUpdater(OptimizerStates):
             target = self.loss.target_qvalue_network_params
             keys = list(pre_critic.keys(True, True))
             torch._foreach_lerp_([target[k] for k in keys], [pre_critic[k] for k in keys], self.tau)
+        if self.check_finite:
+            entries = {key: batch.get(key) for key in self.loss.in_keys if batch.get(key).is_floating_point()}
+            refuse_non_finite(batch, entries, metrics, self._saved.restore, lambda: self.completed_updates,
+                              "FQLUpdater")
         return TensorDict(metrics, batch_size=[])
 
     def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
