@@ -325,12 +325,17 @@ class SORLTrainer(OfflineToOnlineTrainer):
         with interrupts_kept():
             return super().train()
 
-    def load_from_file(self, file: str | pathlib.Path, **kwargs: Any) -> SORLTrainer:
+    def load_from_file(self, file: str | pathlib.Path, *, check: Callable[[dict[str, Any]], None] | None = None,
+                       **kwargs: Any) -> SORLTrainer:
         """TorchRL's restore (``file``: a checkpoint or a checkpoint directory, its newest), after checking the
         checkpoint's content against the digest in its manifest (:func:`~torchrl_sorl.checkpoint.read_checkpoint`):
-        a truncated or edited checkpoint is refused before anything is restored."""
+        a truncated or edited checkpoint is refused before anything is restored. ``check`` sees the verified
+        components (by name) first and refuses by raising: resume checks the run's identity there, so the
+        checkpoint is read once for both checks and once by TorchRL's restore."""
         path = resolve_checkpoint(file)
-        read_checkpoint(path)
+        state = read_checkpoint(path)
+        if check is not None:
+            check(state)
         super().load_from_file(path, **kwargs)
         self._saved_step, self._good_norm = self.completed_steps, _parameter_norm(self.loss_module)
         return self

@@ -18,7 +18,7 @@ from typing import Any
 from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.algorithms import SORLTrainer
-from torchrl_sorl.checkpoint import read_checkpoint, saved_steps, verify_checkpoint
+from torchrl_sorl.checkpoint import CheckpointError, saved_steps, verify_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
 from torchrl_sorl.trainer.task_override import RENAMED
 
@@ -117,13 +117,20 @@ def resume_run(trainer: SORLTrainer, ckpt_dir: Path, cfg: Mapping[str, Any], ide
         log.warning("resume=true but no checkpoint in %s: starting from scratch", ckpt_dir)
         return []
     step, latest = max(steps.items())
-    state = read_checkpoint(latest, ["config", "run"])
-    verify_checkpoint(state["run"], identity, source=latest)
-    changes = config_changes(state["config"], cfg)
-    _check(changes, step, int(cfg["optim"]["gradient_steps"]), latest)
+    state: dict[str, Any] = {}
+
+    def check(stored: dict[str, Any]) -> None:  # before anything is restored
+        missing = sorted({"config", "run"} - set(stored))
+        if missing:
+            raise CheckpointError(f"{latest} has no component(s) {missing} (it holds {sorted(stored)})")
+        verify_checkpoint(stored["run"], identity, source=latest)
+        state.update(stored, changes=config_changes(stored["config"], cfg))
+        _check(state["changes"], step, int(cfg["optim"]["gradient_steps"]), latest)
+
     loss, updater = trainer.loss_module, trainer.updater
     settings = {key: value.clone() for key, value in _config_buffers(loss).items()}
-    trainer.load_from_file(latest)
+    trainer.load_from_file(latest, check=check)
+    changes = state["changes"]
     loss.load_state_dict(settings, strict=False)
     updater.load_state_dict(with_learning_rate(updater.state_dict(), float(cfg["optim"]["lr"])))
     for key, (old, new) in changes.items():
