@@ -15,7 +15,7 @@
     # best-of-N ranking rules on those trained checkpoints (ours, and the authors' through scripts/transplant.py):
     # the rule is picked on --tune-seeds and judged on the other seeds (docs/results/verifier)
     python examples/sorl/study.py verifier --runs runs/collapse --authors runs/authors --out docs/results/verifier \
-        --rules argmax lcb:0.5 lcb:1 lcb:2 margin:0.02 margin:0.05 margin:0.1 --tune-seeds 0 1 2 3 4
+        --rules lcb:0.5 lcb:1 lcb:2 margin:0.02 margin:0.05 margin:0.1 consensus:0.01 consensus:0.05 --tune-seeds 0 1 2 3 4
     # issue 20's bounded search for sequential scaling (docs/results/sequential_scaling/plan.md): 3 tasks x 2 network
     # sizes, one run each with checkpoints at both budgets, the M x N grid on each; screening seed 0
     python examples/sorl/study.py sequential --runs runs/sequential --out docs/results/sequential_scaling --jobs 2
@@ -568,7 +568,8 @@ def main(argv: list[str] | None = None) -> None:
     ve.add_argument("--out", type=Path, default=Path("docs/results/verifier"))
     ve.add_argument("--variants", nargs="+", choices=sorted(FIDELITY), default=["reference", "separate"])
     ve.add_argument("--rules", nargs="+", default=["lcb:0.5", "lcb:1", "lcb:2", "margin:0.02", "margin:0.05",
-                                                    "margin:0.1"], help="besides argmax, the authors'")
+                                                    "margin:0.1", "consensus:0.01", "consensus:0.05"],
+                    help="besides argmax, the authors' (docs/results/verifier/plan.md)")
     ve.add_argument("--tune-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     sq = sub.add_parser("sequential", help="issue 20's screening: tasks x network sizes x budgets, the M x N grid")
     sq.add_argument("--runs", type=Path, default=Path("runs/sequential"))

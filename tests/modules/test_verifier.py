@@ -38,18 +38,36 @@ def test_choices_by_hand():
     assert action.squeeze(-1).tolist() == [4.0, 1.0]
 
 
+def test_consensus_penalises_the_outlying_candidate_by_hand():
+    # state 0: actions 0, 1, 0.2 (mean distances to the others 0.6, 0.9, 0.5), Q -10, -9, -10 (|mean| 29/3);
+    # state 1: actions 0, 5, 0 (distances 2.5, 5, 2.5), Q -4 for all (|mean| 4)
+    candidates = torch.tensor([[[0.0], [0.0]], [[1.0], [5.0]], [[0.2], [0.0]]])
+    members = torch.tensor([[[-10.0, -4.0], [-9.0, -4.0], [-10.0, -4.0]]] * 2)
+    action, value, scores = Verifier("consensus", weight=0.05).choose(candidates, members)
+    per_unit = 0.05 * 29 / 3
+    expected = torch.tensor([[-10 - 0.6 * per_unit, -4.5], [-9 - 0.9 * per_unit, -5.0], [-10 - 0.5 * per_unit, -4.5]])
+    torch.testing.assert_close(scores, expected)
+    assert action.squeeze(-1).tolist() == [1.0, 0.0] and value.squeeze(-1).tolist() == pytest.approx(
+        [expected[1, 0].item(), -4.5])  # the higher Q still wins at state 0; the outlier loses at state 1
+    action, _, _ = Verifier("consensus", weight=1.0).choose(candidates, members)
+    assert action.squeeze(-1).tolist() == pytest.approx([0.2, 0.0])  # a large weight keeps the medoid
+    assert torch.equal(Verifier("consensus").choose(candidates, members)[0], Verifier().choose(candidates, members)[0])
+
+
 def test_the_text_form_round_trips_and_bad_rules_are_named():
-    for text in ("argmax", "lcb:0.5", "margin:0.05"):
+    for text in ("argmax", "lcb:0.5", "margin:0.05", "consensus:0.01"):
         assert Verifier.parse(text).name == text
     assert Verifier.parse("margin:0.1", q_agg="min").q_agg == "min"
     assert Verifier.parse("lcb:1", q_agg="min").q_agg == "mean"  # lcb replaces the aggregation
-    for bad in ("best", "lcb", "lcb:x", "argmax:1", "margin:-0.1", "lcb:nan"):
+    for bad in ("best", "lcb", "lcb:x", "argmax:1", "margin:-0.1", "lcb:nan", "consensus", "consensus:-1"):
         with pytest.raises(ValueError, match="verifier"):
             Verifier.parse(bad)
     with pytest.raises(ValueError, match="needs q_agg='mean'"):
         Verifier("lcb", q_agg="min", beta=1.0)
     with pytest.raises(ValueError, match="used by rule 'lcb' only"):
         Verifier("argmax", beta=1.0)
+    with pytest.raises(ValueError, match="used by rule 'consensus' only"):
+        Verifier("margin", margin=0.1, weight=1.0)
     with pytest.raises(ValueError, match="q_agg must be"):
         Verifier(q_agg="max")
 

@@ -10,6 +10,13 @@ default. The other rules guard against a verifier that is exploited away from th
 - ``"margin"``: keep candidate 0 (a plain sample of the policy, what N = 1 acts with) unless another candidate's
   aggregated Q beats it by more than ``margin * |Q(candidate 0)|``: a candidate must win clearly to override the
   policy's own sample.
+- ``"consensus"``: rank by ``Q - weight * |mean Q| * d``, where ``d`` is a candidate's mean distance to the other
+  candidates. The N samples of the shortcut model (a behaviour-cloned model of the data) stand in for the
+  policy's density: a candidate far from the others is an outlier of that model, where the critic is least
+  trustworthy. ``weight = 0`` is ``argmax``; a large weight keeps the medoid, the sample estimate of the mode
+  (the sample-consensus idea of Wang et al., 2023, "Self-Consistency Improves Chain of Thought Reasoning").
+  ``docs/results/verifier`` measured why: at the embedded default, the candidates' Q differ by about 1% of
+  |Q|, less than the two members differ, and argmax keeps the largest, most atypical actions.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from torchrl_sorl.modules.ensemble import aggregate_members, validate_q_agg
 
 __all__ = ["Verifier", "select_best"]
 
-RULES = ("argmax", "lcb", "margin")
+RULES = ("argmax", "lcb", "margin", "consensus")
 
 
 def select_best(candidates: torch.Tensor, values: torch.Tensor,
@@ -51,19 +58,20 @@ class Verifier:
         >>> Verifier().scores(values).squeeze(-1), Verifier("lcb", beta=1.0).scores(values).squeeze(-1)
         (tensor([1., 1.]), tensor([ 1., -1.]))
         >>> Verifier.parse("lcb:0.5")
-        Verifier(rule='lcb', q_agg='mean', beta=0.5, margin=0.0)
+        Verifier(rule='lcb', q_agg='mean', beta=0.5, margin=0.0, weight=0.0)
     """
 
-    rule: Literal["argmax", "lcb", "margin"] = "argmax"
+    rule: Literal["argmax", "lcb", "margin", "consensus"] = "argmax"
     q_agg: Literal["mean", "min"] = "mean"
     beta: float = 0.0  # lcb: how many member standard deviations below the mean
     margin: float = 0.0  # margin: the relative gain a candidate needs over candidate 0
+    weight: float = 0.0  # consensus: the penalty per unit of mean distance to the other candidates, times |mean Q|
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
             raise ValueError(f"verifier rule must be one of {RULES}, got {self.rule!r}.")
         validate_q_agg(self.q_agg)
-        for name in ("beta", "margin"):
+        for name in ("beta", "margin", "weight"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"verifier {name} must be a finite number >= 0, got {value!r}.")
@@ -74,27 +82,32 @@ class Verifier:
             raise ValueError(f"verifier beta={self.beta} is used by rule 'lcb' only (rule={self.rule!r}).")
         if self.rule != "margin" and self.margin:
             raise ValueError(f"verifier margin={self.margin} is used by rule 'margin' only (rule={self.rule!r}).")
+        if self.rule != "consensus" and self.weight:
+            raise ValueError(f"verifier weight={self.weight} is used by rule 'consensus' only (rule={self.rule!r}).")
 
     @classmethod
     def parse(cls, text: str, q_agg: str = "mean") -> Verifier:
-        """``"argmax"``, ``"lcb:<beta>"`` or ``"margin:<fraction>"`` (the config and CLI form)."""
+        """``"argmax"``, ``"lcb:<beta>"``, ``"margin:<fraction>"`` or ``"consensus:<weight>"`` (the config and CLI
+        form)."""
         rule, _, value = str(text).partition(":")
         if rule == "argmax" and not value:
             return cls("argmax", q_agg)
-        if rule in ("lcb", "margin") and value:
+        if rule in ("lcb", "margin", "consensus") and value:
             try:
                 number = float(value)
             except ValueError:
                 number = None
             if number is not None:
-                return cls(rule, "mean" if rule == "lcb" else q_agg, **{"lcb": {"beta": number},
-                                                                         "margin": {"margin": number}}[rule])
-        raise ValueError(f"verifier must be 'argmax', 'lcb:<beta>' or 'margin:<fraction>', got {text!r}.")
+                option = {"lcb": "beta", "margin": "margin", "consensus": "weight"}[rule]
+                return cls(rule, "mean" if rule == "lcb" else q_agg, **{option: number})
+        raise ValueError("verifier must be 'argmax', 'lcb:<beta>', 'margin:<fraction>' or 'consensus:<weight>', "
+                         f"got {text!r}.")
 
     @property
     def name(self) -> str:
-        """The :meth:`parse` form: ``"argmax"``, ``"lcb:0.5"``, ``"margin:0.05"``."""
-        return {"argmax": "argmax", "lcb": f"lcb:{self.beta:g}", "margin": f"margin:{self.margin:g}"}[self.rule]
+        """The :meth:`parse` form: ``"argmax"``, ``"lcb:0.5"``, ``"margin:0.05"``, ``"consensus:0.01"``."""
+        return {"argmax": "argmax", "lcb": f"lcb:{self.beta:g}", "margin": f"margin:{self.margin:g}",
+                "consensus": f"consensus:{self.weight:g}"}[self.rule]
 
     def scores(self, member_values: torch.Tensor) -> torch.Tensor:
         """Each candidate's score from the members' values: ``[E, N, *B]`` -> ``[N, *B]``."""
@@ -107,6 +120,10 @@ class Verifier:
         """The chosen action ``[*B, A]``, its score ``[*B, 1]`` and every candidate's score ``[N, *B]``, from
         ``candidates`` ``[N, *B, A]`` and their member values ``[E, N, *B]``."""
         scores = self.scores(member_values)
+        if self.rule == "consensus":  # [N, *B]: each candidate's mean distance to the others (itself at 0)
+            pairs = candidates.unsqueeze(1) - candidates.unsqueeze(0)  # [N, N, *B, A]: broadcast, exports everywhere
+            distance = torch.linalg.vector_norm(pairs, dim=-1).sum(1) / max(candidates.shape[0] - 1, 1)
+            scores = scores - self.weight * scores.mean(0).abs() * distance
         index = None
         if self.rule == "margin":
             own = scores[0]
