@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torchrl.checkpoint import Checkpoint
 
 from tests.trainer.configs import CONF, ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
 from torchrl_sorl.checkpoint import (
@@ -86,13 +87,19 @@ def _params(directory: Path) -> dict[str, torch.Tensor]:
     return read_checkpoint(directory, ["loss_module"])["loss_module"]
 
 
-def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path):
+def test_resume_reproduces_an_uninterrupted_run_exactly(data_dir, tmp_path, monkeypatch):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     # evaluations every 4 updates (at M = 2: one episode per M costs as much as the updates) must not move the RNG
     overrides = ["eval.interval=4", "eval.num_steps=[2]", "eval.sweep.enabled=false", "eval.final=false"]
     train(compose_cfg(tiny_overrides(data_dir, straight, steps=16) + overrides))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=8) + overrides))
+    reads = []  # our digest and identity checks read each component once (then TorchRL's restore reads it)
+    read_component = Checkpoint.read_component
+    monkeypatch.setattr(Checkpoint, "read_component", staticmethod(
+        lambda path, name, *args, **kwargs: reads.append(name) or read_component(path, name, *args, **kwargs)))
     train(compose_cfg(tiny_overrides(data_dir, resumed, steps=16) + overrides + ["resume=true"]))
+    monkeypatch.undo()
+    assert reads and len(reads) == len(set(reads)), reads
     a, b = _params(straight / "checkpoints"), _params(resumed / "checkpoints")
     assert max(saved_steps(straight / "checkpoints")) == max(saved_steps(resumed / "checkpoints")) == 16
     assert a.keys() == b.keys()
