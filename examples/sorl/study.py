@@ -43,7 +43,13 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from torchrl_sorl.checkpoint import saved_steps
-from torchrl_sorl.seeds import aggregate_seeds, fisher_exact, wilson_interval, write_seed_report
+from torchrl_sorl.seeds import (
+    aggregate_seeds,
+    fisher_exact,
+    wilson_interval,
+    write_cells_csv,
+    write_seed_report,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 NUM_SAMPLES = [1, 4, 8, 16]
@@ -441,15 +447,19 @@ def verifier(args: argparse.Namespace) -> None:
             harmed, weak, ok = _judge(held, rule)
             lines.append(f"| `{rule}`{' (picked)' if rule == best else ''} | {' / '.join(map(str, harmed))} | "
                          f"{'; '.join(weak) or 'none below 0.9'} | {'yes' if ok else 'no'} |")
-    cells = aggregate_seeds([r for r in rows if r["held_out"]], ["rule", "code", "num_samples", "num_steps"])
+    keys = ["rule", "code", "num_samples", "num_steps"]
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_cells_csv(aggregate_seeds(rows, [*keys, "held_out"]), args.out / "verifier_all.csv", [*keys, "held_out"])
+    cells = aggregate_seeds([r for r in held if r["rule"] in ("argmax", best)], keys)
     notes = "\n".join([f"{DEFAULT_SETTING}; each rule evaluated on the same trained checkpoints (ours: `{args.runs}`; "
                        f"the authors' through `scripts/transplant.py theirs-in-ours`), 50 episodes per cell.",
                        f"Regenerate: `python examples/sorl/study.py verifier --runs {args.runs} --authors "
                        f"{args.authors} --out {args.out} --rules {' '.join(args.rules)} --tune-seeds "
-                       f"{' '.join(map(str, args.tune_seeds))}`.", "", *lines,
-                       "", "The table below: the held-out seeds only."])
+                       f"{' '.join(map(str, args.tune_seeds))}`. Every rule's cells, tuning and held-out runs: "
+                       "`verifier_all.csv`.", "", *lines,
+                       "", f"The table below: the held-out runs, `argmax` and the picked `{best}`."])
     paths = write_seed_report(cells, args.out, series_keys=["rule", "code", "num_samples"], prefix="verifier",
-                              title="Best-of-N ranking rules on held-out seeds", notes=notes)
+                              title="Best-of-N ranking rules: tuned on our runs, judged on held-out runs", notes=notes)
     print(paths["markdown"].read_text())
 
 
