@@ -97,9 +97,8 @@ def _make_gym_env(env_id: str) -> Any:
     return gym_env
 
 
-def _make_single_env(env_id: str, device: torch.device | str | None, render: bool,
-                     gym_env: Any | None = None) -> EnvBase:
-    env = _quiet_box_cast(GymWrapper)(_make_gym_env(env_id) if gym_env is None else gym_env, device=device)
+def _make_single_env(env_id: str, device: torch.device | str | None, render: bool) -> EnvBase:
+    env = _quiet_box_cast(GymWrapper)(_make_gym_env(env_id), device=device)
     env.set_info_dict_reader(OGBenchSuccessReader())
     env = TransformedEnv(env, DoubleToFloat())
     if render:
@@ -130,12 +129,13 @@ class OGBenchVectorEnv(EnvBase):
         super().__init__(device="cpu" if device is None else device, batch_size=torch.Size([num_envs]))
         env_id = ogbench_env_id(name)
         self._envs = [_make_gym_env(env_id) for _ in range(num_envs)]
-        template = _make_single_env(env_id, device, render=False, gym_env=self._envs[0])  # its specs, expanded
+        template = _make_single_env(env_id, device, render=False)  # a copy of its own: its specs, expanded
         batch = self.batch_size
         self.full_observation_spec = template.full_observation_spec.expand(*batch, *template.batch_size).clone()
         self.full_action_spec = template.full_action_spec.expand(*batch).clone()
         self.full_reward_spec = template.full_reward_spec.expand(*batch).clone()
         self.full_done_spec = template.full_done_spec.expand(*batch).clone()
+        template.close()
         self._action_dtype = _quiet_box_cast(getattr)(self._envs[0], "action_space").dtype
         shape = self.full_observation_spec["observation"].shape
         self._observation = np.zeros(shape, dtype=self._envs[0].observation_space.dtype)  # the simulator's dtype
