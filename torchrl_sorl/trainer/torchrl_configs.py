@@ -311,7 +311,7 @@ def make_ogbench_training_env(
     if max_episode_steps is not None:
         transforms.append(StepCounter(max_steps=max_episode_steps))
     env = make_ogbench_env(name, num_envs=num_envs, seed=seed, device=device)
-    if not isinstance(env, TransformedEnv):  # a SerialEnv of copies
+    if not isinstance(env, TransformedEnv):  # an OGBenchVectorEnv (or ParallelEnv) of copies
         return TransformedEnv(env, Compose(*transforms))
     for transform in transforms:
         env.append_transform(transform)
