@@ -92,6 +92,9 @@ nav:
       - "Matched-budget study: optimiser modes, BC, authors": results/fidelity/fidelity.md
       - "Best-of-N collapse study: the plan": results/fidelity/collapse_plan.md
       - "Best-of-N collapse study: results so far": results/fidelity/collapse.md
+      - "Best-of-N ranking rules: the plan": results/verifier/plan.md
+      - "Best-of-N ranking rules: results": results/verifier/verifier.md
+      - "Why best-of-N collapses": results/verifier/why.md
       - "SORL, FQL and BC at the default's budget": results/baselines/baselines.md
       - Success vs M along a long run: results/long_run/long_run.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md
