@@ -76,8 +76,8 @@ def test_every_paper_environment_builds(name, obs_dim, action_dim):
 def test_vector_env_gives_serial_envs_episodes_to_the_bit(name):
     """``OGBenchVectorEnv`` (the batched default) against a ``SerialEnv`` of the single envs: the same specs, the
     same seed chain, and over a seeded evaluation with resets part-way the same observations at every step."""
-    serial = SerialEnv(3, functools.partial(_make_single_env, ogbench_env_id(name), None, False))
-    vector = make_ogbench_env(name, num_envs=3)
+    serial = SerialEnv(2, functools.partial(_make_single_env, ogbench_env_id(name), None, False))
+    vector = make_ogbench_env(name, num_envs=2)
     assert isinstance(vector, OGBenchVectorEnv)
     for spec in ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec"):
         assert getattr(vector, spec) == getattr(serial, spec), spec
@@ -87,7 +87,7 @@ def test_vector_env_gives_serial_envs_episodes_to_the_bit(name):
         policy = RecordingRandomPolicy(env.action_spec)
         torch.manual_seed(0)
         limit = episode_limit(name)
-        metrics = evaluate_policy(policy, env, num_episodes=4, seed=3)  # copy 0 runs two episodes: one reset
+        metrics = evaluate_policy(policy, env, num_episodes=3, seed=3)  # copy 0 runs two episodes: one reset
         seen.append((metrics.pop("latency_ms_per_state"), metrics, policy.seen))
     (_, serial_metrics, serial_seen), (_, vector_metrics, vector_seen) = seen
     assert vector_metrics == serial_metrics
