@@ -15,8 +15,8 @@ default. The other rules guard against a verifier that is exploited away from th
   policy's density: a candidate far from the others is an outlier of that model, where the critic is least
   trustworthy. ``weight = 0`` is ``argmax``; a large weight keeps the medoid, the sample estimate of the mode
   (the sample-consensus idea of Wang et al., 2023, "Self-Consistency Improves Chain of Thought Reasoning").
-  ``docs/results/verifier`` measured why: at the embedded default, the candidates' Q differ by about 1% of
-  |Q|, less than the two members differ, and argmax keeps the largest, most atypical actions.
+  Motivated by a diagnostic (the candidates' Q differ by about 1% of |Q|, and argmax keeps the largest
+  actions), it did not help when measured: ``docs/results/verifier`` (it harmed more cells than argmax).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from torchrl_sorl.modules.ensemble import aggregate_members, validate_q_agg
 __all__ = ["Verifier", "select_best"]
 
 RULES = ("argmax", "lcb", "margin", "consensus")
+OPTION = {"lcb": "beta", "margin": "margin", "consensus": "weight"}  # each rule's one number, by field name
 
 
 def select_best(candidates: torch.Tensor, values: torch.Tensor,
@@ -71,19 +72,17 @@ class Verifier:
         if self.rule not in RULES:
             raise ValueError(f"verifier rule must be one of {RULES}, got {self.rule!r}.")
         validate_q_agg(self.q_agg)
-        for name in ("beta", "margin", "weight"):
+        for name in OPTION.values():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"verifier {name} must be a finite number >= 0, got {value!r}.")
         if self.rule == "lcb" and self.q_agg != "mean":
             raise ValueError("verifier rule 'lcb' ranks by mean - beta * std over the members: it needs q_agg='mean' "
                              f"(q_agg={self.q_agg!r} would be ignored).")
-        if self.rule != "lcb" and self.beta:
-            raise ValueError(f"verifier beta={self.beta} is used by rule 'lcb' only (rule={self.rule!r}).")
-        if self.rule != "margin" and self.margin:
-            raise ValueError(f"verifier margin={self.margin} is used by rule 'margin' only (rule={self.rule!r}).")
-        if self.rule != "consensus" and self.weight:
-            raise ValueError(f"verifier weight={self.weight} is used by rule 'consensus' only (rule={self.rule!r}).")
+        for rule, name in OPTION.items():
+            if self.rule != rule and getattr(self, name):
+                raise ValueError(f"verifier {name}={getattr(self, name)} is used by rule {rule!r} only "
+                                 f"(rule={self.rule!r}).")
 
     @classmethod
     def parse(cls, text: str, q_agg: str = "mean") -> Verifier:
@@ -92,22 +91,20 @@ class Verifier:
         rule, _, value = str(text).partition(":")
         if rule == "argmax" and not value:
             return cls("argmax", q_agg)
-        if rule in ("lcb", "margin", "consensus") and value:
+        if rule in OPTION and value:
             try:
                 number = float(value)
             except ValueError:
                 number = None
             if number is not None:
-                option = {"lcb": "beta", "margin": "margin", "consensus": "weight"}[rule]
-                return cls(rule, "mean" if rule == "lcb" else q_agg, **{option: number})
+                return cls(rule, "mean" if rule == "lcb" else q_agg, **{OPTION[rule]: number})
         raise ValueError("verifier must be 'argmax', 'lcb:<beta>', 'margin:<fraction>' or 'consensus:<weight>', "
                          f"got {text!r}.")
 
     @property
     def name(self) -> str:
         """The :meth:`parse` form: ``"argmax"``, ``"lcb:0.5"``, ``"margin:0.05"``, ``"consensus:0.01"``."""
-        return {"argmax": "argmax", "lcb": f"lcb:{self.beta:g}", "margin": f"margin:{self.margin:g}",
-                "consensus": f"consensus:{self.weight:g}"}[self.rule]
+        return self.rule if self.rule == "argmax" else f"{self.rule}:{getattr(self, OPTION[self.rule]):g}"
 
     def scores(self, member_values: torch.Tensor) -> torch.Tensor:
         """Each candidate's score from the members' values: ``[E, N, *B]`` -> ``[N, *B]``."""
