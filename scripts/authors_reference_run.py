@@ -86,6 +86,18 @@ def _with_params(agent, path: Path):
     return agent.replace(network=agent.network.replace(params=params))
 
 
+def _settings(config, pairs: list[str]) -> dict:
+    """``KEY=VALUE`` pairs as config values of the type the key already has; an unknown key is refused."""
+    values = {}
+    for pair in pairs:
+        key, _, text = pair.partition("=")
+        if key not in config:
+            raise SystemExit(f"--set {pair}: their config has no {key!r} (it has {sorted(config)})")
+        kind = type(config[key])
+        values[key] = text.lower() == "true" if kind is bool else kind(text)
+    return values
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
@@ -96,6 +108,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--hidden", type=int, nargs=2, default=[128, 3], metavar=("WIDTH", "LAYERS"))
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--tau", type=float, default=0.02)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="one of their agents/sorl.py config values (after --hidden/--lr/--tau), cast to that "
+                             "value's type; examples/sorl/study.py's authors_settings maps one of our runs to these")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--num-samples", type=int, nargs="+", default=[1, 4, 8, 16])
@@ -117,6 +132,8 @@ def main(argv: list[str] | None = None) -> None:
     width, layers = args.hidden
     config.update(actor_layer_size=width, actor_num_layers=layers, value_layer_size=width,
                   value_num_layers=layers, lr=args.lr, tau=args.tau)
+    config.update(_settings(config, args.set))
+    print(f"their config: {dict(config)}", flush=True)
     import ogbench
 
     _, _, train_dataset, _ = make_env_and_datasets(args.env_name)

@@ -9,7 +9,9 @@ from pathlib import Path
 
 import matplotlib.image
 import pytest
+from omegaconf import OmegaConf
 
+from tests.trainer.configs import compose_cfg
 from torchrl_sorl.seeds import (
     aggregate_seeds,
     fisher_exact,
@@ -168,5 +170,43 @@ def test_sequential_screening_report_shows_each_settings_rise(tmp_path):
                 [{"num_steps": m, "num_samples": n, "success_rate": v} for m, v in rates.items() for n in (1, 4)])
     study.main(["sequential", "--runs", str(runs), "--out", str(tmp_path / "out"), "--report-only"])
     text = (tmp_path / "out" / "sequential_scaling.md").read_text()
-    assert "| cube | 3x128 | 15000 | 0 | 0.20 / 0.30 / 0.50 / 0.40 / 0.10 | +0.30 |" in text
+    assert "| ours | cube | 3x128 | 15000 | 0 | 0.20 / 0.30 / 0.50 / 0.40 / 0.10 | +0.30 |" in text
     assert "task.generate.noise=0.1" in text  # the declared grid is written on the page
+
+
+def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_settings(tmp_path, monkeypatch):
+    runs, jobs = tmp_path / "runs", []
+    for setting, rates in (("cube-3x128", {1: 0.2, 4: 0.5, 8: 0.4}), ("scene-3x128", {1: 0.5, 4: 0.55, 8: 0.3})):
+        run = runs / setting / "seed0"
+        _write_rows(run / "eval_step15000" / "scaling.csv",
+                    [{"num_steps": m, "num_samples": 1, "success_rate": v} for m, v in rates.items()])
+        (run / ".hydra").mkdir(parents=True)
+        task = "cube-single-play" if setting.startswith("cube") else "scene-play"
+        config = compose_cfg([f"output_dir={run}", f"ogbench={task}", "network=small", "task.generate.enabled=true",
+                              "task.generate.num_episodes=300", "task.dataset_dir=data_cache/generated"])
+        OmegaConf.save(OmegaConf.create(config), run / ".hydra" / "config.yaml")
+    _write_rows(runs / "authors" / "cube-3x128" / "seed0" / "step15000.csv",
+                [{"num_steps": m, "num_samples": 1, "success_rate": v} for m, v in {1: 0.1, 4: 0.3, 8: 0.2}.items()])
+    monkeypatch.setattr(study, "_pool", lambda job_list, workers: jobs.extend(job_list))
+    study.main(["sequential", "--runs", str(runs), "--out", str(tmp_path / "out"), "--python", "/jax/python",
+                "--reference", "/their/SORL", "--num-steps", "1", "4", "8"])
+    authors = [command for command, _, _ in jobs if "scripts/authors_reference_run.py" in command]
+    assert len(authors) == 1  # scene's rise (+0.05) is under the bar; cube's (+0.30) is a candidate
+    command = " ".join(authors[0])
+    assert "--env-name=cube-single-play-singletask-task2-v0" in command and "--steps=15000" in command
+    assert "cube-single-play-v0-300ep-defaultsteps-seed0" in command  # the run's own generated data
+    for flag in ("--set=actor_layer_size=128", "--set=actor_num_layers=3", "--set=value_layer_size=128",
+                 "--set=q_loss_coef=10.0", "--set=alpha=", "--set=discount=0.99", "--set=grad_clip_norm="):
+        assert flag in command, flag
+    text = (tmp_path / "out" / "sequential_scaling.md").read_text()
+    assert "| authors | cube | 3x128 | 15000 | 0 | 0.10 / 0.30 / 0.20 | +0.20 |" in text
+
+
+def test_the_authors_settings_refuse_what_their_code_cannot_run():
+    config = OmegaConf.create(compose_cfg(["output_dir=.", "optim.optimizer_mode=separate",
+                                           "network.actor_hidden=[64,32]"]))
+    with pytest.raises(ValueError, match=r"optimizer_mode=separate.*network.actor_hidden=\[64, 32\]"):
+        study.authors_settings(config)
+    reference = OmegaConf.create(compose_cfg(["output_dir=.", "optim.optimizer_mode=reference", "loss.detach_next_action=false",
+                                              "optim.grad_clip_norm=null"]))
+    assert "grad_clip_norm=0.0" in study.authors_settings(reference)  # their 0.0 is no clipping

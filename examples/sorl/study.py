@@ -19,6 +19,9 @@
     # issue 20's bounded search for sequential scaling (docs/results/sequential_scaling/plan.md): 3 tasks x 2 network
     # sizes, one run each with checkpoints at both budgets, the M x N grid on each; screening seed 0
     python examples/sorl/study.py sequential --runs runs/sequential --out docs/results/sequential_scaling --jobs 2
+    # ... then the authors' code on each candidate (a rise of >= 0.15), and the 3 + 3 seed confirmation of one
+    python examples/sorl/study.py sequential --python /path/to/jaxvenv/bin/python --reference /path/to/SORL --jobs 2
+    python examples/sorl/study.py sequential --seeds 0 1 2 --settings cube-3x128 --python ... --reference ... --jobs 2
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -463,59 +466,147 @@ def verifier(args: argparse.Namespace) -> None:
     print(paths["markdown"].read_text())
 
 
+#: our resolved run settings -> the authors' agents/sorl.py config keys (scripts/authors_reference_run.py --set)
+AUTHORS_KEYS = {
+    "loss.discount": "discount", "loss.q_agg": "q_agg", "loss.q_loss_coef": "q_loss_coef",
+    "loss.bc_flow_coef": "bc_flow_loss_coef", "loss.consistency_coef": "alpha",
+    "loss.denoise_timesteps": "denoise_timesteps", "loss.max_k_backprop": "max_k_backprop",
+    "loss.normalize_q_loss": "normalize_q_loss", "optim.lr": "lr", "optim.tau": "tau",
+    "optim.batch_size": "batch_size", "network.actor_layer_norm": "actor_layer_norm",
+    "network.critic_layer_norm": "layer_norm",
+}
+
+
+def authors_settings(config) -> list[str]:
+    """The ``--set key=value`` flags that give the authors' agent one of our runs' settings (its resolved
+    ``.hydra/config.yaml``); a setting their code cannot express is refused by name, never dropped.
+
+    Their agent has one update (our ``optim.optimizer_mode=reference`` with ``loss.detach_next_action=false``),
+    two critics, and one width per network."""
+    problems = []
+    if config.loss.get("name", "sorl") != "sorl":
+        problems.append(f"loss.name={config.loss.name} (the authors' code is SORL)")
+    if config.optim.optimizer_mode != "reference" or config.loss.detach_next_action:
+        problems.append(f"optim.optimizer_mode={config.optim.optimizer_mode}, loss.detach_next_action="
+                        f"{config.loss.detach_next_action} (theirs: reference, false)")
+    if config.loss.num_qvalue_nets != 2:
+        problems.append(f"loss.num_qvalue_nets={config.loss.num_qvalue_nets} (theirs: 2)")
+    flags = [f"{theirs}={OmegaConf.select(config, ours)}" for ours, theirs in AUTHORS_KEYS.items()]
+    clip = config.optim.grad_clip_norm
+    flags.append(f"grad_clip_norm={0.0 if clip is None else clip}")  # their 0.0 means no clipping
+    for ours, theirs in (("actor_hidden", "actor"), ("critic_hidden", "value")):
+        widths = list(config.network[ours])
+        if not widths or len(set(widths)) != 1:
+            problems.append(f"network.{ours}={widths} (theirs: one width, at least one layer)")
+        else:
+            flags += [f"{theirs}_layer_size={widths[0]}", f"{theirs}_num_layers={len(widths)}"]
+    if problems:
+        raise ValueError("the authors' code cannot run these settings: " + "; ".join(problems))
+    return flags
+
+
 def rises(rows: list[dict]) -> float:
     """How far N = 1 success at the better of M = 4 and M = 8 is above M = 1 (the screening's rise)."""
     rate = {r["num_steps"]: r["success_rate"] for r in rows if r["num_samples"] == 1}
     return max(rate.get(4, 0.0), rate.get(8, 0.0)) - rate.get(1, 0.0)
 
 
+CANDIDATE_RISE = 0.15  # the screening's bar (docs/results/sequential_scaling/plan.md)
+
+
+def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, step: int) -> tuple:
+    """The authors' code trained to ``step`` on ``run_dir``'s data with its settings (:func:`authors_settings`),
+    the same M x N grid evaluated: a ``(command, log, done)`` job and the CSV it writes."""
+    from torchrl_sorl.trainer.builders import dataset_path
+
+    config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+    out = args.runs / AUTHORS / setting / f"seed{seed}" / f"step{step}.csv"
+    command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
+               f"--dataset-dir={dataset_path(config.task).parent.resolve()}", f"--env-name={config.task.name}",
+               f"--seed={seed}", f"--steps={step}", f"--out={out.resolve()}",
+               *(f"--set={flag}" for flag in authors_settings(config)),
+               "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
+    return (command, out.with_suffix(".log"), out), out
+
+
 def sequential(args: argparse.Namespace) -> None:
     """Issue 20's screening: every (task, network) trained once to the larger budget with a checkpoint at each
-    budget, the M x N grid evaluated on both checkpoints (50 episodes per cell)."""
+    budget, the M x N grid evaluated on both checkpoints (50 episodes per cell). With ``--python`` and
+    ``--reference``, the authors' code is then trained on each candidate's data and settings (a rise of at least
+    ``CANDIDATE_RISE``) at that budget, for every seed of ours that reached it, and shown beside ours."""
+    if (args.python is None) != (args.reference is None):
+        raise SystemExit("the authors' side needs both --python and --reference")
     budget = max(SEQUENTIAL_BUDGETS)
     train_jobs, eval_jobs, rows = [], [], []
+    settings = [(t, n) for t in SEQUENTIAL_TASKS for n in SEQUENTIAL_NETWORKS
+                if not args.settings or f"{t}-{n}" in args.settings]
     for seed in args.seeds:
-        for task, task_overrides in SEQUENTIAL_TASKS.items():
-            for net, net_overrides in SEQUENTIAL_NETWORKS.items():
-                run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
-                done = run_dir / "checkpoints" / f"checkpoint-{budget:012d}"
-                command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true", *task_overrides,
-                           *net_overrides, f"optim.gradient_steps={budget}", "checkpoint.interval=5000",
-                           f"checkpoint.keep_last={budget // 5000}", "eval.interval=0", "eval.final=false",
-                           "eval.sweep.enabled=false", "logger.progress=false", f"hydra.run.dir={run_dir.resolve()}"]
-                train_jobs.append((command, run_dir / "train.log", done / "manifest.json"))
-                for step in SEQUENTIAL_BUDGETS:
-                    out = run_dir / f"eval_step{step}"
-                    eval_jobs.append(_evaluate_job(run_dir / "checkpoints" / f"checkpoint-{step:012d}", out,
-                                                   args.num_samples, args.num_steps))
-                    rows.append((task, net, seed, step, out / "scaling.csv"))
+        for task, net in settings:
+            run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
+            done = run_dir / "checkpoints" / f"checkpoint-{budget:012d}"
+            command = [sys.executable, "examples/sorl/train.py", f"seed={seed}", "resume=true",
+                       *SEQUENTIAL_TASKS[task], *SEQUENTIAL_NETWORKS[net], f"optim.gradient_steps={budget}",
+                       "checkpoint.interval=5000", f"checkpoint.keep_last={budget // 5000}", "eval.interval=0",
+                       "eval.final=false", "eval.sweep.enabled=false", "logger.progress=false",
+                       f"hydra.run.dir={run_dir.resolve()}"]
+            train_jobs.append((command, run_dir / "train.log", done / "manifest.json"))
+            for step in SEQUENTIAL_BUDGETS:
+                out = run_dir / f"eval_step{step}"
+                eval_jobs.append(_evaluate_job(run_dir / "checkpoints" / f"checkpoint-{step:012d}", out,
+                                               args.num_samples, args.num_steps))
+                rows.append(("ours", task, net, seed, step, out / "scaling.csv"))
     if not args.report_only:
         _pool(train_jobs, args.jobs)
         _pool(eval_jobs, args.jobs)
-    found = []
-    for task, net, seed, step, path in rows:
-        if path.is_file():
-            found += _read(path, task=task, network=net, seed=seed, step=step)
-        else:
-            print(f"missing: {path}")
-    cells = aggregate_seeds(found, ["task", "network", "step", "num_samples", "num_steps"])
-    lines = ["| task | network | updates | seed | N = 1 success at M = 1 / 2 / 4 / 8 / 16 | rise (M = 4 or 8 over M = 1) |",
-             "|---|---|---|---|---|---|"]
-    for task, net, seed, step, _ in rows:
-        run = [r for r in found if (r["task"], r["network"], r["seed"], r["step"]) == (task, net, seed, step)]
+    found = _found(rows)
+    if args.python is not None:  # the judge: the authors' code on each candidate
+        screened = {(r["task"], r["network"], r["step"]) for r in found if r["seed"] == min(args.seeds)}
+        candidates = [key for key in sorted(screened) if rises(
+            [r for r in found if (r["task"], r["network"], r["step"], r["seed"]) == (*key, min(args.seeds))]
+        ) >= CANDIDATE_RISE]
+        jobs, theirs = [], []
+        for (task, net, step) in candidates:
+            for seed in args.seeds:
+                job, out = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed, step)
+                jobs.append(job)
+                theirs.append((AUTHORS, task, net, seed, step, out))
+        if not args.report_only:
+            _pool(jobs, args.jobs)
+        found += _found(theirs)
+        rows += theirs
+    cells = aggregate_seeds(found, ["code", "task", "network", "step", "num_samples", "num_steps"])
+    lines = ["| code | task | network | updates | seed | N = 1 success at M = 1 / 2 / 4 / 8 / 16 | rise (M = 4 or 8 "
+             "over M = 1) |", "|---|---|---|---|---|---|---|"]
+    for code, task, net, seed, step, _ in rows:
+        run = [r for r in found if (r["code"], r["task"], r["network"], r["seed"], r["step"]) ==
+               (code, task, net, seed, step)]
         if run:
             ones = {r["num_steps"]: r["success_rate"] for r in run if r["num_samples"] == 1}
-            lines.append(f"| {task} | {net} | {step} | {seed} | "
+            lines.append(f"| {code} | {task} | {net} | {step} | {seed} | "
                          f"{' / '.join(f'{ones[m]:.2f}' for m in sorted(ones))} | {rises(run):+.2f} |")
     notes = "\n".join([
         "Screening of the pre-declared grid ([plan](plan.md)): " + "; ".join(
             f"`{t}`: {' '.join(o)}" for t, o in SEQUENTIAL_TASKS.items()) + "; networks " + "; ".join(
             f"`{n}`: {' '.join(o)}" for n, o in SEQUENTIAL_NETWORKS.items()) + f"; budgets {SEQUENTIAL_BUDGETS} "
-        "updates (two checkpoints of one run), 50 episodes per cell, each task's own settings otherwise.",
-        f"Regenerate: `python examples/sorl/study.py sequential --runs {args.runs} --out {args.out}`.", "", *lines])
-    paths = write_seed_report(cells, args.out, series_keys=["task", "network", "step", "num_samples"],
+        "updates (two checkpoints of one run), 50 episodes per cell, each task's own settings otherwise. A "
+        f"candidate rises by at least {CANDIDATE_RISE} at N = 1; the authors' code (`authors`) is then trained on its "
+        "data with its settings (`authors_settings`).",
+        f"Regenerate: `python examples/sorl/study.py sequential --runs {args.runs} --out {args.out}` (add "
+        "`--python <jax venv>/bin/python --reference <their checkout>` for the authors' side).", "", *lines])
+    paths = write_seed_report(cells, args.out, series_keys=["code", "task", "network", "step", "num_samples"],
                               prefix="sequential_scaling", title="Does success rise with M? The screening", notes=notes)
     print(paths["markdown"].read_text())
+
+
+def _found(rows: list[tuple]) -> list[dict]:
+    """The rows of each ``(code, task, network, seed, step, csv)`` that exists; the missing ones are named."""
+    found = []
+    for code, task, net, seed, step, path in rows:
+        if path.is_file():
+            found += _read(path, code=code, task=task, network=net, seed=seed, step=step)
+        else:
+            print(f"missing: {path}")
+    return found
 
 
 def checkpoints(args: argparse.Namespace) -> None:
@@ -585,6 +676,9 @@ def main(argv: list[str] | None = None) -> None:
     sq.add_argument("--runs", type=Path, default=Path("runs/sequential"))
     sq.add_argument("--out", type=Path, default=Path("docs/results/sequential_scaling"))
     sq.add_argument("--seeds", type=int, nargs="+", default=[0])
+    sq.add_argument("--settings", nargs="+", default=[], help="only these <task>-<network> (the confirmation)")
+    sq.add_argument("--python", type=Path, default=None, help="the authors' side: a JAX interpreter")
+    sq.add_argument("--reference", type=Path, default=None, help="the authors' side: their checkout")
     ck = sub.add_parser("checkpoints", help="the M x N grid on the checkpoints of one run")
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
