@@ -35,28 +35,24 @@ def test_every_task_config_composes_and_its_environment_is_created():
     from torchrl_sorl.envs import make_ogbench_env, ogbench_env_id
 
     assert len(TASKS) == 8 * 5 + 4 * 5 + 1
-    families = {}
-    for task in TASKS:
-        cfg = compose_cfg([f"task={task}", "output_dir=/tmp/unused"])
-        OGBenchName.parse(cfg["task"]["name"])
-        families.setdefault(cfg["task"]["name"].split("-singletask")[0], cfg)
+    configs = {task: compose_cfg([f"task={task}", "output_dir=/x"]) for task in TASKS}  # each composed once
+    assert configs["antmaze-giant-navigate-singletask-task3"]["loss"]["discount"] == 0.995
+    assert configs["cube-double-play-singletask-task1"]["loss"]["q_loss_coef"] == 50.0
+    assert configs["antmaze-large-navigate-singletask-task1"]["loss"]["q_agg"] == "min"
+    made = set()
+    for task, cfg in configs.items():
+        name = cfg["task"]["name"]
+        OGBenchName.parse(name)
         if task != "default":
-            assert cfg["network"]["actor_hidden"] == [512] * 4  # paper tasks use the reference networks
-    assert compose_cfg(["task=antmaze-giant-navigate-singletask-task3", "output_dir=/x"])["loss"]["discount"] == 0.995
-    assert compose_cfg(["task=cube-double-play-singletask-task1", "output_dir=/x"])["loss"]["q_loss_coef"] == 50.0
-    assert compose_cfg(["task=antmaze-large-navigate-singletask-task1", "output_dir=/x"])["loss"]["q_agg"] == "min"
-    for task in TASKS:  # the paper's 40 tasks train with the authors' update exactly; the rest with the default
-        cfg = compose_cfg([f"task={task}", "output_dir=/x"])
+            assert cfg["network"]["actor_hidden"] == [512] * 4  # the named tasks use the reference networks
         paper = not task.startswith(("pointmaze", "default"))
+        # the paper's 40 tasks train with the authors' update exactly; the rest with the default
         assert (cfg["optim"]["optimizer_mode"], cfg["loss"]["detach_next_action"]) == (
             ("reference", False) if paper else ("separate", True)
         ), task
-    made = set()
-    for task in TASKS:  # every task's id is registered; one simulator per environment is built and reset
-        name = compose_cfg([f"task={task}", "output_dir=/x"])["task"]["name"]
-        gymnasium.spec(ogbench_env_id(name))
+        gymnasium.spec(ogbench_env_id(name))  # every task's id is registered
         environment = OGBenchName.parse(name).dataset
-        if environment not in made:
+        if environment not in made:  # one simulator per environment is built and reset
             made.add(environment)
             env = make_ogbench_env(name)
             assert env.reset()["observation"].dtype == torch.float32
