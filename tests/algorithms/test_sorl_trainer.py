@@ -136,8 +136,8 @@ def test_trainer_refuses_other_optimisers_and_losses():
 
 def _tiny(data_dir: Path, run_dir: Path, gradient_steps: int) -> list[str]:
     return [
-        f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate_episodes=2",
-        "dataset.generate_max_episode_steps=60", "dataset.generate_workers=1", "dataset.batch_size=32",
+        f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate.num_episodes=2",
+        "dataset.generate.max_episode_steps=60", "dataset.generate.num_workers=1", "dataset.batch_size=32",
         "loss.actor_network.hidden_sizes=[16]", "loss.qvalue_network.hidden_sizes=[16]",
         f"trainer.gradient_steps={gradient_steps}", "trainer.eval_interval=0", "trainer.eval_num_episodes=1",
         "trainer.eval_num_steps=[1,2]", "trainer.save_trainer_interval=4", "trainer.log_interval=2",
@@ -196,7 +196,8 @@ BAD_NATIVE = [
     (["optimizer.lr=1e39"], r"optimizer.lr=1e\+39: allowed: a number in \(0, 1\]"),
     (["trainer.eval_num_steps=[1,3]"], r"trainer.eval_num_steps=\[1, 3\]: allowed: a power of two"),
     (["env.num_envs=0"], r"env.num_envs=0: allowed: an integer >= 1"),
-    (["dataset.generate=false"], r"dataset.dataset_dir=.*does not exist; .*dataset.generate=true"),
+    (["dataset.generate.enabled=false"], r"dataset.dataset_dir=.*does not exist; .*dataset.generate.enabled=true"),
+    (["dataset.generate.num_workers=0"], r"dataset.generate.num_workers=0: allowed: an integer >= 1"),
     (["dataset.name=pointmaze-medium-navigate-singletask-task9-v0"], r"dataset.name=.*task9.*OGBench does not register"),
 ]
 
@@ -288,8 +289,8 @@ def _torchrl_fql_warnings_ignored(test):
 
 def _tiny_fql(data_dir: Path, run_dir: Path, offline_steps: int) -> list[str]:
     return [
-        f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate_episodes=2",
-        "dataset.generate_max_episode_steps=60", "dataset.generate_workers=1", "dataset.batch_size=32",
+        f"run_dir={run_dir}", f"dataset.dataset_dir={data_dir}", "dataset.generate.num_episodes=2",
+        "dataset.generate.max_episode_steps=60", "dataset.generate.num_workers=1", "dataset.batch_size=32",
         "hidden_sizes=[16]", f"trainer.offline_steps={offline_steps}", "trainer.save_trainer_interval=4",
         "trainer.log_interval=2", "trainer.hooks.0.interval=4", "trainer.hooks.0.num_episodes=1",
         "env.max_episode_steps=20",
@@ -328,10 +329,10 @@ def test_fql_script_trains_evaluates_and_its_run_resumes_exactly(tmp_path):
 def test_resume_on_another_dataset_is_refused(tmp_path):
     cfg = _compose(_tiny(tmp_path / "data", tmp_path / "run", 4))
     instantiate_trainer(cfg).train()
-    other = _compose([*_tiny(tmp_path / "data", tmp_path / "run", 6), "dataset.generate_episodes=3",
+    other = _compose([*_tiny(tmp_path / "data", tmp_path / "run", 6), "dataset.generate.num_episodes=3",
                       f"resume={tmp_path / 'run' / 'checkpoints'}"])
     with pytest.raises(CheckpointError, match="another dataset"):
-        instantiate_trainer(other, overrides=["dataset.generate_episodes=3"])
+        instantiate_trainer(other, overrides=["dataset.generate.num_episodes=3"])
 
 
 @pytest.mark.parametrize("offline_fraction", [0.5, None])

@@ -73,25 +73,6 @@ def dataset_path(task: Mapping[str, Any]) -> Path:
     return root / f"{dataset}-{episodes}ep-{steps}steps-seed{int(generate.get('seed', 0))}{noise}" / f"{dataset}.npz"
 
 
-def ogbench_task(dataset: Mapping[str, Any]) -> dict[str, Any]:
-    """``examples/sorl/train.py``'s ``task`` block (what :func:`load_task_dataset` reads) from the keys of the
-    TorchRL-native ``replay_buffer=ogbench`` (``name``, ``dataset_dir``, ``download``, ``generate``,
-    ``generate_episodes``, ``generate_max_episode_steps``, ``generate_seed``, ``generate_workers``,
-    ``generate_noise``).
-
-    Examples:
-        >>> ogbench_task({"name": "x", "dataset_dir": "/d", "generate": True})["generate"]["enabled"]
-        True
-    """
-    return {
-        "name": dataset["name"], "dataset_dir": dataset["dataset_dir"], "download": dataset.get("download", False),
-        "generate": {"enabled": dataset.get("generate", False), "num_episodes": dataset.get("generate_episodes"),
-                     "max_episode_steps": dataset.get("generate_max_episode_steps"),
-                     "seed": dataset.get("generate_seed", 0), "num_workers": dataset.get("generate_workers", 1),
-                     "noise": dataset.get("generate_noise")},
-    }
-
-
 def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str, device=None) -> TensorDictReplayBuffer:
     """The task's transitions as a replay buffer; generates the dataset locally once if allowed and missing.
 

@@ -40,7 +40,7 @@ from torchrl_sorl.export import FORMATS
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.verifier import Verifier
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path, ogbench_task
+from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.methods import method_name
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
@@ -489,14 +489,10 @@ def _output_problems(key: str, out_dir: Path, subdirs: list[str]) -> list[str]:
     return [f"{key}={str(out_dir)!r}: {problem}" for problem in found if problem]
 
 
-#: The keys of ``examples/sorl/train.py``'s task block, as its errors name them.
-TASK_KEYS = {"name": "task.name", "dataset_dir": "task.dataset_dir", "download": "task.download",
-             "generate": "task.generate.enabled"}
-
-
-def _task_problems(task: Mapping[str, Any], keys: Mapping[str, str] = TASK_KEYS) -> list[str]:
+def _task_problems(task: Mapping[str, Any], prefix: str = "task.") -> list[str]:
     """The task name, its dataset path and how the file will come (there, generated or downloaded); the
-    problems name ``keys`` (the TorchRL-native path's ``dataset.*`` are other names for the same settings)."""
+    problems name the keys under ``prefix`` (``task.``; the TorchRL-native path's ``dataset.``)."""
+    keys = {key: prefix + key for key in ("name", "dataset_dir", "download")} | {"generate": f"{prefix}generate.enabled"}
     try:
         dataset = OGBenchName.parse(task["name"]).dataset
         ogbench_env_id(task["name"])
@@ -671,12 +667,7 @@ NATIVE = {
         "log_interval": TRAIN["logger.log_interval"], "validation_interval": TRAIN["logger.validation_interval"],
     },
     _NATIVE + "make_ogbench_dataset": {
-        "name": TRAIN["task.name"], "dataset_dir": TRAIN["task.dataset_dir"], "download": TRAIN["task.download"],
-        "storage": TRAIN["replay_buffer.storage"], "batch_size": TRAIN["optim.batch_size"],
-        "generate": TRAIN["task.generate.enabled"], "generate_episodes": TRAIN["task.generate.num_episodes"],
-        "generate_max_episode_steps": TRAIN["task.generate.max_episode_steps"],
-        "generate_seed": TRAIN["task.generate.seed"], "generate_workers": TRAIN["task.generate.num_workers"],
-        "generate_noise": TRAIN["task.generate.noise"],
+        **rules(TaskSettings), "storage": TRAIN["replay_buffer.storage"], "batch_size": TRAIN["optim.batch_size"],
     },
     _NATIVE + "make_ogbench_training_env": {"num_envs": TRAIN["eval.num_envs"]},
     "torch.optim.Adam": _ADAM,
@@ -745,8 +736,7 @@ def validate_native_config(cfg: DictConfig) -> None:
         if device is not None and not found:
             found += [f"{name}.{p}" for p in [_device_problem(str(device))] if p]
         if not found and target == _NATIVE + "make_ogbench_dataset" and values.get("split") == "train":
-            keys = {key: f"{name}.{key}" for key in ("name", "dataset_dir", "download", "generate")}
-            found += _task_problems(ogbench_task(values), keys)
+            found += _task_problems(values, f"{name}.")
         problems += found
     _raise(problems, "TorchRL-native training")
 

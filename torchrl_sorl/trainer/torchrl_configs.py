@@ -44,9 +44,10 @@ from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flo
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset, ogbench_task
+from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
 from torchrl_sorl.trainer.config_schema import (
     SORLLossSettings,
+    TaskSettings,
     UpdateSettings,
     check_settings,
     default_of,
@@ -125,28 +126,21 @@ class SORLLossConfig(SORLLossSettings, LossConfig):
 
 
 @dataclass
-class OGBenchDatasetConfig(ConfigBase):
+class OGBenchDatasetConfig(TaskSettings, ConfigBase):
     """An OGBench single-task dataset as a replay buffer (``torchrl_sorl.data.load_ogbench``).
 
-    ``generate=true`` makes a missing pointmaze / cube / scene / puzzle file locally once with OGBench's own
-    oracles (``generate_*`` as in ``examples/sorl/train.py``'s ``task.generate``), in the same place, so both
+    The task's keys are ``examples/sorl/train.py``'s ``task`` block, names, defaults and checks
+    (:class:`~torchrl_sorl.trainer.config_schema.TaskSettings`): ``generate.enabled=true`` makes a missing
+    pointmaze / cube / scene / puzzle file locally once with OGBench's own oracles, in the same place, so both
     trainers share one generated file. ``split="val"``: the held-out ``-val`` file written beside it (``None``
     when it does not exist), for the trainer's ``validation_dataset``."""
 
-    name: str = MISSING
     split: str = "train"
-    dataset_dir: str = "~/.ogbench/data"
-    download: bool = False
     storage: str = "memory"
     device: str | None = None
     batch_size: int = 256
-    generate: bool = False
-    generate_episodes: int | None = None
-    generate_max_episode_steps: int | None = None
-    generate_seed: int = 0
-    generate_workers: int = 1
-    generate_noise: float | None = None
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_ogbench_dataset"
+    _convert_: str = "all"
 
     def __post_init__(self) -> None:
         """Nothing to check before instantiation."""
@@ -274,21 +268,15 @@ def make_sorl_loss(
 
 def make_ogbench_dataset(
     *, name: str, dataset_dir: str, split: str = "train", download: bool = False, storage: str = "memory",
-    device: str | None = None, batch_size: int = 256, generate: bool = False, generate_episodes: int | None = None,
-    generate_max_episode_steps: int | None = None, generate_seed: int = 0, generate_workers: int = 1,
-    generate_noise: float | None = None,
+    device: str | None = None, batch_size: int = 256, generate: dict[str, Any] | None = None,
 ) -> ReplayBuffer | None:
-    """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate`` and missing;
-    ``split="val"``: its ``-val`` split, ``None`` when that file does not exist.
+    """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate["enabled"]`` and
+    missing; ``split="val"``: its ``-val`` split, ``None`` when that file does not exist.
 
     >>> make_ogbench_dataset(name="pointmaze-medium-navigate-singletask-task3-v0", dataset_dir="data_cache/generated",
-    ...                      generate=True, generate_episodes=300)  # doctest: +SKIP
+    ...                      generate={"enabled": True, "num_episodes": 300})  # doctest: +SKIP
     """
-    task = ogbench_task({
-        "name": name, "dataset_dir": dataset_dir, "download": download, "generate": generate,
-        "generate_episodes": generate_episodes, "generate_max_episode_steps": generate_max_episode_steps,
-        "generate_seed": generate_seed, "generate_workers": generate_workers, "generate_noise": generate_noise,
-    })
+    task = {"name": name, "dataset_dir": dataset_dir, "download": download, "generate": generate or {}}
     if split not in ("train", "val"):
         raise ValueError(f"replay_buffer.split must be 'train' or 'val', got {split!r}.")
     options = {"batch_size": batch_size, "storage": storage, "device": device if storage == "device" else None}

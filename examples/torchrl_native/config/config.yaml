@@ -27,19 +27,22 @@ run_dir: outputs/torchrl_native/${task}/seed${trainer.seed}
 dataset:
   name: ${task}
   dataset_dir: ${oc.env:TORCHRL_SORL_DATA_DIR,data_cache/generated}
-  generate: true              # made once with OGBench's oracle, shared with examples/sorl/train.py
-  generate_episodes: 300
-  generate_workers: 2
+  generate:                   # made once with OGBench's oracle, shared with examples/sorl/train.py (task.generate)
+    enabled: true
+    num_episodes: 300
+    num_workers: 2
   batch_size: 256
 
 validation_dataset:           # the same file settings as dataset (they locate a generated file), its -val split
   name: ${task}
   split: val                  # generated (a tenth as many episodes) with the training file; null if absent
   dataset_dir: ${dataset.dataset_dir}
-  generate: ${dataset.generate}
-  generate_episodes: ${dataset.generate_episodes}
-  generate_max_episode_steps: ${dataset.generate_max_episode_steps}
-  generate_seed: ${dataset.generate_seed}
+  generate:                   # what locates the generated file (a structured group takes no whole-node interpolation)
+    enabled: ${dataset.generate.enabled}
+    num_episodes: ${dataset.generate.num_episodes}
+    max_episode_steps: ${dataset.generate.max_episode_steps}
+    seed: ${dataset.generate.seed}
+    noise: ${dataset.generate.noise}
   batch_size: ${dataset.batch_size}
 
 env:

@@ -31,9 +31,10 @@ hidden_sizes: [128, 128, 128]
 dataset:
   name: ${task}
   dataset_dir: ${oc.env:TORCHRL_SORL_DATA_DIR,data_cache/generated}
-  generate: true              # made once with OGBench's oracle, shared with examples/sorl/train.py
-  generate_episodes: 300
-  generate_workers: 2
+  generate:                   # made once with OGBench's oracle, shared with examples/sorl/train.py (task.generate)
+    enabled: true
+    num_episodes: 300
+    num_workers: 2
   batch_size: 256
 
 env:
