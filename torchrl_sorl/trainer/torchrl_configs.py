@@ -190,14 +190,14 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     max_norm_growth: float | None = default_of(SORLTrainer, "max_norm_growth")
     collector: Any = None
     total_frames: int = 0
-    offline_fraction: float | None = 0.5
-    optim_steps_per_batch: int = 1
+    offline_fraction: float | None = default_of(online_replay_buffer, "offline_fraction")
+    optim_steps_per_batch: int = default_of(SORLTrainer, "optim_steps_per_batch")
     eval_env: Any = None
-    eval_interval: int = 0
-    eval_num_steps: list[int] = field(default_factory=lambda: [1, 2, 4, 8])
-    eval_num_episodes: int = 50
-    eval_num_samples: int = 1
-    eval_final: bool = True
+    eval_interval: int = default_of(SORLEvaluationHook, "interval")
+    eval_num_steps: list[int] = field(default_factory=lambda: default_of(SORLEvaluationHook, "num_steps"))
+    eval_num_episodes: int = default_of(SORLEvaluationHook, "num_episodes")
+    eval_num_samples: int = default_of(SORLEvaluationHook, "num_samples")
+    eval_final: bool = default_of(SORLEvaluationHook, "final")
     validation_dataset: Any = None
     validation_interval: int = 0
     device: str | None = None
@@ -323,10 +323,12 @@ def _collector_factory(collector: Any, policy: nn.Module, total_frames: int) -> 
 
 def make_sorl_trainer(
     *, loss_module: Any, replay_buffer: ReplayBuffer, collector: Any = None, total_frames: int = 0,
-    offline_fraction: float | None = 0.5, eval_env: EnvBase | None = None, eval_interval: int = 0,
-    eval_num_steps: list[int] = (1, 2, 4, 8), eval_num_episodes: int = 50, eval_num_samples: int = 1,
-    eval_final: bool = True, validation_dataset: ReplayBuffer | None = None, validation_interval: int = 0,
-    seed: int | None = None, batch_size: int | None = None, hooks: list[Any] | None = None,
+    offline_fraction: float | None = SORLTrainerConfig.offline_fraction, eval_env: EnvBase | None = None,
+    eval_interval: int = SORLTrainerConfig.eval_interval, eval_num_steps: list[int] | None = None,
+    eval_num_episodes: int = SORLTrainerConfig.eval_num_episodes,
+    eval_num_samples: int = SORLTrainerConfig.eval_num_samples, eval_final: bool = SORLTrainerConfig.eval_final,
+    validation_dataset: ReplayBuffer | None = None, validation_interval: int = 0, seed: int | None = None,
+    batch_size: int | None = None, hooks: list[Any] | None = None,
     gradient_steps: int = UpdateSettings.gradient_steps, **kwargs: Any,
 ) -> SORLTrainer:
     """Connect the SORL loss partial, dataset, collector and evaluation env into a :class:`SORLTrainer`.
@@ -358,7 +360,8 @@ def make_sorl_trainer(
     )
     if eval_env is not None:
         SORLEvaluationHook(
-            eval_env, interval=eval_interval, num_steps=eval_num_steps, num_episodes=eval_num_episodes,
+            eval_env, interval=eval_interval, num_episodes=eval_num_episodes,
+            num_steps=default_of(SORLEvaluationHook, "num_steps") if eval_num_steps is None else eval_num_steps,
             num_samples=eval_num_samples, final=eval_final, seed=0 if seed is None else seed,
         ).register(trainer)
     if validation_dataset is not None and validation_interval > 0:
