@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 from tests.trainer.configs import compose_cfg
 from torchrl_sorl.seeds import (
     aggregate_seeds,
+    chance_of_harm,
     fisher_exact,
     t_interval,
     wilson_interval,
@@ -161,6 +162,19 @@ def test_verifier_report_picks_the_rule_on_tuning_seeds_and_judges_it_on_the_oth
                 "--num-samples", "1", "4", "--report-only"])
     text = (tmp_path / "out" / "verifier.md").read_text()
     assert "| `lcb:1` (picked) | 0 / 0 / 0 | M=2 N=4: 0.57 vs 0.60 | no |" in text  # (a) met, (b) not
+    # the noise floor over the 3 held-out runs (N = 1 at 0.9 and 0.6, one N > 1 cell each), from chance_of_harm
+    floor = [chance_of_harm(rate, 50, 1) for rate in (0.9, 0.6) * 3]
+    expected, none = sum(e for e, _ in floor), math.prod(z for _, z in floor)
+    assert f"would show {expected:.1f} harmed cells over these held-out runs by chance, and none at all with " \
+           f"probability {none:.2f}" in text
+
+
+def test_chance_of_harm_is_nothing_for_a_certain_outcome_and_grows_with_the_cells():
+    assert chance_of_harm(0.0, 50, 3) == (0.0, 1.0) and chance_of_harm(1.0, 50, 3) == (0.0, 1.0)
+    one, three = chance_of_harm(0.8, 50, 1), chance_of_harm(0.8, 50, 3)
+    assert three[0] == pytest.approx(3 * one[0]) and three[1] < one[1]
+    # more than a one-sided 2.5%: the interval allows for the N = 1 cell's noise only, and the other cell has its own
+    assert 0.025 < one[0] < 0.1
 
 
 def test_sequential_screening_report_shows_each_settings_rise(tmp_path):

@@ -14,8 +14,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["aggregate_seeds", "fisher_exact", "plot_cells", "t_interval", "wilson_interval", "write_cells_csv",
-           "write_seed_report"]
+__all__ = ["aggregate_seeds", "chance_of_harm", "fisher_exact", "plot_cells", "t_interval", "wilson_interval",
+           "write_cells_csv", "write_seed_report"]
 
 # two-sided 95% quantiles of Student's t, by degrees of freedom (beyond 30 the normal 1.96 is within 4%)
 _T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -54,6 +54,26 @@ def wilson_interval(rate: float, n: int, z: float = 1.96) -> tuple[float, float]
     centre = (rate + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * math.sqrt(rate * (1 - rate) / n + z * z / (4 * n * n))
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def chance_of_harm(rate: float, n: int, cells: int) -> tuple[float, float]:
+    """How often noise alone "harms" a rule that does not hurt: ``cells`` success rates, each over ``n`` episodes
+    of a policy whose true success is ``rate`` (a rule that acts like N = 1), compared with the 95% Wilson
+    interval of one more such rate (the N = 1 cell they share). Returns the expected number of cells below that
+    interval's low end, and the probability that none is; exact binomial sums, the N = 1 count summed over.
+
+    Examples:
+        >>> [round(x, 4) for x in chance_of_harm(0.5, 1, 2)]  # by hand: 2 p (1 - p) and 1 - p + p^3
+        [0.5, 0.625]
+    """
+    pmf = [math.comb(n, k) * rate**k * (1 - rate) ** (n - k) for k in range(n + 1)]
+    expected = none = 0.0
+    for a, p_a in enumerate(pmf):
+        low = wilson_interval(a / n, n)[0]
+        below = sum(p for b, p in enumerate(pmf) if b / n < low)
+        expected += p_a * cells * below
+        none += p_a * (1 - below) ** cells
+    return expected, none
 
 
 def fisher_exact(a: int, b: int, c: int, d: int) -> tuple[float, float]:

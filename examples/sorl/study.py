@@ -48,6 +48,7 @@ from omegaconf import OmegaConf
 from torchrl_sorl.checkpoint import saved_steps
 from torchrl_sorl.seeds import (
     aggregate_seeds,
+    chance_of_harm,
     fisher_exact,
     wilson_interval,
     write_cells_csv,
@@ -364,6 +365,17 @@ def _harm(rows: list[dict]) -> tuple[int, float]:
     return below, sum(r["success_rate"] for r in scaled) / max(len(scaled), 1)
 
 
+def _noise_floor(rows: list[dict], cells: int) -> tuple[float, float]:
+    """For a rule that never hurts, over ``rows``' runs: the expected harmed cells (``cells`` N > 1 cells per run and
+    M, each run's N = 1 rate taken as the truth) and the probability of none (:func:`chance_of_harm`)."""
+    expected, none = 0.0, 1.0
+    for r in rows:
+        if r["num_samples"] == 1 and r["rule"] == "argmax":
+            more, zero = chance_of_harm(r["success_rate"], int(r["num_episodes"]), cells)
+            expected, none = expected + more, none * zero
+    return expected, none
+
+
 def _judge(rows: list[dict], rule: str) -> tuple[list[int], list[str], bool]:
     """The plan's judgement of ``rule`` on held-out ``rows``: harmed cells per run, and for each (M, N > 1) cell
     whose mean N = 1 success is below 0.9, the rule's mean against it; True when no cell is harmed and every such
@@ -450,6 +462,11 @@ def verifier(args: argparse.Namespace) -> None:
             harmed, weak, ok = _judge(held, rule)
             lines.append(f"| `{rule}`{' (picked)' if rule == best else ''} | {' / '.join(map(str, harmed))} | "
                          f"{'; '.join(weak) or 'none below 0.9'} | {'yes' if ok else 'no'} |")
+        expected, none = _noise_floor(held, len(samples))
+        lines += ["", f"The bar's noise floor: a rule that never hurts (its N > 1 cells drawn like the N = 1 cell, "
+                  f"at each run's measured N = 1 rate) would show {expected:.1f} harmed cells over these held-out "
+                  f"runs by chance, and none at all with probability {none:.2f} (`chance_of_harm`: exact binomial "
+                  "sums, 50 episodes per cell)."]
     keys = ["rule", "code", "num_samples", "num_steps"]
     args.out.mkdir(parents=True, exist_ok=True)
     write_cells_csv(aggregate_seeds(rows, [*keys, "held_out"]), args.out / "verifier_all.csv", [*keys, "held_out"])
