@@ -42,7 +42,7 @@ from torchrl_sorl.algorithms.hooks import (
 from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
 from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flow
 from torchrl_sorl.envs import make_ogbench_env
-from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic  # noqa: F401 (doctest)
+from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
 from torchrl_sorl.trainer.config_schema import (
@@ -71,42 +71,41 @@ __all__ = [
     "ogbench_dim",
 ]
 
-_REFERENCE_HIDDEN = [512, 512, 512, 512]
+@dataclass
+class _Config(ConfigBase):
+    """TorchRL's config base with nothing to check before instantiation (the builders check their arguments)."""
+
+    def __post_init__(self) -> None:
+        """Nothing to check before instantiation."""
 
 
 @dataclass
-class ShortcutActorConfig(ConfigBase):
+class ShortcutActorConfig(_Config):
     """:class:`~torchrl_sorl.ShortcutActor` over a :class:`~torchrl_sorl.ShortcutNet` (reference: 4 x 512, no
     LayerNorm). A partial: ``obs_dim`` / ``action_dim`` left ``None`` are read from the dataset."""
 
     obs_dim: int | None = None
     action_dim: int | None = None
-    hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
-    layer_norm: bool = False
+    hidden_sizes: list[int] = field(default_factory=lambda: default_of(ShortcutNet, "hidden_sizes"))
+    layer_norm: bool = default_of(ShortcutNet, "layer_norm")
     num_steps: int = 8
-    deterministic: str = "zero_noise"
+    deterministic: str = default_of(ShortcutActor, "deterministic")
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_shortcut_actor"
     _partial_: bool = True
 
-    def __post_init__(self) -> None:
-        """Nothing to check before instantiation."""
-
 
 @dataclass
-class SORLCriticConfig(ConfigBase):
+class SORLCriticConfig(_Config):
     """:func:`~torchrl_sorl.make_sorl_critic`: the step-conditioned Q ensemble (reference: 4 x 512, LayerNorm
     after GELU). A partial, sized like :class:`ShortcutActorConfig`; the loss's ``num_qvalue_nets`` sets the count."""
 
     obs_dim: int | None = None
     action_dim: int | None = None
-    hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
-    layer_norm: bool = True
+    hidden_sizes: list[int] = field(default_factory=lambda: default_of(make_sorl_critic, "hidden_sizes"))
+    layer_norm: bool = default_of(make_sorl_critic, "layer_norm")
     _target_: str = "torchrl_sorl.modules.make_sorl_critic"
     _partial_: bool = True
     _convert_: str = "all"
-
-    def __post_init__(self) -> None:
-        """Nothing to check before instantiation."""
 
 
 @dataclass
@@ -126,7 +125,7 @@ class SORLLossConfig(SORLLossSettings, LossConfig):
 
 
 @dataclass
-class OGBenchDatasetConfig(TaskSettings, ConfigBase):
+class OGBenchDatasetConfig(TaskSettings, _Config):
     """An OGBench single-task dataset as a replay buffer (``torchrl_sorl.data.load_ogbench``).
 
     The task's keys are ``examples/sorl/train.py``'s ``task`` block, names, defaults and checks
@@ -142,12 +141,9 @@ class OGBenchDatasetConfig(TaskSettings, ConfigBase):
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_ogbench_dataset"
     _convert_: str = "all"
 
-    def __post_init__(self) -> None:
-        """Nothing to check before instantiation."""
-
 
 @dataclass
-class OGBenchEnvConfig(ConfigBase):
+class OGBenchEnvConfig(_Config):
     """The task's OGBench simulator (``make_ogbench_env``) with TorchRL's ``RewardSum`` (``episode_reward``);
     ``max_episode_steps`` truncates episodes earlier than OGBench's own limit (``StepCounter``)."""
 
@@ -157,9 +153,6 @@ class OGBenchEnvConfig(ConfigBase):
     max_episode_steps: int | None = None
     device: str | None = None
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_ogbench_training_env"
-
-    def __post_init__(self) -> None:
-        """Nothing to check before instantiation."""
 
 
 @dataclass
@@ -218,8 +211,9 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
 
 
 def make_shortcut_actor(
-    *, obs_dim: int | None, action_dim: int | None, hidden_sizes: list[int], layer_norm: bool = False,
-    num_steps: int = 8, deterministic: str = "zero_noise",
+    *, obs_dim: int | None, action_dim: int | None, hidden_sizes: list[int],
+    layer_norm: bool = ShortcutActorConfig.layer_norm, num_steps: int = ShortcutActorConfig.num_steps,
+    deterministic: str = ShortcutActorConfig.deterministic,
 ) -> ShortcutActor:
     """A shortcut actor with actions in OGBench's [-1, 1].
 
@@ -373,7 +367,7 @@ def make_sorl_trainer(
 
 
 @dataclass
-class FQLNetworkConfig(ConfigBase):
+class FQLNetworkConfig(_Config):
     """One of FQL's networks for TorchRL's ``loss=fql`` (``FQLLossConfig``): ``model=fql_flow`` (the BC flow),
     ``model=fql_actor`` (the one-step policy) or ``model=fql_critic`` (the critic ensemble), as
     :func:`make_fql_network` builds them. ``seed`` makes the initialisation repeatable (each part its own stream);
@@ -382,15 +376,12 @@ class FQLNetworkConfig(ConfigBase):
     part: str = MISSING
     obs_dim: int = MISSING
     action_dim: int = MISSING
-    hidden_sizes: list[int] = field(default_factory=lambda: list(_REFERENCE_HIDDEN))
+    hidden_sizes: list[int] = field(default_factory=lambda: default_of(make_fql_flow, "hidden_sizes"))
     layer_norm: bool = False
     num_steps: int | None = None
     num_qvalue_nets: int | None = None
     seed: int | None = None
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_fql_network"
-
-    def __post_init__(self) -> None:
-        """Nothing to check before instantiation."""
 
 
 #: The builder of each FQL network part and the offset of its seed.
