@@ -32,7 +32,8 @@ from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.objectives.sorl import SORLNetworks, _next, summed_actor_terms
 
 __all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "OptimizerStates", "SORLUpdater", "StateCopy", "adam_options",
-           "batch_entries", "clip_global_norm_", "global_norm", "plain_tensor_networks", "refuse_non_finite"]
+           "batch_entries", "clip_global_norm_", "global_norm", "plain_tensor_networks", "refuse_non_finite",
+           "trainable"]
 
 OPTIMIZER_MODES = ("reference", "separate")
 PRECISIONS = ("fp32", "bf16")
@@ -86,8 +87,14 @@ def adam_options(fused: bool, cudagraph: bool) -> dict:
     return {"fused": True if fused else None, "foreach": None, "capturable": cudagraph}
 
 
-def _trainable(params: TensorDictBase) -> list[torch.Tensor]:
-    """The leaves that take gradients (a ``ShortcutActor``'s action bounds are buffers, not parameters)."""
+def trainable(params: TensorDictBase) -> list[torch.Tensor]:
+    """The leaves that take gradients (a ``ShortcutActor``'s action bounds are buffers, not parameters); the
+    tensors an updater steps and its finite-update guard copies (``SORLUpdater``, ``FQLUpdater``).
+
+    Examples:
+        >>> trainable(TensorDict({"w": torch.ones(2, requires_grad=True), "low": torch.zeros(2)}))[0].shape
+        torch.Size([2])
+    """
     return [p for p in params.values(True, True) if p.requires_grad]
 
 
@@ -322,8 +329,8 @@ class SORLUpdater(OptimizerStates):
         self.precision, self.cudagraph = precision, cudagraph
         if precision == "bf16":
             say_if_bf16_is_slow("SORLUpdater", next(loss.parameters()).device)
-        self.actor_params = _trainable(loss.actor_network_params)
-        self.critic_params = _trainable(loss.qvalue_network_params)
+        self.actor_params = trainable(loss.actor_network_params)
+        self.critic_params = trainable(loss.qvalue_network_params)
         self.joint_params = self.actor_params + self.critic_params
         self._adam_options = adam_options(self.fused, cudagraph)
         if optimizer == "reference":

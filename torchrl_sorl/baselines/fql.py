@@ -24,9 +24,9 @@ from torchrl_sorl.update import (
     OPTIMIZER_MODES,
     OptimizerStates,
     StateCopy,
-    _trainable,
     clip_global_norm_,
     refuse_non_finite,
+    trainable,
 )
 
 __all__ = ["FQLBestOfN", "FQLUpdater", "fql_loss_terms", "fql_policy", "make_fql_actor", "make_fql_critic",
@@ -169,7 +169,7 @@ class FQLUpdater(OptimizerStates):
         self.mode = optimizer
         self.tau = tau
         self.grad_clip_norm = grad_clip_norm
-        self.params = {name: _trainable(getattr(loss, f"{name}_params")) for name in NETWORKS}
+        self.params = {name: trainable(getattr(loss, f"{name}_params")) for name in NETWORKS}
         if optimizer == "reference":
             groups = {"optimizer": [p for params in self.params.values() for p in params]}
         else:
