@@ -107,6 +107,19 @@ def test_each_format_gives_the_eager_actors_actions(policies, exported, fmt, cas
 
 
 @pytest.mark.filterwarnings(TORCH_PYTREE)
+@pytest.mark.parametrize("verifier", ["lcb:0.5", "margin:0.05", "consensus:0.05", "improve:1"])
+def test_every_ranking_rule_exports_and_ranks_as_the_eager_actor(policies, tmp_path, verifier):
+    best = policies["M2xN4"]
+    ranked = BestOfNActor(best.actor, best.qvalue_network, num_samples=4, num_steps=2, verifier=verifier)
+    obs = torch.randn(7, OBS)
+    want, noise = eager_and_noise(ranked, 2, 4, obs)
+    for fmt in ("program", "onnx"):
+        policy = load_exported(_export(ranked, tmp_path / f"ranked{suffix(fmt)}", "M2xN4", fmt))
+        assert policy.metadata["verifier"] == verifier
+        torch.testing.assert_close(policy(obs, noise), want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.filterwarnings(TORCH_PYTREE)
 def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_path):
     """One AOTInductor compile (about 15 s on the 2-core CPU): best-of-N, whose graph holds the M-step sampler too;
     the package also reloads in a fresh process without the trainer."""

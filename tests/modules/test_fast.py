@@ -41,7 +41,7 @@ def test_fast_shortcut_actor_matches_the_plain_one(num_steps, batch_shape):
 
 @pytest.mark.parametrize(("q_agg", "verifier"),
                          [("mean", "argmax"), ("min", "argmax"), ("mean", "lcb:0.5"), ("min", "margin:0.05"),
-                          ("mean", "consensus:0.05")])
+                          ("mean", "consensus:0.05"), ("mean", "improve:1")])
 @pytest.mark.parametrize("batch_shape", [(), (3,), (2, 2)])
 def test_fast_best_of_n_matches_the_plain_one(q_agg, verifier, batch_shape):
     actor = make_actor(2)

@@ -54,17 +54,36 @@ def test_consensus_penalises_the_outlying_candidate_by_hand():
     assert torch.equal(Verifier("consensus").choose(candidates, members)[0], Verifier().choose(candidates, members)[0])
 
 
+def test_improve_bounds_each_candidate_s_gain_over_the_policy_sample_by_hand():
+    # MEMBERS, state 0: gains over candidate 0 per member [0, 2, 8] and [0, 1, -2]: mean [0, 1.5, 3], std [0, 0.5, 5]
+    # state 1: gains [0, 0, -1] in both members: mean [0, 0, -1], std 0
+    action, value, scores = Verifier("improve", beta=1.0).choose(CANDIDATES, MEMBERS)
+    torch.testing.assert_close(scores, torch.tensor([[0.0, 0.0], [1.0, 0.0], [-2.0, -1.0]]))
+    assert action.squeeze(-1).tolist() == [2.0, 1.0] and value.squeeze(-1).tolist() == [1.0, 0.0]
+    action, _, scores = Verifier("improve").choose(CANDIDATES, MEMBERS)  # beta 0: the mean gain, argmax's choice
+    assert action.squeeze(-1).tolist() == Verifier().choose(CANDIDATES, MEMBERS)[0].squeeze(-1).tolist()
+    # where it differs from lcb: the members disagree about candidate 0 by 10 and candidate 1 beats it in only one
+    members = torch.tensor([[[0.0], [-1.0]], [[-10.0], [-5.0]]])  # [E=2, N=2, B=1]
+    candidates = torch.tensor([[[0.0]], [[1.0]]])
+    assert Verifier("lcb", beta=1.0).choose(candidates, members)[0].item() == 1.0  # its min Q: -5 beats -10
+    assert Verifier("improve", beta=1.0).choose(candidates, members)[0].item() == 0.0  # gains -1 and +5: kept
+
+
 def test_the_text_form_round_trips_and_bad_rules_are_named():
-    for text in ("argmax", "lcb:0.5", "margin:0.05", "consensus:0.01"):
+    for text in ("argmax", "lcb:0.5", "margin:0.05", "consensus:0.01", "improve:1"):
         assert Verifier.parse(text).name == text
     assert Verifier.parse("margin:0.1", q_agg="min").q_agg == "min"
     assert Verifier.parse("lcb:1", q_agg="min").q_agg == "mean"  # lcb replaces the aggregation
-    for bad in ("best", "lcb", "lcb:x", "argmax:1", "margin:-0.1", "lcb:nan", "consensus", "consensus:-1"):
+    for bad in ("best", "lcb", "lcb:x", "argmax:1", "margin:-0.1", "lcb:nan", "consensus", "consensus:-1",
+                "improve", "improve:-1"):
         with pytest.raises(ValueError, match="verifier"):
             Verifier.parse(bad)
     with pytest.raises(ValueError, match="needs q_agg='mean'"):
         Verifier("lcb", q_agg="min", beta=1.0)
-    with pytest.raises(ValueError, match="used by rule 'lcb' only"):
+    assert Verifier.parse("improve:1", q_agg="min").q_agg == "mean"
+    with pytest.raises(ValueError, match="rule 'improve' ranks by mean - beta"):
+        Verifier("improve", q_agg="min", beta=1.0)
+    with pytest.raises(ValueError, match="used by rule 'lcb' or 'improve' only"):
         Verifier("argmax", beta=1.0)
     with pytest.raises(ValueError, match="used by rule 'consensus' only"):
         Verifier("margin", margin=0.1, weight=1.0)

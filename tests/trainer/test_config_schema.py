@@ -45,7 +45,7 @@ BAD_TRAIN = [
     (["eval.num_steps=6"], r"eval.num_steps=6"),
     (["eval.sweep.num_steps=[1,2,5]"], r"eval.sweep.num_steps=\[1, 2, 5\]: allowed: a non-empty list"),
     (["eval.sweep.num_samples=[0]"], r"eval.sweep.num_samples=\[0\]"),
-    (["eval.sweep.verifier=lcb"], r"eval.sweep.verifier='lcb': allowed: 'argmax', 'lcb:<beta>', 'margin:<fraction>' or 'consensus:<weight>'"),
+    (["eval.sweep.verifier=lcb"], r"eval.sweep.verifier='lcb': allowed: 'argmax', 'lcb:<beta>', 'margin:<fraction>', 'consensus:<weight>' or 'improve:<beta>'"),
     (["eval.num_episodes=0"], r"eval.num_episodes=0: allowed: an integer >= 1"),
     (["eval.num_envs=0"], r"eval.num_envs=0"),
     (["eval.num_samples=0"], r"eval.num_samples=0"),

@@ -17,6 +17,12 @@ default. The other rules guard against a verifier that is exploited away from th
   (the sample-consensus idea of Wang et al., 2023, "Self-Consistency Improves Chain of Thought Reasoning").
   Motivated by a diagnostic (the candidates' Q differ by about 1% of |Q|, and argmax keeps the largest
   actions), it did not help when measured: ``docs/results/verifier`` (it harmed more cells than argmax).
+- ``"improve"``: rank by a lower bound on each candidate's improvement over candidate 0 (the policy's own
+  sample), member by member: ``mean_e(Q_e(a) - Q_e(a_0)) - beta * std_e(...)``, so candidate 0 scores 0 and is
+  kept unless another beats it on that bound. The pessimism is on the improvement, as in safe policy improvement
+  (Laroche et al., 2019, "Safe Policy Improvement with Baseline Bootstrapping"), not on the values: an offset on
+  which the members disagree for every action of a state cancels. With 2 members ``beta = 1`` keeps candidate 0
+  unless a candidate beats it in both; ``beta = 0`` is ``argmax``. It needs ``q_agg="mean"``.
 """
 
 from __future__ import annotations
@@ -31,8 +37,11 @@ from torchrl_sorl.modules.ensemble import aggregate_members, validate_q_agg
 
 __all__ = ["Verifier", "select_best"]
 
-RULES = ("argmax", "lcb", "margin", "consensus")
-OPTION = {"lcb": "beta", "margin": "margin", "consensus": "weight"}  # each rule's one number, by field name
+RULES = ("argmax", "lcb", "margin", "consensus", "improve")
+OPTION = {"lcb": "beta", "margin": "margin", "consensus": "weight", "improve": "beta"}  # each rule's one number
+#: The text forms :meth:`Verifier.parse` reads (the configs' ``sweep.verifier``).
+FORMS = ("'argmax', 'lcb:<beta>', 'margin:<fraction>', 'consensus:<weight>' or 'improve:<beta>' (each number "
+         "finite and >= 0)")
 
 
 def select_best(candidates: torch.Tensor, values: torch.Tensor,
@@ -62,9 +71,9 @@ class Verifier:
         Verifier(rule='lcb', q_agg='mean', beta=0.5, margin=0.0, weight=0.0)
     """
 
-    rule: Literal["argmax", "lcb", "margin", "consensus"] = "argmax"
+    rule: Literal["argmax", "lcb", "margin", "consensus", "improve"] = "argmax"
     q_agg: Literal["mean", "min"] = "mean"
-    beta: float = 0.0  # lcb: how many member standard deviations below the mean
+    beta: float = 0.0  # lcb / improve: how many member standard deviations below the mean
     margin: float = 0.0  # margin: the relative gain a candidate needs over candidate 0
     weight: float = 0.0  # consensus: the penalty per unit of mean distance to the other candidates, times |mean Q|
 
@@ -76,18 +85,18 @@ class Verifier:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"verifier {name} must be a finite number >= 0, got {value!r}.")
-        if self.rule == "lcb" and self.q_agg != "mean":
-            raise ValueError("verifier rule 'lcb' ranks by mean - beta * std over the members: it needs q_agg='mean' "
-                             f"(q_agg={self.q_agg!r} would be ignored).")
-        for rule, name in OPTION.items():
-            if self.rule != rule and getattr(self, name):
-                raise ValueError(f"verifier {name}={getattr(self, name)} is used by rule {rule!r} only "
+        if self.rule in ("lcb", "improve") and self.q_agg != "mean":
+            raise ValueError(f"verifier rule {self.rule!r} ranks by mean - beta * std over the members: it needs "
+                             f"q_agg='mean' (q_agg={self.q_agg!r} would be ignored).")
+        for name in set(OPTION.values()) - {OPTION.get(self.rule)}:
+            if getattr(self, name):
+                users = " or ".join(repr(rule) for rule, field in OPTION.items() if field == name)
+                raise ValueError(f"verifier {name}={getattr(self, name)} is used by rule {users} only "
                                  f"(rule={self.rule!r}).")
 
     @classmethod
     def parse(cls, text: str, q_agg: str = "mean") -> Verifier:
-        """``"argmax"``, ``"lcb:<beta>"``, ``"margin:<fraction>"`` or ``"consensus:<weight>"`` (the config and CLI
-        form)."""
+        """One of :data:`FORMS`: ``"argmax"``, ``"lcb:<beta>"``, ... (the config and CLI form)."""
         rule, _, value = str(text).partition(":")
         if rule == "argmax" and not value:
             return cls("argmax", q_agg)
@@ -97,19 +106,21 @@ class Verifier:
             except ValueError:
                 number = None
             if number is not None:
-                return cls(rule, "mean" if rule == "lcb" else q_agg, **{OPTION[rule]: number})
-        raise ValueError("verifier must be 'argmax', 'lcb:<beta>', 'margin:<fraction>' or 'consensus:<weight>', "
-                         f"got {text!r}.")
+                return cls(rule, "mean" if rule in ("lcb", "improve") else q_agg, **{OPTION[rule]: number})
+        raise ValueError(f"verifier must be {FORMS}, got {text!r}.")
 
     @property
     def name(self) -> str:
-        """The :meth:`parse` form: ``"argmax"``, ``"lcb:0.5"``, ``"margin:0.05"``, ``"consensus:0.01"``."""
+        """The :meth:`parse` form: ``"argmax"``, ``"lcb:0.5"``, ``"margin:0.05"``, ``"improve:1"``, ..."""
         return self.rule if self.rule == "argmax" else f"{self.rule}:{getattr(self, OPTION[self.rule]):g}"
 
     def scores(self, member_values: torch.Tensor) -> torch.Tensor:
         """Each candidate's score from the members' values: ``[E, N, *B]`` -> ``[N, *B]``."""
         if self.rule == "lcb":
             return member_values.mean(0) - self.beta * member_values.std(0, correction=0)
+        if self.rule == "improve":  # each member's gain over candidate 0, then its lower bound
+            gain = member_values - member_values[:, :1]
+            return gain.mean(0) - self.beta * gain.std(0, correction=0)
         return aggregate_members(member_values, self.q_agg)
 
     def choose(self, candidates: torch.Tensor, member_values: torch.Tensor

@@ -38,7 +38,7 @@ from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.data.ogbench import ogbench_env_id
 from torchrl_sorl.export import FORMATS
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
-from torchrl_sorl.modules.verifier import Verifier
+from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.methods import method_name
@@ -138,8 +138,7 @@ BOOLEAN = Rule("true or false", lambda v: isinstance(v, bool))
 STRING = Rule("a non-empty string", lambda v: isinstance(v, str) and bool(v))
 POSITIVE = integer(1)
 STEP_COUNTS = list_of(power_of_two())
-VERIFIER = Rule("'argmax', 'lcb:<beta>', 'margin:<fraction>' or 'consensus:<weight>' (beta, fraction, weight >= 0)",
-                _is_verifier)
+VERIFIER = Rule(FORMS, _is_verifier)
 STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
                             lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
 
@@ -238,7 +237,7 @@ class SweepSettings:
     num_steps: list[int] = setting([1, 2, 4, 8, 16], STEP_COUNTS, "the Euler step counts M")
     num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE), "the best-of-N sample counts N")
     num_episodes: int = setting(50, POSITIVE, "episodes per cell")
-    verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction> or consensus:<weight> (torchrl_sorl.modules.verifier)")
+    verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction>, consensus:<weight> or improve:<beta> (torchrl_sorl.modules.verifier)")
 
 
 @dataclass
