@@ -5,9 +5,11 @@
                                                  # (TorchRL's names: loss.gamma, trainer.offline_steps)
 
 Every SORL setting is checked before any data is read (``validate_native_config``); a bad one prints all
-problems by key and exits with status 2.
+problems by key and exits with status 2, as does a ``run_dir`` that another trainer holds or whose checkpoints
+belong to another run (``resume=`` continues them, ``overwrite=true`` deletes them first).
 """
 import sys
+from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -17,21 +19,26 @@ from torchrl.trainers.algorithms.configs import instantiate_trainer
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
+from torchrl_sorl.trainer.run_dir import own_output_dir
 
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")
 def main(cfg) -> None:
+    checkpoints = Path(cfg.checkpoint_rotation.directory)
     try:
         validate_native_config(cfg)
+        # the run owns its directory: a lock, and another run's checkpoints refused unless resume= or overwrite=true
+        with own_output_dir(checkpoints.parent, resume=cfg.resume is not None, overwrite=cfg.overwrite,
+                            checkpoints=checkpoints.name):
+            trainer = instantiate_trainer(cfg)
+            # SIGTERM / SIGUSR1: stop at the next update, write a last checkpoint, exit 128 + the signal
+            with stop_requested_by_signal(trainer, f"resume={checkpoints}"):
+                trainer.train()
     except ConfigError as err:
         if HydraConfig.get().mode == RunMode.MULTIRUN:  # fail this job only
             raise
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    trainer = instantiate_trainer(cfg)
-    # SIGTERM / SIGUSR1: stop at the next update, write a last checkpoint, exit 128 + the signal
-    with stop_requested_by_signal(trainer, f"resume={cfg.checkpoint_rotation.directory}"):
-        trainer.train()
 
 
 if __name__ == "__main__":

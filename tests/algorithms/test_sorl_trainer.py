@@ -254,7 +254,8 @@ def _evaluated(checkpoints: Path, out: Path, **sweep: list[int]) -> list[dict]:
 
 
 def test_script_trains_and_its_run_resumes_exactly(tmp_path):
-    """The ten-line script runs 4 updates; resuming its checkpoints to 8 == 8 updates straight (bit-identical)."""
+    """The ten-line script runs 4 updates and owns its run_dir (a second run there without resume= is refused);
+    resuming its checkpoints to 8 == 8 updates straight (bit-identical)."""
     data, resumed, straight = tmp_path / "data", tmp_path / "resumed", tmp_path / "straight"
     done = subprocess.run([sys.executable, str(SCRIPT), *_tiny(data, resumed, 4)],
                           capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
@@ -263,6 +264,9 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     assert (resumed / "logs/sorl/scalars/eval/M2/success_rate.csv").is_file()
     validation = (resumed / "logs/sorl/scalars/validation/critic/loss.csv").read_text().splitlines()
     assert [line.split(",")[0] for line in validation] == ["2", "4"]  # every validation_interval updates
+    again = subprocess.run([sys.executable, str(SCRIPT), *_tiny(data, resumed, 4)],  # no resume=: refused, exit 2
+                           capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
+    assert again.returncode == 2 and "holds 1 checkpoint(s) of another run" in again.stderr, again.stderr[-3000:]
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
     cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
     trainer = instantiate_trainer(cfg, overrides=["trainer.gradient_steps=8"])

@@ -87,8 +87,9 @@ def _claim_checkpoints(ckpt_dir: Path, *, resume: bool, overwrite: bool) -> None
 
 
 @contextlib.contextmanager
-def own_output_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> Iterator[Path]:
-    """Lock ``out_dir`` for this run and make sure its checkpoints are this run's; yields the checkpoint dir.
+def own_output_dir(out_dir: Path, *, resume: bool, overwrite: bool, checkpoints: str = "checkpoints") -> Iterator[Path]:
+    """Lock ``out_dir`` for this run and make sure its checkpoints (``out_dir / checkpoints``) are this run's;
+    yields the checkpoint dir. Both entry scripts call it (``examples/sorl/train.py`` through ``train``).
 
     Examples:
         >>> import tempfile
@@ -99,6 +100,6 @@ def own_output_dir(out_dir: Path, *, resume: bool, overwrite: bool) -> Iterator[
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with _locked(out_dir):
-        ckpt_dir = out_dir / "checkpoints"
+        ckpt_dir = out_dir / checkpoints
         _claim_checkpoints(ckpt_dir, resume=resume, overwrite=overwrite)
         yield ckpt_dir

@@ -22,6 +22,7 @@ defaults:
 
 task: pointmaze-medium-navigate-singletask-task3-v0
 resume: null        # a checkpoint or the checkpoints directory of an earlier run: continue it exactly
+overwrite: false     # true: delete the checkpoints an earlier run left in run_dir and start over
 run_dir: outputs/torchrl_native/${task}/seed${trainer.seed}
 
 dataset:

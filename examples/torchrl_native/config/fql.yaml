@@ -23,6 +23,7 @@ defaults:
 
 task: pointmaze-medium-navigate-singletask-task3-v0
 resume: null        # a checkpoint or the checkpoints directory of an earlier run: continue it exactly
+overwrite: false     # true: delete the checkpoints an earlier run left in run_dir and start over
 run_dir: outputs/torchrl_native/fql/${task}/seed${trainer.seed}
 obs_dim: ${ogbench_dim:${task},observation}
 action_dim: ${ogbench_dim:${task},action}
