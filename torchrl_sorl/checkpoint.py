@@ -37,6 +37,7 @@ __all__ = [
     "content_digest",
     "dataset_fingerprint",
     "parameter_shapes",
+    "verify_network_shapes",
     "read_checkpoint",
     "resolve_checkpoint",
     "saved_steps",
@@ -226,6 +227,16 @@ def verify_checkpoint(state: Mapping[str, Any], expected: Mapping[str, Any], *, 
         raise CheckpointMismatchError(
             f"refusing to use {source}: it was written by a different run:\n  {shown}{more}"
         )
+
+
+def verify_network_shapes(saved: Mapping[str, Any], loss: nn.Module, *, source: Any = "checkpoint") -> None:
+    """Raise :class:`CheckpointMismatchError` naming every tensor of a saved loss ``state_dict`` whose shape differs
+    from ``loss``'s (a clear refusal, not an error from inside ``load_state_dict``).
+
+    >>> verify_network_shapes(torch.nn.Linear(3, 2).state_dict(), torch.nn.Linear(3, 2))
+    """
+    verify_checkpoint({"parameter_shapes": parameter_shapes({"loss": saved})},
+                      {"parameter_shapes": parameter_shapes({"loss": loss})}, source=source)
 
 
 def _leaves(data: TensorDictBase | Mapping[str, Any]) -> list[tuple[str, torch.Tensor]]:

@@ -20,6 +20,7 @@ import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers the config
 from tests.trainer.configs import ROOT, SCRIPT_ENV
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 from torchrl_sorl.algorithms import SORLTrainer
+from torchrl_sorl.checkpoint import CheckpointMismatchError
 from torchrl_sorl.data.arrays import buffer_from_tensordict
 from torchrl_sorl.update import SORLUpdater
 
@@ -267,6 +268,10 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     again = subprocess.run([sys.executable, str(SCRIPT), *_tiny(data, resumed, 4)],  # no resume=: refused, exit 2
                            capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
     assert again.returncode == 2 and "holds 1 checkpoint(s) of another run" in again.stderr, again.stderr[-3000:]
+    other_net = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
+    shape = r"parameter_shapes.loss.actor_network_params.network.mlp.0.weight is \[16, 6\] in the checkpoint but \[8, 6\]"
+    with pytest.raises(CheckpointMismatchError, match=shape):
+        instantiate_trainer(other_net, overrides=["loss.actor_network.hidden_sizes=[8]"])
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
     cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
     trainer = instantiate_trainer(cfg, overrides=["trainer.gradient_steps=8"])

@@ -34,6 +34,7 @@ from torchrl_sorl.checkpoint import (
     content_digest,
     read_checkpoint,
     resolve_checkpoint,
+    verify_network_shapes,
 )
 from torchrl_sorl.interrupts import interrupts_kept, signals_deferred
 from torchrl_sorl.objectives import SORLLoss
@@ -329,11 +330,14 @@ class SORLTrainer(OfflineToOnlineTrainer):
                        **kwargs: Any) -> SORLTrainer:
         """TorchRL's restore (``file``: a checkpoint or a checkpoint directory, its newest), after checking the
         checkpoint's content against the digest in its manifest (:func:`~torchrl_sorl.checkpoint.read_checkpoint`):
-        a truncated or edited checkpoint is refused before anything is restored. ``check`` sees the verified
+        a truncated or edited checkpoint is refused before anything is restored, and so is one whose networks
+        have other shapes (each differing tensor named). ``check`` sees the verified
         components (by name) first and refuses by raising: resume checks the run's identity there, so the
         checkpoint is read once for both checks and once by TorchRL's restore."""
         path = resolve_checkpoint(file)
         state = read_checkpoint(path)
+        if "loss_module" in state:  # each network tensor whose shape differs is named (not a load_state_dict error)
+            verify_network_shapes(state["loss_module"], self.loss_module, source=path)
         if check is not None:
             check(state)
         super().load_from_file(path, **kwargs)

@@ -15,10 +15,9 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.checkpoint import (
     CheckpointMismatchError,
-    parameter_shapes,
     read_checkpoint,
     resolve_checkpoint,
-    verify_checkpoint,
+    verify_network_shapes,
 )
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import load_exported
@@ -63,8 +62,7 @@ def load_trained_loss(path: Path, state: Mapping[str, Any], env: EnvBase) -> Los
     :func:`~torchrl_sorl.checkpoint.read_checkpoint` returns them), refused unless its parameter shapes match, with
     the checkpoint's weights loaded."""
     loss = rebuild_loss(state["config"], env)
-    verify_checkpoint({"parameter_shapes": parameter_shapes({"loss": state["loss_module"]})},
-                      {"parameter_shapes": parameter_shapes({"loss": loss})}, source=path)
+    verify_network_shapes(state["loss_module"], loss, source=path)
     loss.load_state_dict(state["loss_module"])
     return loss
 

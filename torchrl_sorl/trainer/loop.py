@@ -82,7 +82,8 @@ def exit_on_user_error(reraise: bool = False) -> Iterator[None]:
 
 
 def run_identity(cfg: Mapping[str, Any], loss: LossModule, data_fingerprint: str) -> dict[str, Any]:
-    """What a checkpoint must match to be resumed or evaluated: task, dataset and parameter shapes."""
+    """What a checkpoint must match to be resumed: task and dataset, and (a record) the parameter shapes, which
+    :meth:`SORLTrainer.load_from_file` checks against the saved networks themselves for every caller."""
     return {
         "task": cfg["task"]["name"],
         "dataset_fingerprint": data_fingerprint,
