@@ -96,7 +96,7 @@ class Verifier:
 
     @classmethod
     def parse(cls, text: str, q_agg: str = "mean") -> Verifier:
-        """One of :data:`FORMS`: ``"argmax"``, ``"lcb:<beta>"``, ... (the config and CLI form)."""
+        """One of the text forms in ``FORMS``: ``"argmax"``, ``"lcb:<beta>"``, ... (the config and CLI form)."""
         rule, _, value = str(text).partition(":")
         if rule == "argmax" and not value:
             return cls("argmax", q_agg)
