@@ -39,6 +39,7 @@ __all__ = ["Verifier", "select_best"]
 
 RULES = ("argmax", "lcb", "margin", "consensus", "improve")
 OPTION = {"lcb": "beta", "margin": "margin", "consensus": "weight", "improve": "beta"}  # each rule's one number
+MEAN_ONLY = ("lcb", "improve")  # the rules that rank by the members' mean and std: they need q_agg="mean"
 #: The text forms :meth:`Verifier.parse` reads (the configs' ``sweep.verifier``).
 FORMS = ("'argmax', 'lcb:<beta>', 'margin:<fraction>', 'consensus:<weight>' or 'improve:<beta>' (each number "
          "finite and >= 0)")
@@ -85,7 +86,7 @@ class Verifier:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"verifier {name} must be a finite number >= 0, got {value!r}.")
-        if self.rule in ("lcb", "improve") and self.q_agg != "mean":
+        if self.rule in MEAN_ONLY and self.q_agg != "mean":
             raise ValueError(f"verifier rule {self.rule!r} ranks by mean - beta * std over the members: it needs "
                              f"q_agg='mean' (q_agg={self.q_agg!r} would be ignored).")
         for name in set(OPTION.values()) - {OPTION.get(self.rule)}:
@@ -106,7 +107,7 @@ class Verifier:
             except ValueError:
                 number = None
             if number is not None:
-                return cls(rule, "mean" if rule in ("lcb", "improve") else q_agg, **{OPTION[rule]: number})
+                return cls(rule, "mean" if rule in MEAN_ONLY else q_agg, **{OPTION[rule]: number})
         raise ValueError(f"verifier must be {FORMS}, got {text!r}.")
 
     @property
