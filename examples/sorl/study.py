@@ -54,6 +54,7 @@ from torchrl_sorl.seeds import (
     write_cells_csv,
     write_seed_report,
 )
+from torchrl_sorl.trainer.builders import dataset_path
 
 ROOT = Path(__file__).resolve().parents[2]
 NUM_SAMPLES = [1, 4, 8, 16]
@@ -534,8 +535,6 @@ CANDIDATE_RISE = 0.15  # the screening's bar (docs/results/sequential_scaling/pl
 def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, step: int) -> tuple:
     """The authors' code trained to ``step`` on ``run_dir``'s data with its settings (:func:`authors_settings`),
     the same M x N grid evaluated: a ``(command, log, done)`` job and the CSV it writes."""
-    from torchrl_sorl.trainer.builders import dataset_path
-
     config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     out = args.runs / AUTHORS / setting / f"seed{seed}" / f"step{step}.csv"
     command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
@@ -584,6 +583,9 @@ def sequential(args: argparse.Namespace) -> None:
         jobs, theirs = [], []
         for (task, net, step) in candidates:
             for seed in args.seeds:
+                if not (args.runs / f"{task}-{net}" / f"seed{seed}" / ".hydra" / "config.yaml").is_file():
+                    print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
+                    continue
                 job, out = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed, step)
                 jobs.append(job)
                 theirs.append((AUTHORS, task, net, seed, step, out))
