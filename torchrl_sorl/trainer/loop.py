@@ -30,7 +30,6 @@ from torchrl_sorl.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
     dataset_fingerprint,
-    parameter_shapes,
 )
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.evaluation import record_video
@@ -81,14 +80,10 @@ def exit_on_user_error(reraise: bool = False) -> Iterator[None]:
         raise SystemExit(2) from None
 
 
-def run_identity(cfg: Mapping[str, Any], loss: LossModule, data_fingerprint: str) -> dict[str, Any]:
-    """What a checkpoint must match to be resumed: task and dataset, and (a record) the parameter shapes, which
-    :meth:`SORLTrainer.load_from_file` checks against the saved networks themselves for every caller."""
-    return {
-        "task": cfg["task"]["name"],
-        "dataset_fingerprint": data_fingerprint,
-        "parameter_shapes": parameter_shapes({"loss": loss}),
-    }
+def run_identity(cfg: Mapping[str, Any], data_fingerprint: str) -> dict[str, Any]:
+    """What a checkpoint must match to be resumed: task and dataset (the networks' shapes are checked against
+    the saved networks themselves, :meth:`SORLTrainer.load_from_file`, for every caller)."""
+    return {"task": cfg["task"]["name"], "dataset_fingerprint": data_fingerprint}
 
 
 def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
@@ -145,7 +140,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     torch.manual_seed(seed)
     loss = build_method_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
     updater = build_updater(loss, optim, cfg["compile"])
-    identity = run_identity(cfg, loss, fingerprint)
+    identity = run_identity(cfg, fingerprint)
 
     logger = _make_logger(cfg, out_dir)
     total = int(optim["gradient_steps"])

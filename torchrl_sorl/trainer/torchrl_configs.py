@@ -19,6 +19,7 @@ Examples:
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -70,6 +71,9 @@ __all__ = [
     "make_sorl_trainer",
     "ogbench_dim",
 ]
+
+_EVAL_NUM_STEPS = tuple(default_of(SORLEvaluationHook, "num_steps"))  # the evaluation's M, the hook's default
+
 
 @dataclass
 class _Config(ConfigBase):
@@ -187,7 +191,7 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     optim_steps_per_batch: int = default_of(SORLTrainer, "optim_steps_per_batch")
     eval_env: Any = None
     eval_interval: int = default_of(SORLEvaluationHook, "interval")
-    eval_num_steps: list[int] = field(default_factory=lambda: default_of(SORLEvaluationHook, "num_steps"))
+    eval_num_steps: list[int] = field(default_factory=lambda: list(_EVAL_NUM_STEPS))
     eval_num_episodes: int = default_of(SORLEvaluationHook, "num_episodes")
     eval_num_samples: int = default_of(SORLEvaluationHook, "num_samples")
     eval_final: bool = default_of(SORLEvaluationHook, "final")
@@ -318,7 +322,8 @@ def _collector_factory(collector: Any, policy: nn.Module, total_frames: int) -> 
 def make_sorl_trainer(
     *, loss_module: Any, replay_buffer: ReplayBuffer, collector: Any = None, total_frames: int = 0,
     offline_fraction: float | None = SORLTrainerConfig.offline_fraction, eval_env: EnvBase | None = None,
-    eval_interval: int = SORLTrainerConfig.eval_interval, eval_num_steps: list[int] | None = None,
+    eval_interval: int = SORLTrainerConfig.eval_interval,
+    eval_num_steps: Sequence[int] = _EVAL_NUM_STEPS,
     eval_num_episodes: int = SORLTrainerConfig.eval_num_episodes,
     eval_num_samples: int = SORLTrainerConfig.eval_num_samples, eval_final: bool = SORLTrainerConfig.eval_final,
     validation_dataset: ReplayBuffer | None = None, validation_interval: int = 0, seed: int | None = None,
@@ -355,7 +360,7 @@ def make_sorl_trainer(
     if eval_env is not None:
         SORLEvaluationHook(
             eval_env, interval=eval_interval, num_episodes=eval_num_episodes,
-            num_steps=default_of(SORLEvaluationHook, "num_steps") if eval_num_steps is None else eval_num_steps,
+            num_steps=eval_num_steps,
             num_samples=eval_num_samples, final=eval_final, seed=0 if seed is None else seed,
         ).register(trainer)
     if validation_dataset is not None and validation_interval > 0:
