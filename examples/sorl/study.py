@@ -142,6 +142,10 @@ def _run(command: list[str], log: Path, done: Path | None = None) -> None:
 
 
 def _read(path: Path, **extra) -> list[dict]:
+    """The rows of one ``scaling.csv`` (with ``extra`` in each); a file that is not there is named and gives none."""
+    if not path.is_file():
+        print(f"missing: {path}")
+        return []
     with path.open(newline="") as file:
         return [{**row, **extra, "num_steps": int(row["num_steps"]), "num_samples": int(row["num_samples"]),
                  "success_rate": float(row["success_rate"])} for row in csv.DictReader(file)]
@@ -210,10 +214,7 @@ def _train_variants(args: argparse.Namespace, variants: list[str]) -> list[dict]
     for variant in variants:
         for seed in args.seeds:
             path = args.runs / variant / f"seed{seed}" / "scaling" / "scaling.csv"
-            if path.is_file():
-                rows += [r for r in _read(path, variant=variant, seed=seed) if r["num_samples"] in args.num_samples]
-            else:
-                print(f"missing: {path}")
+            rows += [r for r in _read(path, variant=variant, seed=seed) if r["num_samples"] in args.num_samples]
     return rows
 
 
@@ -619,13 +620,8 @@ def sequential(args: argparse.Namespace) -> None:
 
 def _found(rows: list[tuple]) -> list[dict]:
     """The rows of each ``(code, task, network, seed, step, csv)`` that exists; the missing ones are named."""
-    found = []
-    for code, task, net, seed, step, path in rows:
-        if path.is_file():
-            found += _read(path, code=code, task=task, network=net, seed=seed, step=step)
-        else:
-            print(f"missing: {path}")
-    return found
+    return [r for code, task, net, seed, step, path in rows
+            for r in _read(path, code=code, task=task, network=net, seed=seed, step=step)]
 
 
 def checkpoints(args: argparse.Namespace) -> None:
@@ -640,11 +636,7 @@ def checkpoints(args: argparse.Namespace) -> None:
             jobs.append(_evaluate_job(ckpt, out, args.num_samples, args.num_steps))
     _pool(jobs, args.jobs)
     for step in args.steps:
-        path = args.run / f"eval_step{step}" / "scaling.csv"
-        if path.is_file():
-            rows += _read(path, step=step)
-        else:
-            print(f"missing: {path}")
+        rows += _read(args.run / f"eval_step{step}" / "scaling.csv", step=step)
     cells = aggregate_seeds(rows, ["step", "num_samples", "num_steps"])
     config = OmegaConf.load(args.run / ".hydra" / "config.yaml")
     notes = (f"One run of the embedded default ({config.optim.gradient_steps} updates, optim.optimizer_mode="
