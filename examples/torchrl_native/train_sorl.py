@@ -6,7 +6,9 @@
 
 Every SORL setting is checked before any data is read (``validate_native_config``); a bad one prints all
 problems by key and exits with status 2, as does a ``run_dir`` that another trainer holds or whose checkpoints
-belong to another run (``resume=`` continues them, ``overwrite=true`` deletes them first).
+belong to another run (``resume=`` continues them, ``overwrite=true`` deletes them first). On resume, a changed
+setting that defines the run (``trainer.seed``, the networks, ...) is refused the same way; any other is applied,
+logged and recorded in the checkpoints (``torchrl_sorl.trainer.resume``).
 """
 import sys
 from pathlib import Path
@@ -14,11 +16,11 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
-from torchrl.trainers.algorithms.configs import instantiate_trainer
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
+from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
 
@@ -30,7 +32,7 @@ def main(cfg) -> None:
         # the run owns its directory: a lock, and another run's checkpoints refused unless resume= or overwrite=true
         with own_output_dir(checkpoints.parent, resume=cfg.resume is not None, overwrite=cfg.overwrite,
                             checkpoints=checkpoints.name):
-            trainer = instantiate_trainer(cfg)
+            trainer = instantiate_sorl_trainer(cfg)  # resume=: changed settings checked and recorded
             # SIGTERM / SIGUSR1: stop at the next update, write a last checkpoint, exit 128 + the signal
             with stop_requested_by_signal(trainer, f"resume={checkpoints}"):
                 trainer.train()

@@ -335,6 +335,38 @@ def test_fql_script_trains_evaluates_and_its_run_resumes_exactly(tmp_path):
     assert sorted((r["num_steps"], r["num_samples"], r["alpha"]) for r in rows) == [(1, 1, 10.0), (1, 2, 10.0)]
 
 
+def _resumed(data: Path, run: Path, overrides: list[str]):
+    from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
+
+    cfg = _compose([*_tiny(data, run, 8), f"resume={run / 'checkpoints'}", *overrides])
+    return instantiate_sorl_trainer(cfg, overrides=overrides)
+
+
+def test_native_resume_applies_records_and_refuses_changed_settings(tmp_path, caplog):
+    """As examples/sorl/train.py's resume: a new lr and discount are the config's, not the checkpoint's (TorchRL's
+    restore alone brings the old ones back), each change is logged and recorded in later checkpoints; a changed
+    seed or ladder, or a budget already passed, is refused by name."""
+    from torchrl_sorl.trainer.resume import ResumeError
+
+    data, run = tmp_path / "data", tmp_path / "run"
+    instantiate_trainer(_compose(_tiny(data, run, 4))).train()
+    for changed, key in ((["trainer.seed=3"], "trainer.seed: 0 in the checkpoint, 3 now"),
+                         (["loss.denoise_timesteps=4"], "loss.denoise_timesteps: 8 in the checkpoint, 4 now"),
+                         (["trainer.gradient_steps=2"], "trainer.gradient_steps=2: .* already at step 4")):
+        with pytest.raises(ResumeError, match=key):
+            _resumed(data, run, changed)
+    with caplog.at_level("WARNING", logger="torchrl_sorl.trainer.resume"):
+        trainer = _resumed(data, run, ["trainer.gradient_steps=8", "optimizer.lr=0.5", "loss.discount=0.5"])
+    optimizers = trainer.updater.state_dict()
+    assert trainer.completed_steps == 4 and {g["lr"] for o in optimizers.values() for g in o["param_groups"]} == {0.5}
+    assert trainer.loss_module.value_estimator.gamma.item() == 0.5
+    assert "optimizer.lr changed from 0.001 to 0.5: the optimisers' learning rate is set" in caplog.text
+    trainer.train()
+    record = Checkpoint.read_component(run / "checkpoints/checkpoint-000000000008", "resumes")
+    assert record == [{"step": 4, "checkpoint": "checkpoint-000000000004", "changes": {
+        "loss.discount": [0.99, 0.5], "optimizer.lr": [0.001, 0.5], "trainer.gradient_steps": [4, 8]}}]
+
+
 def test_resume_on_another_dataset_is_refused(tmp_path):
     cfg = _compose(_tiny(tmp_path / "data", tmp_path / "run", 4))
     instantiate_trainer(cfg).train()

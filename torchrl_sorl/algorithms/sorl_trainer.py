@@ -40,7 +40,7 @@ from torchrl_sorl.interrupts import interrupts_kept, signals_deferred
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["SORLTrainer", "apply_adam_settings", "online_replay_buffer"]
+__all__ = ["SORLTrainer", "apply_adam_settings", "online_replay_buffer", "with_learning_rates"]
 
 _ADAM_DEFAULTS = {"weight_decay": 0.0, "amsgrad": False, "maximize": False, "decoupled_weight_decay": False}
 
@@ -127,6 +127,29 @@ class _TargetsUpdatedInTheStep(SoftUpdate):
 
     def step(self) -> None:
         """Nothing: the update step has already updated the targets."""
+
+
+def with_learning_rates(state: Any, source: Any) -> Any:
+    """A copy of the (nested) optimiser ``state_dict`` ``state`` whose param groups have the learning rates of
+    ``source``'s (the same optimisers' ``state_dict``, for example before a restore).
+
+    >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-4)
+    >>> built = {"actor": opt.state_dict()}
+    >>> opt.param_groups[0]["lr"] = 0.5
+    >>> with_learning_rates({"actor": opt.state_dict()}, built)["actor"]["param_groups"][0]["lr"]
+    0.0001
+    """
+    if not isinstance(state, Mapping) or not isinstance(source, Mapping):
+        return state
+    out = {key: with_learning_rates(value, source.get(key)) for key, value in state.items()}
+    if "param_groups" in state:
+        out["param_groups"] = [{**group, "lr": kept["lr"]}
+                               for group, kept in zip(state["param_groups"], source["param_groups"], strict=True)]
+    return out
+
+
+#: The loss buffers that hold settings, not learned values (the value estimator's ``gamma``, the TD discount).
+_SETTING_BUFFERS = "_value_estimator."
 
 
 def _with_digest(metadata: Callable[[Trainer], Mapping[str, Any]] | None) -> Callable[[Trainer], dict[str, Any]]:
@@ -333,14 +356,22 @@ class SORLTrainer(OfflineToOnlineTrainer):
         a truncated or edited checkpoint is refused before anything is restored, and so is one whose networks
         have other shapes (each differing tensor named). ``check`` sees the verified
         components (by name) first and refuses by raising: resume checks the run's identity there, so the
-        checkpoint is read once for both checks and once by TorchRL's restore."""
+        checkpoint is read once for both checks and once by TorchRL's restore.
+
+        The learning rates and the TD discount stay those this trainer was built with: they are settings, not
+        learned values, so a resumed run's config decides them (the checkpoint's optimiser and loss state hold
+        them too, and TorchRL's restore alone would bring the old values back)."""
         path = resolve_checkpoint(file)
         state = read_checkpoint(path)
         if "loss_module" in state:  # each network tensor whose shape differs is named (not a load_state_dict error)
             verify_network_shapes(state["loss_module"], self.loss_module, source=path)
         if check is not None:
             check(state)
+        built = self.updater.state_dict()
+        settings = {k: v.clone() for k, v in self.loss_module.state_dict().items() if k.startswith(_SETTING_BUFFERS)}
         super().load_from_file(path, **kwargs)
+        self.updater.load_state_dict(with_learning_rates(self.updater.state_dict(), built))
+        self.loss_module.load_state_dict(settings, strict=False)
         self._saved_step, self._good_norm = self.completed_steps, _parameter_norm(self.loss_module)
         return self
 

@@ -1,41 +1,49 @@
 """Resume a run from its latest checkpoint (TorchRL's format, :mod:`torchrl_sorl.checkpoint`), saying what was
-restored and what changed.
+restored and what changed, on both entry scripts.
 
 Every setting that differs from the checkpoint's config is either refused (it defines what the checkpoint
-learned: :data:`FIXED`) or applied from now on and recorded: logged as a warning and appended to the
-``"resumes"`` list that every later checkpoint carries (``{"step", "checkpoint", "changes": {key: [old, new]}}``).
-The two settings a checkpoint also stores in its state, the optimisers' learning rate and the TD discount, are
-written over the restored state so that the config, not the checkpoint, decides them.
+learned: :data:`FIXED`, :data:`NATIVE_FIXED` under the TorchRL-native names) or applied from now on and recorded:
+logged as a warning and appended to the ``"resumes"`` list that every later checkpoint carries (``{"step",
+"checkpoint", "changes": {key: [old, new]}}``). The two settings a checkpoint also stores in its state, the
+optimisers' learning rate and the TD discount, stay those of the config
+(:meth:`~torchrl_sorl.algorithms.SORLTrainer.load_from_file`).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl.objectives.common import LossModule
+from hydra.utils import to_absolute_path
+from omegaconf import DictConfig, OmegaConf
+from torchrl.checkpoint import Checkpoint, resolve_checkpoint_path, resume_config
+from torchrl.trainers import Trainer
 
 from torchrl_sorl.algorithms import SORLTrainer
 from torchrl_sorl.checkpoint import CheckpointError, saved_steps, verify_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
 from torchrl_sorl.trainer.task_override import RENAMED
 
-__all__ = ["FIXED", "ResumeError", "config_changes", "resume_run", "with_learning_rate"]
+__all__ = ["FIXED", "NATIVE_FIXED", "ResumeError", "config_changes", "instantiate_sorl_trainer", "resume_run"]
 
 log = logging.getLogger(__name__)
 
 #: Settings (a key, or a group ending in ".") that cannot change on resume.
 FIXED = ("seed", "task.name", "network.", "loss.name", "loss.num_qvalue_nets", "loss.denoise_timesteps",
          "optim.optimizer_mode")
+#: :data:`FIXED` under the names of ``examples/torchrl_native``'s config (its networks are the loss's
+#: ``actor_network`` / ``qvalue_network``, its loss is named by ``_target_``).
+NATIVE_FIXED = ("trainer.seed", "task", "loss.actor_network.", "loss.qvalue_network.", "loss._target_",
+                "loss.num_qvalue_nets", "loss.denoise_timesteps", "trainer.optimizer_mode")
 #: Where and how a run was started, not what it is.
 IGNORED = ("resume", "overwrite", "output_dir")
 #: Stands for a key that one of the two configs does not have.
 ABSENT = "<absent>"
-_NOTES = {
-    "optim.lr": "the optimisers' learning rate is set to the new value",
-    "loss.discount": "the TD discount is set to the new value",
+_NOTES = {  # by the setting's last name: optim.lr here, optimizer.lr on the TorchRL-native path
+    "lr": "the optimisers' learning rate is set to the new value",
+    "discount": "the TD discount is set to the new value",
 }
 
 
@@ -59,45 +67,21 @@ def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any]) -> dict
     return changes
 
 
-def _is_fixed(key: str) -> bool:
-    return any(key == fixed or (fixed.endswith(".") and key.startswith(fixed)) for fixed in FIXED)
-
-
-def _check(changes: Mapping[str, tuple[Any, Any]], step: int, total: int, path: Path) -> None:
+def _refuse_fixed(changes: Mapping[str, tuple[Any, Any]], fixed: Sequence[str], path: Path, where: str) -> None:
     # a fixed key absent from the checkpoint predates the setting: the run used the behaviour before it existed
     refused = [f"{key}: {old!r} in the checkpoint, {new!r} now" for key, (old, new) in changes.items()
-               if _is_fixed(key) and old != ABSENT]
+               if old != ABSENT and any(key == f or (f.endswith(".") and key.startswith(f)) for f in fixed)]
     if refused:
         raise ResumeError(
             f"refusing to resume {path}: these settings define the run and cannot change on resume "
-            "(set them back, or start a new run in another output_dir):\n  " + "\n  ".join(refused)
+            f"(set them back, or start a new run in another {where}):\n  " + "\n  ".join(refused)
         )
+
+
+def _refuse_passed_budget(total: int, step: int, key: str, path: Path) -> None:
     if total < step:
-        raise ResumeError(
-            f"optim.gradient_steps={total}: the checkpoint {path} is already at step {step}; allowed: >= {step} "
-            f"({step} evaluates without training)"
-        )
-
-
-def with_learning_rate(optimizer_state: Any, lr: float) -> Any:
-    """A copy of a (nested) optimiser ``state_dict`` whose every param group has learning rate ``lr``.
-
-    >>> import torch
-    >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-4)
-    >>> with_learning_rate({"actor": opt.state_dict()}, 1e-3)["actor"]["param_groups"][0]["lr"]
-    0.001
-    """
-    if not isinstance(optimizer_state, Mapping):
-        return optimizer_state
-    out = {key: with_learning_rate(value, lr) for key, value in optimizer_state.items()}
-    if "param_groups" in optimizer_state:
-        out["param_groups"] = [{**group, "lr": lr} for group in optimizer_state["param_groups"]]
-    return out
-
-
-def _config_buffers(loss: LossModule) -> dict[str, Any]:
-    """The loss's buffers that hold settings rather than learned values (the value estimator's ``gamma``)."""
-    return {key: value for key, value in loss.state_dict().items() if key.startswith("_value_estimator.")}
+        raise ResumeError(f"{key}={total}: the checkpoint {path} is already at step {step}; allowed: >= {step} "
+                          f"({step} evaluates without training)")
 
 
 def resume_run(trainer: SORLTrainer, ckpt_dir: Path, cfg: Mapping[str, Any], identity: Mapping[str, Any]) -> list[dict]:
@@ -125,19 +109,60 @@ def resume_run(trainer: SORLTrainer, ckpt_dir: Path, cfg: Mapping[str, Any], ide
             raise CheckpointError(f"{latest} has no component(s) {missing} (it holds {sorted(stored)})")
         verify_checkpoint(stored["run"], identity, source=latest)
         state.update(stored, changes=config_changes(stored["config"], cfg))
-        _check(state["changes"], step, int(cfg["optim"]["gradient_steps"]), latest)
+        _refuse_fixed(state["changes"], FIXED, latest, "output_dir")
+        _refuse_passed_budget(int(cfg["optim"]["gradient_steps"]), step, "optim.gradient_steps", latest)
 
-    loss, updater = trainer.loss_module, trainer.updater
-    settings = {key: value.clone() for key, value in _config_buffers(loss).items()}
-    trainer.load_from_file(latest, check=check)
-    changes = state["changes"]
-    loss.load_state_dict(settings, strict=False)
-    updater.load_state_dict(with_learning_rate(updater.state_dict(), float(cfg["optim"]["lr"])))
-    for key, (old, new) in changes.items():
-        log.warning("resume: %s changed from %r to %r: %s", key, old, new, _NOTES.get(key, "used from now on"))
-    log.info("resumed from %s at step %d: restored networks, target networks, optimiser states and RNG states; "
-             "%d setting(s) changed", latest, step, len(changes))
+    trainer.load_from_file(latest, check=check)  # the lr and discount stay the config's (load_from_file)
     if step == int(cfg["optim"]["gradient_steps"]):
         log.info("the checkpoint is already at optim.gradient_steps=%d: no training, evaluation only", step)
-    record = {"step": step, "checkpoint": latest.name, "changes": {k: list(v) for k, v in changes.items()}}
-    return [*state["run"].get("resumes", []), record]
+    return [*state["run"].get("resumes", []), _record(state["changes"], step, latest)]
+
+
+def _record(changes: Mapping[str, tuple[Any, Any]], step: int, path: Path) -> dict[str, Any]:
+    """Log each change and how it applies; the entry of the ``resumes`` list later checkpoints carry."""
+    for key, (old, new) in changes.items():
+        log.warning("resume: %s changed from %r to %r: %s", key, old, new,
+                    _NOTES.get(key.rpartition(".")[2], "used from now on"))
+    log.info("resumed from %s at step %d: restored networks, target networks, optimiser states and RNG states; "
+             "%d setting(s) changed", path, step, len(changes))
+    return {"step": step, "checkpoint": path.name, "changes": {k: list(v) for k, v in changes.items()}}
+
+
+
+def instantiate_sorl_trainer(cfg: DictConfig, overrides: Sequence[str] | None = None) -> Trainer:
+    """TorchRL's :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` (``cfg.resume``: a checkpoint,
+    or a checkpoints directory, to continue) with :func:`resume_run`'s checks, for
+    ``examples/torchrl_native/train_sorl.py``: the checkpoint's saved config with this run's ``overrides``
+    (TorchRL's :func:`~torchrl.checkpoint.resume_config`) against the saved one. A change to a setting of
+    :data:`NATIVE_FIXED` is refused before anything is built, and so is a ``trainer.gradient_steps`` below the
+    checkpoint's step once it is restored (an offline-only ``SORLTrainer``); every other change is logged and recorded in the ``resumes`` component
+    that every later checkpoint carries.
+
+    >>> # trainer = instantiate_sorl_trainer(cfg)  # without cfg.resume: instantiate_trainer(cfg)
+    """
+    # imported here: it registers TorchRL's config groups (checkpoint, logger, ...), which would take over
+    # examples/sorl's keys of those names in any process that imports this module
+    from torchrl.trainers.algorithms.configs import instantiate_trainer
+
+    resume = cfg.get("resume")
+    if resume in (None, ""):
+        return instantiate_trainer(cfg, overrides=overrides)
+    path = resolve_checkpoint_path(Path(to_absolute_path(str(resume))))
+    saved = Checkpoint.read_component(path, "config", default=None)
+    changes = {}
+    if saved is not None:  # without it TorchRL warns and runs the current config as is
+        merged = OmegaConf.to_container(resume_config(cfg, path, overrides=overrides), resolve=False)
+        changes = config_changes(saved, merged)
+        _refuse_fixed(changes, NATIVE_FIXED, path, "run_dir")
+    trainer = instantiate_trainer(cfg, overrides=overrides)
+    step = trainer.completed_steps
+    if isinstance(trainer, SORLTrainer) and not trainer.total_frames:  # offline only: the budget is the updates
+        try:
+            _refuse_passed_budget(trainer.offline_steps, step, "trainer.gradient_steps", path)
+        except ResumeError:
+            trainer.shutdown()
+            raise
+    history = Checkpoint.read_component(path, "resumes", default=[])
+    if trainer.checkpoint is not None:
+        trainer.checkpoint.register("resumes", [*history, _record(changes, step, path)])
+    return trainer
