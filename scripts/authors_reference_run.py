@@ -98,6 +98,23 @@ def _settings(config, pairs: list[str]) -> dict:
     return values
 
 
+def _evaluate(agent, make_eval_env, args: argparse.Namespace, out: Path) -> None:
+    """The M x N grid of ``args`` on ``args.episodes`` episodes per cell, written cell by cell to a partial file
+    that becomes ``out`` once the grid is whole (a killed run leaves no ``out`` that looks finished)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(out.name + ".partial")
+    with partial.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["num_steps", "num_samples", "success_rate", "episodes"])
+        for m in args.num_steps:
+            for n in args.num_samples:
+                rate = _success_rate(agent, make_eval_env, args.episodes, m, n, seed=1000 * args.seed)
+                writer.writerow([m, n, rate, args.episodes])
+                file.flush()
+                print(f"{out.name}: M={m} N={n}: success {rate:.2f}", flush=True)
+    partial.replace(out)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
@@ -114,7 +131,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     parser.add_argument("--num-samples", type=int, nargs="+", default=[1, 4, 8, 16])
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True,
+                        help="the CSV; with several --eval-at steps a path holding '{step}'")
+    parser.add_argument("--eval-at", type=int, nargs="+", default=None, metavar="STEP",
+                        help="evaluate at these update counts of one run (default: --steps only)")
     parser.add_argument("--params", type=Path, default=None,
                         help="no training: act with these parameters (a --save-params file, or one of ours through "
                              "scripts/transplant.py ours-as-flax), the cross-evaluation")
@@ -122,6 +142,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="also write the trained agent's parameters here (.npz, '/'-joined Flax paths), for "
                              "the cross-evaluation that moves them into our BestOfNActor")
     args = parser.parse_args(argv)
+    eval_at = sorted(set(args.eval_at or [args.steps]))
+    if eval_at[0] < 1 or eval_at[-1] != args.steps:
+        parser.error(f"--eval-at {eval_at}: each step must be in [1, --steps={args.steps}], the last = --steps")
+    if len(eval_at) > 1 and "{step}" not in str(args.out):
+        parser.error(f"--out {args.out}: several --eval-at steps need '{{step}}' in the path")
 
     import jax
     import numpy as np
@@ -144,29 +169,21 @@ def main(argv: list[str] | None = None) -> None:
                                                              size=train_dataset.size + 1)
     example = train_dataset.sample(1)
     agent = agents[config["agent_name"]].create(args.seed, example["observations"], example["actions"], config)
-    steps = args.steps
-    if args.params is not None:
-        agent, steps = _with_params(agent, args.params), 0
-    start = time.time()
-    for step in range(1, steps + 1):
-        agent, info = agent.update(train_dataset.sample(config["batch_size"]))
-        if step % 1000 == 0:
-            losses = {k: float(v) for k, v in info.items() if k.endswith("loss")}
-            print(f"step {step}: {step / (time.time() - start):.1f} updates/s, {losses}", flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.params is not None:  # evaluate those parameters, no training
+        agent, eval_at = _with_params(agent, args.params), [0]
+    start, done = time.time(), 0
+    for target in eval_at:
+        for step in range(done + 1, target + 1):
+            agent, info = agent.update(train_dataset.sample(config["batch_size"]))
+            if step % 1000 == 0:
+                losses = {k: float(v) for k, v in info.items() if k.endswith("loss")}
+                print(f"step {step}: {step / (time.time() - start):.1f} updates/s, {losses}", flush=True)
+        done = target
+        _evaluate(agent, make_eval_env, args, Path(str(args.out).format(step=target)))
     if args.save_params is not None:
         flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(leaf)
                 for path, leaf in jax.tree_util.tree_flatten_with_path(agent.network.params)[0]}
         np.savez(args.save_params, **flat)
-    with args.out.open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["num_steps", "num_samples", "success_rate", "episodes"])
-        for m in args.num_steps:
-            for n in args.num_samples:
-                rate = _success_rate(agent, make_eval_env, args.episodes, m, n, seed=1000 * args.seed)
-                writer.writerow([m, n, rate, args.episodes])
-                file.flush()
-                print(f"M={m} N={n}: success {rate:.2f}", flush=True)
     jax.clear_caches()
 
 

@@ -533,17 +533,19 @@ def rises(rows: list[dict]) -> float:
 CANDIDATE_RISE = 0.15  # the screening's bar (docs/results/sequential_scaling/plan.md)
 
 
-def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, step: int) -> tuple:
-    """The authors' code trained to ``step`` on ``run_dir``'s data with its settings (:func:`authors_settings`),
-    the same M x N grid evaluated: a ``(command, log, done)`` job and the CSV it writes."""
+def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, steps: list[int]) -> tuple:
+    """The authors' code trained to the largest of ``steps`` on ``run_dir``'s data with its settings
+    (:func:`authors_settings`), the same M x N grid evaluated at each of ``steps`` of that one run: a ``(command,
+    log, done)`` job and ``{step: the CSV it writes}``."""
     config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
-    out = args.runs / AUTHORS / setting / f"seed{seed}" / f"step{step}.csv"
+    out = (args.runs / AUTHORS / setting / f"seed{seed}").resolve()
     command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
                f"--dataset-dir={dataset_path(config.task).parent.resolve()}", f"--env-name={config.task.name}",
-               f"--seed={seed}", f"--steps={step}", f"--out={out.resolve()}",
-               *(f"--set={flag}" for flag in authors_settings(config)),
+               f"--seed={seed}", f"--steps={max(steps)}", "--eval-at", *map(str, steps),
+               f"--out={out / 'step{step}.csv'}", *(f"--set={flag}" for flag in authors_settings(config)),
                "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
-    return (command, out.with_suffix(".log"), out), out
+    csvs = {step: out / f"step{step}.csv" for step in steps}
+    return (command, out / "authors.log", csvs[max(steps)]), csvs
 
 
 def sequential(args: argparse.Namespace) -> None:
@@ -576,20 +578,21 @@ def sequential(args: argparse.Namespace) -> None:
         _pool(train_jobs, args.jobs)
         _pool(eval_jobs, args.jobs)
     found = _found(rows)
-    if args.python is not None:  # the judge: the authors' code on each candidate
+    if args.python is not None:  # the judge: the authors' code on each candidate (or, --authors-on all, each setting)
         screened = {(r["task"], r["network"], r["step"]) for r in found if r["seed"] == min(args.seeds)}
-        candidates = [key for key in sorted(screened) if rises(
+        candidates = [key for key in sorted(screened) if args.authors_on == "all" or rises(
             [r for r in found if (r["task"], r["network"], r["step"], r["seed"]) == (*key, min(args.seeds))]
         ) >= CANDIDATE_RISE]
         jobs, theirs = [], []
-        for (task, net, step) in candidates:
+        for task, net in sorted({(task, net) for task, net, _ in candidates}):
+            steps = sorted(step for t, n, step in candidates if (t, n) == (task, net))
             for seed in args.seeds:
                 if not (args.runs / f"{task}-{net}" / f"seed{seed}" / ".hydra" / "config.yaml").is_file():
                     print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
                     continue
-                job, out = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed, step)
+                job, csvs = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed, steps)
                 jobs.append(job)
-                theirs.append((AUTHORS, task, net, seed, step, out))
+                theirs += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
         if not args.report_only:
             _pool(jobs, args.jobs)
         found += _found(theirs)
@@ -688,6 +691,8 @@ def main(argv: list[str] | None = None) -> None:
     sq.add_argument("--out", type=Path, default=Path("docs/results/sequential_scaling"))
     sq.add_argument("--seeds", type=int, nargs="+", default=[0])
     sq.add_argument("--settings", nargs="+", default=[], help="only these <task>-<network> (the confirmation)")
+    sq.add_argument("--authors-on", choices=["candidates", "all"], default="candidates",
+                    help="with --python: train the authors' code on the candidates only, or on every setting screened")
     sq.add_argument("--python", type=Path, default=None, help="the authors' side: a JAX interpreter")
     sq.add_argument("--reference", type=Path, default=None, help="the authors' side: their checkout")
     ck = sub.add_parser("checkpoints", help="the M x N grid on the checkpoints of one run")
