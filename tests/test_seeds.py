@@ -212,8 +212,14 @@ def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_setti
     for flag in ("--set=actor_layer_size=128", "--set=actor_num_layers=3", "--set=value_layer_size=128",
                  "--set=q_loss_coef=10.0", "--set=alpha=", "--set=discount=0.99", "--set=grad_clip_norm="):
         assert flag in command, flag
+    assert "--eval-at 15000 " in command and "/authors/cube-3x128/seed0/step{step}.csv" in command
     text = (tmp_path / "out" / "sequential_scaling.md").read_text()
     assert "| authors | cube | 3x128 | 15000 | 0 | 0.10 / 0.30 / 0.20 | +0.20 |" in text
+    jobs.clear()  # --authors-on all: every screened setting, not only the candidates
+    study.main(["sequential", "--runs", str(runs), "--out", str(tmp_path / "out"), "--python", "/jax/python",
+                "--reference", "/their/SORL", "--num-steps", "1", "4", "8", "--authors-on", "all"])
+    authors = [" ".join(command) for command, _, _ in jobs if "scripts/authors_reference_run.py" in command]
+    assert len(authors) == 2 and "--env-name=scene-play-singletask-task2-v0" in authors[1]
 
 
 def test_the_authors_settings_refuse_what_their_code_cannot_run():
