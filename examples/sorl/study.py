@@ -615,7 +615,10 @@ def sequential(args: argparse.Namespace) -> None:
         f"candidate rises by at least {CANDIDATE_RISE} at N = 1; the authors' code (`authors`) is then trained on its "
         "data with its settings (`authors_settings`).",
         f"Regenerate: `python examples/sorl/study.py sequential --runs {args.runs} --out {args.out}` (add "
-        "`--python <jax venv>/bin/python --reference <their checkout>` for the authors' side).", "", *lines])
+        "`--python <jax venv>/bin/python --reference <their checkout>` for the authors' side).",
+        *[f"Not evaluated yet: {', '.join(missing)}." for missing in [[
+            f"{code} {task}-{net} seed {seed} at {step}" for code, task, net, seed, step, path in rows
+            if not path.is_file()]] if missing], "", *lines])
     paths = write_seed_report(cells, args.out, series_keys=["code", "task", "network", "step", "num_samples"],
                               prefix="sequential_scaling", title="Does success rise with M? The screening", notes=notes)
     print(paths["markdown"].read_text())
