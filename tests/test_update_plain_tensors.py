@@ -13,7 +13,11 @@ from torchrl_sorl.compiling import cpu_has_bf16_units
 from torchrl_sorl.trainer import SORLUpdater
 
 LR, TAU = 1e-3, 0.1
-BF16_EMULATED_IS_SLOW = pytest.mark.slow if not cpu_has_bf16_units() else pytest.mark.usefixtures()
+
+
+def bf16_emulated_is_slow(test):
+    """Mark ``test`` slow (opt-in) on a CPU without bf16 matrix units, where bf16 is emulated."""
+    return test if cpu_has_bf16_units() else pytest.mark.slow(test)
 
 
 def make_updater(optimizer: str, detach_next_action: bool = True, q_agg: str = "mean", fused: bool = False,
@@ -97,7 +101,7 @@ def test_bf16_update_runs_and_stays_close_to_fp32(optimizer):
         torch.testing.assert_close(bf16.loss.state_dict()[key], value, atol=5e-3, rtol=0.05, msg=key)
 
 
-@BF16_EMULATED_IS_SLOW
+@bf16_emulated_is_slow
 def test_bf16_fused_update_learns():
     """test_learning's behaviour-cloning check, trained by the whole fused bf16 update (critic included). On a CPU
     without bf16 units bf16 is emulated (the same rounding, about 5x slower: 80 s of the suite), so there it runs
