@@ -99,6 +99,7 @@ nav:
       - Success vs M along a long run: results/long_run/long_run.md
       - Sequential extrapolation: results/extrapolation/extrapolation.md
       - "Sequential scaling on a CPU: the search plan": results/sequential_scaling/plan.md
+      - "Sequential scaling on a CPU: the screening": results/sequential_scaling/sequential_scaling.md
       - Benchmarks: results/benchmarks.md
   - API reference:
       - api/index.md
