@@ -128,15 +128,14 @@ def _record(changes: Mapping[str, tuple[Any, Any]], step: int, path: Path) -> di
     return {"step": step, "checkpoint": path.name, "changes": {k: list(v) for k, v in changes.items()}}
 
 
-
 def instantiate_sorl_trainer(cfg: DictConfig, overrides: Sequence[str] | None = None) -> Trainer:
     """TorchRL's :func:`~torchrl.trainers.algorithms.configs.instantiate_trainer` (``cfg.resume``: a checkpoint,
     or a checkpoints directory, to continue) with :func:`resume_run`'s checks, for
     ``examples/torchrl_native/train_sorl.py``: the checkpoint's saved config with this run's ``overrides``
     (TorchRL's :func:`~torchrl.checkpoint.resume_config`) against the saved one. A change to a setting of
     :data:`NATIVE_FIXED` is refused before anything is built, and so is a ``trainer.gradient_steps`` below the
-    checkpoint's step once it is restored (an offline-only ``SORLTrainer``); every other change is logged and recorded in the ``resumes`` component
-    that every later checkpoint carries.
+    checkpoint's step once it is restored (an offline-only ``SORLTrainer``); every other change is logged and
+    recorded in the ``resumes`` component that every later checkpoint carries.
 
     >>> # trainer = instantiate_sorl_trainer(cfg)  # without cfg.resume: instantiate_trainer(cfg)
     """
