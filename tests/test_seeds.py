@@ -186,17 +186,23 @@ def test_sequential_screening_report_shows_each_settings_rise(tmp_path):
     text = (tmp_path / "out" / "sequential_scaling.md").read_text()
     assert "| ours | cube | 3x128 | 15000 | 0 | 0.20 / 0.30 / 0.50 / 0.40 / 0.10 | +0.30 |" in text
     assert "task.generate.noise=0.1" in text  # the declared grid is written on the page
+    assert "| ours | cube-3x128 | 15000 | 4 | 0.20 | 0.30 | 0.50 | 0.40 | 0.10 |" in text  # every cell, a row per run
+    for figure in ("sequential_scaling.png",):  # no run reached the larger budget: no best-of-N figure
+        assert f"]({figure})" in text and matplotlib.image.imread(tmp_path / "out" / figure).shape[-1] in (3, 4)
+    assert "sequential_extrapolation.png" not in text
 
 
 def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_settings(tmp_path, monkeypatch):
     runs, jobs = tmp_path / "runs", []
-    for setting, rates in (("cube-3x128", {1: 0.2, 4: 0.5, 8: 0.4}), ("scene-3x128", {1: 0.5, 4: 0.55, 8: 0.3})):
+    for setting, rates in (("cube-3x128", {1: 0.2, 4: 0.5, 8: 0.4}), ("scene-3x128", {1: 0.5, 4: 0.55, 8: 0.3}),
+                           ("pointmaze_noise0.1-3x128", {1: 0.9, 4: 0.5, 8: 0.1})):
         run = runs / setting / "seed0"
         _write_rows(run / "eval_step15000" / "scaling.csv",
                     [{"num_steps": m, "num_samples": 1, "success_rate": v} for m, v in rates.items()])
         (run / ".hydra").mkdir(parents=True)
-        task = "cube-single-play" if setting.startswith("cube") else "scene-play"
-        config = compose_cfg([f"output_dir={run}", f"ogbench={task}", "network=small", "task.generate.enabled=true",
+        task = {"cube": ["ogbench=cube-single-play"], "scene": ["ogbench=scene-play"],
+                "pointmaze_noise0.1": ["task.generate.noise=0.1"]}[setting.split("-")[0]]
+        config = compose_cfg([f"output_dir={run}", *task, "network=small", "task.generate.enabled=true",
                               "task.generate.num_episodes=300", "task.dataset_dir=data_cache/generated"])
         OmegaConf.save(OmegaConf.create(config), run / ".hydra" / "config.yaml")
     _write_rows(runs / "authors" / "cube-3x128" / "seed0" / "step15000.csv",
@@ -220,6 +226,9 @@ def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_setti
                 "--reference", "/their/SORL", "--num-steps", "1", "4", "8", "--authors-on", "all"])
     authors = [" ".join(command) for command, _, _ in jobs if "scripts/authors_reference_run.py" in command]
     assert len(authors) == 2 and "--env-name=scene-play-singletask-task2-v0" in authors[1]
+    # the pointmaze's separate Adams are not theirs: named on the page, not run, and the study goes on
+    text = (tmp_path / "out" / "sequential_scaling.md").read_text()
+    assert "Not run by the authors' code (pointmaze_noise0.1-3x128: " in text and "optimizer_mode=separate" in text
 
 
 def test_the_authors_settings_refuse_what_their_code_cannot_run():

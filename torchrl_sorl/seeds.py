@@ -14,8 +14,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["aggregate_seeds", "chance_of_harm", "fisher_exact", "plot_cells", "t_interval", "wilson_interval",
-           "write_cells_csv", "write_seed_report"]
+__all__ = ["aggregate_seeds", "cells_table", "chance_of_harm", "fisher_exact", "plot_cells", "t_interval",
+           "wilson_interval", "write_cells_csv", "write_seed_report"]
 
 # two-sided 95% quantiles of Student's t, by degrees of freedom (beyond 30 the normal 1.96 is within 4%)
 _T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -165,6 +165,28 @@ def write_cells_csv(cells: Sequence[Mapping[str, Any]], path: str | Path, keys: 
     return path
 
 
+def cells_table(
+    cells: Sequence[Mapping[str, Any]], *, series_keys: Sequence[str], x_key: str = "num_steps",
+    series_as_rows: bool = False,
+) -> list[str]:
+    """A markdown table of ``cells``, "mean [low, high]" each: rows ``x_key`` and a column per series, or with
+    ``series_as_rows`` a row per series (a column per key) and a column per ``x_key`` value (for many series).
+
+    Examples:
+        >>> cells = aggregate_seeds([{"v": "a", "num_steps": m, "success_rate": 0.5} for m in (1, 2)], ["v", "num_steps"])
+        >>> cells_table(cells, series_keys=["v"], series_as_rows=True)[-1]
+        '| a | 0.50 | 0.50 |'
+    """
+    series, xs, lookup = _grid(cells, series_keys, x_key)
+    if series_as_rows:
+        header = [*series_keys, *(f"{x_key}={x}" for x in xs)]
+        body = [[*map(str, s), *(_cell_text(lookup.get((s, x))) for x in xs)] for s in series]
+    else:
+        header = [x_key] + [", ".join(f"{k}={v}" for k, v in zip(series_keys, s, strict=True)) for s in series]
+        body = [[str(x)] + [_cell_text(lookup.get((s, x))) for s in series] for x in xs]
+    return ["| " + " | ".join(row) + " |" for row in [header, ["---"] * len(header), *body]]
+
+
 def write_seed_report(
     cells: Sequence[Mapping[str, Any]],
     out_dir: str | Path,
@@ -175,8 +197,8 @@ def write_seed_report(
     title: str,
     notes: str = "",
 ) -> dict[str, Path]:
-    """Write ``<prefix>.csv``, ``<prefix>.md`` (rows: ``x_key``; columns: one per series, "mean [low, high]")
-    and ``<prefix>.png`` (:func:`plot_cells`).
+    """Write ``<prefix>.csv``, ``<prefix>.md`` (rows: ``x_key``; columns: one per series, "mean [low, high]":
+    :func:`cells_table`) and ``<prefix>.png`` (:func:`plot_cells`).
 
     Examples:
         >>> import tempfile
@@ -191,14 +213,9 @@ def write_seed_report(
     paths = {"csv": write_cells_csv(cells, out / f"{prefix}.csv", [*series_keys, x_key]),
              "markdown": out / f"{prefix}.md",
              "plot": plot_cells(cells, out / f"{prefix}.png", series_keys=series_keys, x_key=x_key, title=title)}
-    series, xs, lookup = _grid(cells, series_keys, x_key)
-    label = lambda s: ", ".join(f"{k}={v}" for k, v in zip(series_keys, s, strict=True))  # noqa: E731
     lines = [f"# {title}", ""] + ([notes, ""] if notes else [])
     lines += [f"Mean success [95% interval] by {x_key} (rows) and {', '.join(series_keys)} (columns).", ""]
-    header = [x_key] + [label(s) for s in series]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for x in xs:
-        lines.append("| " + " | ".join([str(x)] + [_cell_text(lookup.get((s, x))) for s in series]) + " |")
+    lines += cells_table(cells, series_keys=series_keys, x_key=x_key)
     paths["markdown"].write_text("\n".join(lines) + "\n")
     return paths
 
@@ -212,10 +229,12 @@ def plot_cells(
     title: str,
     reference: Mapping[Any, float] | None = None,
     reference_label: str = "reference",
+    columns: int = 3,
 ) -> Path:
     """Plot mean success vs ``x_key`` on a log2 axis with the interval shaded: one panel per value of the last
-    series key, one line per value of the others; ``reference[panel value]``, where given, is drawn as a dashed
-    horizontal line labelled ``reference_label`` (e.g. a published figure).
+    series key (``columns`` panels a row), one line per value of the others, one legend under the panels;
+    ``reference[panel value]``, where given, is drawn as a dashed horizontal line labelled ``reference_label``
+    (e.g. a published figure).
 
     Examples:
         >>> import tempfile
@@ -229,29 +248,37 @@ def plot_cells(
     series, xs, lookup = _grid(cells, series_keys, x_key)
     panel_key = series_keys[-1]  # one panel per value of the last series key (e.g. N), a line per the rest
     panels = list(dict.fromkeys(s[-1] for s in series))
-    fig = Figure(figsize=(3.2 * len(panels) + 1, 3.6), layout="constrained")
-    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)[0]
-    colors = {}
-    for ax, panel in zip(axes, panels, strict=True):
+    width, height = min(columns, len(panels)), -(-len(panels) // columns)
+    fig = Figure(figsize=(3.4 * width + 1, 3.0 * height + 1.2), layout="constrained")
+    grid = fig.subplots(height, width, squeeze=False, sharey=True)
+    axes = [ax for row in grid for ax in row]
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    colors = {key: f"C{i % 10}" for i, key in enumerate(dict.fromkeys(s[:-1] for s in series))}  # one per line
+    handles = {}
+    for ax, panel in zip(axes, panels, strict=False):
         for s in (s for s in series if s[-1] == panel):
             present = [x for x in xs if (s, x) in lookup]
             kept = len(series_keys) - 1 or 1  # the panel names the last key; lines name the others
             line_label = ", ".join(f"{k}={v}" for k, v in zip(series_keys[:kept], s[:kept], strict=True))
             (line,) = ax.plot(present, [lookup[(s, x)]["mean"] for x in present], marker="o", label=line_label,
-                              color=colors.get(s[:-1]))
-            colors.setdefault(s[:-1], line.get_color())
+                              color=colors[s[:-1]])
+            handles.setdefault(line_label, line)
             ax.fill_between(present, [lookup[(s, x)]["low"] for x in present],
                             [lookup[(s, x)]["high"] for x in present], color=line.get_color(), alpha=0.12)
         if reference is not None and panel in reference:
-            ax.axhline(reference[panel], color="black", linestyle="--", linewidth=1, label=reference_label)
+            handles.setdefault(reference_label, ax.axhline(reference[panel], color="black", linestyle="--",
+                                                           linewidth=1, label=reference_label))
         ax.set_xscale("log", base=2)
         ax.set_xticks(xs, [str(x) for x in xs])
         ax.set_xlabel(x_key)
         ax.set_ylim(-0.02, 1.02)
         ax.grid(True, alpha=0.3)
         ax.set_title(f"{panel_key}={panel}", fontsize=9)
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("success rate (mean, 95% interval shaded)")
+    for row in grid:
+        row[0].set_ylabel("success (mean, 95% shaded)", fontsize=8)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", fontsize=7,
+               ncols=min(4, len(handles)))
     fig.suptitle(title, fontsize=10)
     path = Path(path)
     fig.savefig(path, dpi=120)

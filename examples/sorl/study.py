@@ -48,8 +48,10 @@ from omegaconf import OmegaConf
 from torchrl_sorl.checkpoint import saved_steps
 from torchrl_sorl.seeds import (
     aggregate_seeds,
+    cells_table,
     chance_of_harm,
     fisher_exact,
+    plot_cells,
     wilson_interval,
     write_cells_csv,
     write_seed_report,
@@ -556,7 +558,7 @@ def sequential(args: argparse.Namespace) -> None:
     if (args.python is None) != (args.reference is None):
         raise SystemExit("the authors' side needs both --python and --reference")
     budget = max(SEQUENTIAL_BUDGETS)
-    train_jobs, eval_jobs, rows = [], [], []
+    train_jobs, eval_jobs, rows, refused = [], [], [], []
     settings = [(t, n) for t in SEQUENTIAL_TASKS for n in SEQUENTIAL_NETWORKS
                 if not args.settings or f"{t}-{n}" in args.settings]
     for seed in args.seeds:
@@ -590,14 +592,24 @@ def sequential(args: argparse.Namespace) -> None:
                 if not (args.runs / f"{task}-{net}" / f"seed{seed}" / ".hydra" / "config.yaml").is_file():
                     print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
                     continue
-                job, csvs = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed, steps)
+                try:
+                    job, csvs = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed,
+                                              steps)
+                except ValueError as error:  # a setting their code cannot express: named on the page, not run
+                    refused.append(f"{task}-{net}: {error}")
+                    continue
                 jobs.append(job)
                 theirs += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
         if not args.report_only:
             _pool(jobs, args.jobs)
         found += _found(theirs)
         rows += theirs
-    cells = aggregate_seeds(found, ["code", "task", "network", "step", "num_samples", "num_steps"])
+    for r in found:
+        r["setting"] = f"{r['task']}-{r['network']}"
+    keys = ["code", "setting", "step", "num_samples"]
+    cells = aggregate_seeds(found, [*keys, "num_steps"])
+    if not cells:
+        raise SystemExit(f"no evaluated run under {args.runs} yet")
     lines = ["| code | task | network | updates | seed | N = 1 success at M = 1 / 2 / 4 / 8 / 16 | rise (M = 4 or 8 "
              "over M = 1) |", "|---|---|---|---|---|---|---|"]
     for code, task, net, seed, step, _ in rows:
@@ -607,21 +619,36 @@ def sequential(args: argparse.Namespace) -> None:
             ones = {r["num_steps"]: r["success_rate"] for r in run if r["num_samples"] == 1}
             lines.append(f"| {code} | {task} | {net} | {step} | {seed} | "
                          f"{' / '.join(f'{ones[m]:.2f}' for m in sorted(ones))} | {rises(run):+.2f} |")
-    notes = "\n".join([
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_cells_csv(cells, args.out / "sequential_scaling.csv", [*keys, "num_steps"])
+    figures = {"sequential_scaling.png": ([c for c in cells if c["num_samples"] == 1], ["code", "step", "setting"],
+                                          "Does success rise with M? N = 1, one panel per setting"),
+               "sequential_extrapolation.png": ([c for c in cells if c["step"] == budget],
+                                                ["code", "num_samples", "setting"], f"Best-of-N at {budget} updates: "
+                                                "M = 16 is past M_BTT = 8 (the extrapolation claim)")}
+    for name, (shown, series, title) in figures.items():
+        if shown:
+            plot_cells(shown, args.out / name, series_keys=series, title=title)
+    page = [
+        "# Does success rise with M? The screening", "",
         "Screening of the pre-declared grid ([plan](plan.md)): " + "; ".join(
             f"`{t}`: {' '.join(o)}" for t, o in SEQUENTIAL_TASKS.items()) + "; networks " + "; ".join(
             f"`{n}`: {' '.join(o)}" for n, o in SEQUENTIAL_NETWORKS.items()) + f"; budgets {SEQUENTIAL_BUDGETS} "
         "updates (two checkpoints of one run), 50 episodes per cell, each task's own settings otherwise. A "
         f"candidate rises by at least {CANDIDATE_RISE} at N = 1; the authors' code (`authors`) is then trained on its "
-        "data with its settings (`authors_settings`).",
+        "data with its settings (`authors_settings`).", "",
         f"Regenerate: `python examples/sorl/study.py sequential --runs {args.runs} --out {args.out}` (add "
-        "`--python <jax venv>/bin/python --reference <their checkout>` for the authors' side).",
-        *[f"Not evaluated yet: {', '.join(missing)}." for missing in [[
+        "`--python <jax venv>/bin/python --reference <their checkout>` for the authors' side, `--authors-on all` "
+        "for every setting, not only the candidates).", "",
+        *[f"Not evaluated yet: {', '.join(missing)}.\n" for missing in [[
             f"{code} {task}-{net} seed {seed} at {step}" for code, task, net, seed, step, path in rows
-            if not path.is_file()]] if missing], "", *lines])
-    paths = write_seed_report(cells, args.out, series_keys=["code", "task", "network", "step", "num_samples"],
-                              prefix="sequential_scaling", title="Does success rise with M? The screening", notes=notes)
-    print(paths["markdown"].read_text())
+            if not path.is_file()]] if missing],
+        *[f"Not run by the authors' code ({reason}).\n" for reason in dict.fromkeys(refused)],
+        *lines, "", *[f"![{title}]({name})\n" for name, (shown, _, title) in figures.items() if shown],
+        "Every cell: mean success [95% interval over seeds; one seed shows its value] by M (columns).", "",
+        *cells_table(cells, series_keys=keys, series_as_rows=True)]
+    (args.out / "sequential_scaling.md").write_text("\n".join(page) + "\n")
+    print("\n".join(page))
 
 
 def _found(rows: list[tuple]) -> list[dict]:
