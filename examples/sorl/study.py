@@ -52,6 +52,7 @@ from torchrl_sorl.seeds import (
     chance_of_harm,
     fisher_exact,
     plot_cells,
+    t_interval,
     wilson_interval,
     write_cells_csv,
     write_seed_report,
@@ -100,6 +101,9 @@ SEQUENTIAL_TASKS = {
     "scene": ["ogbench=scene-play", "task.generate.enabled=true", "task.generate.num_episodes=300",
               "task.dataset_dir=data_cache/generated"],
     "pointmaze_noise0.1": ["task.generate.noise=0.1"],  # the embedded default's task, its oracle 5x less noisy
+    # the same with the authors' update exactly, so their code can judge it (added 2026-12-21, plan.md says why)
+    "pointmaze_noise0.1_reference": ["task.generate.noise=0.1", "optim.optimizer_mode=reference",
+                                     "loss.detach_next_action=false"],
 }
 SEQUENTIAL_NETWORKS = {
     "3x128": ["network=small"],
@@ -535,6 +539,39 @@ def rises(rows: list[dict]) -> float:
 CANDIDATE_RISE = 0.15  # the screening's bar (docs/results/sequential_scaling/plan.md)
 
 
+def confirmation(found: list[dict]) -> list[str]:
+    """The plan's step 4 as markdown: per (setting, budget) with at least two seeds in some code, each code's rise
+    per seed (:func:`rises`), its mean and 95% Student-t interval; **confirmed** when every code's interval
+    excludes 0 from above and both codes have at least two seeds.
+
+    Examples:
+        >>> rows = [{"code": c, "task": "cube", "network": "3x128", "step": 1, "seed": s, "num_samples": 1,
+        ...          "num_steps": m, "success_rate": r} for c in ("ours", "authors") for s in (0, 1, 2)
+        ...         for m, r in ((1, 0.0), (4, 0.2 + 0.02 * s))]
+        >>> confirmation(rows)[-1]
+        '| cube-3x128 | 1 | ours: +0.20 / +0.22 / +0.24, mean +0.22 [0.17, 0.27]; authors: +0.20 / +0.22 / +0.24, mean +0.22 [0.17, 0.27] | yes |'
+    """
+    runs: dict[tuple, dict[str, dict[int, float]]] = {}
+    for key in {(r["task"], r["network"], r["step"], r["code"], r["seed"]) for r in found}:
+        task, net, step, code, seed = key
+        rise = rises([r for r in found if (r["task"], r["network"], r["step"], r["code"], r["seed"]) == key])
+        runs.setdefault((f"{task}-{net}", step), {}).setdefault(code, {})[seed] = rise
+    lines = ["| setting | updates | rise per seed (M = 4 or 8 over M = 1, N = 1), mean [95% interval] | confirmed |",
+             "|---|---|---|---|"]
+    for (setting, step), codes in sorted(runs.items()):
+        if max(len(seeds) for seeds in codes.values()) < 2:
+            continue
+        parts, confirmed = [], len(codes) == 2 and min(len(seeds) for seeds in codes.values()) >= 2
+        for code in sorted(codes, key=lambda c: c != "ours"):
+            values = [codes[code][seed] for seed in sorted(codes[code])]
+            mean, half = t_interval(values)
+            confirmed &= mean - half > 0
+            parts.append(f"{code}: {' / '.join(f'{v:+.2f}' for v in values)}, mean {mean:+.2f} "
+                         f"[{mean - half:.2f}, {mean + half:.2f}]")
+        lines.append(f"| {setting} | {step} | {'; '.join(parts)} | {'yes' if confirmed else 'no'} |")
+    return lines if len(lines) > 2 else []
+
+
 def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, steps: list[int]) -> tuple:
     """The authors' code trained to the largest of ``steps`` on ``run_dir``'s data with its settings
     (:func:`authors_settings`), the same M x N grid evaluated at each of ``steps`` of that one run: a ``(command,
@@ -629,6 +666,7 @@ def sequential(args: argparse.Namespace) -> None:
     for name, (shown, series, title) in figures.items():
         if shown:
             plot_cells(shown, args.out / name, series_keys=series, title=title)
+    confirmed = confirmation(found)
     page = [
         "# Does success rise with M? The screening", "",
         "Screening of the pre-declared grid ([plan](plan.md)): " + "; ".join(
@@ -644,7 +682,8 @@ def sequential(args: argparse.Namespace) -> None:
             f"{code} {task}-{net} seed {seed} at {step}" for code, task, net, seed, step, path in rows
             if not path.is_file()]] if missing],
         *[f"Not run by the authors' code ({reason}).\n" for reason in dict.fromkeys(refused)],
-        *lines, "", *[f"![{title}]({name})\n" for name, (shown, _, title) in figures.items() if shown],
+        *lines, "", *(["## Confirmation (3 + 3 seeds, plan step 4)", "", *confirmed, ""] if confirmed else []),
+        *[f"![{title}]({name})\n" for name, (shown, _, title) in figures.items() if shown],
         "Every cell: mean success [95% interval over seeds; one seed shows its value] by M (columns).", "",
         *cells_table(cells, series_keys=keys, series_as_rows=True)]
     (args.out / "sequential_scaling.md").write_text("\n".join(page) + "\n")
