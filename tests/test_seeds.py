@@ -228,7 +228,23 @@ def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_setti
     assert len(authors) == 2 and "--env-name=scene-play-singletask-task2-v0" in authors[1]
     # the pointmaze's separate Adams are not theirs: named on the page, not run, and the study goes on
     text = (tmp_path / "out" / "sequential_scaling.md").read_text()
-    assert "Not run by the authors' code (pointmaze_noise0.1-3x128: " in text and "optimizer_mode=separate" in text
+    assert "Not run by the authors' code (pointmaze_noise0.1-3x128: " in text
+    assert "optim.optimizer_mode=separate, loss.detach_next_action=true (theirs: reference, false)" in text
+
+
+def test_the_confirmation_needs_both_codes_rising_over_their_seeds():
+    def rows(code, rises_per_seed):
+        return [{"code": code, "task": "cube", "network": "3x128", "step": 40000, "seed": seed, "num_samples": 1,
+                 "num_steps": m, "success_rate": rate} for seed, rise in enumerate(rises_per_seed)
+                for m, rate in ((1, 0.1), (4, 0.1 + rise), (8, 0.1))]
+    assert study.confirmation(rows("ours", [0.2])) == []  # one seed: screening, nothing to confirm
+    both = study.confirmation(rows("ours", [0.20, 0.22, 0.24]) + rows("authors", [0.10, 0.12, 0.14]))
+    # the rise is M = 4 over M = 1; the t interval of 3 seeds uses t(2) = 4.303: 0.22 +- 4.303 * 0.02 / sqrt(3)
+    assert both[-1] == ("| cube-3x128 | 40000 | ours: +0.20 / +0.22 / +0.24, mean +0.22 [0.17, 0.27]; authors: +0.10 / "
+                        "+0.12 / +0.14, mean +0.12 [0.07, 0.17] | yes |")
+    one_fails = study.confirmation(rows("ours", [0.20, 0.22, 0.24]) + rows("authors", [0.3, -0.1, 0.1]))
+    assert one_fails[-1].endswith("| no |")  # the authors' interval holds 0
+    assert study.confirmation(rows("ours", [0.20, 0.22, 0.24]))[-1].endswith("| no |")  # their code is the judge
 
 
 def test_the_authors_settings_refuse_what_their_code_cannot_run():

@@ -513,7 +513,7 @@ def authors_settings(config) -> list[str]:
         problems.append(f"loss.name={config.loss.name} (the authors' code is SORL)")
     if config.optim.optimizer_mode != "reference" or config.loss.detach_next_action:
         problems.append(f"optim.optimizer_mode={config.optim.optimizer_mode}, loss.detach_next_action="
-                        f"{config.loss.detach_next_action} (theirs: reference, false)")
+                        f"{str(config.loss.detach_next_action).lower()} (theirs: reference, false)")
     if config.loss.num_qvalue_nets != 2:
         problems.append(f"loss.num_qvalue_nets={config.loss.num_qvalue_nets} (theirs: 2)")
     flags = [f"{theirs}={OmegaConf.select(config, ours)}" for ours, theirs in AUTHORS_KEYS.items()]
