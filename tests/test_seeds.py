@@ -230,6 +230,20 @@ def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_setti
     text = (tmp_path / "out" / "sequential_scaling.md").read_text()
     assert "Not run by the authors' code (pointmaze_noise0.1-3x128: " in text
     assert "optim.optimizer_mode=separate, loss.detach_next_action=true (theirs: reference, false)" in text
+    jobs.clear()  # --seeds 0 1 2: the other seeds of both codes go to the candidate that stays, and only there
+    for seed in (1, 2):  # our seeds' settings, as their training would have written them
+        (runs / "cube-3x128" / f"seed{seed}" / ".hydra").mkdir(parents=True)
+        (runs / "cube-3x128" / f"seed{seed}" / ".hydra" / "config.yaml").write_bytes(
+            (runs / "cube-3x128" / "seed0" / ".hydra" / "config.yaml").read_bytes())
+    study.main(["sequential", "--runs", str(runs), "--out", str(tmp_path / "out"), "--python", "/jax/python",
+                "--reference", "/their/SORL", "--num-steps", "1", "4", "8", "--seeds", "0", "1", "2"])
+    trained = [Path(next(a for a in c if a.startswith("hydra.run.dir=")).split("=", 1)[1]).relative_to(runs.resolve())
+               for c, _, _ in jobs if "examples/sorl/train.py" in c]
+    assert sorted(str(t) for t in trained if t.name != "seed0") == ["cube-3x128/seed1", "cube-3x128/seed2"]
+    assert len([t for t in trained if t.name == "seed0"]) == len(study.SEQUENTIAL_TASKS) * len(study.SEQUENTIAL_NETWORKS)
+    authors = [" ".join(c) for c, _, _ in jobs if "scripts/authors_reference_run.py" in c]
+    assert [a.split("--seed=")[1][0] for a in authors] == ["0", "1", "2"] and all("cube" in a for a in authors)
+    assert "--seeds 0 1 2 --python <jax venv>/bin/python" in (tmp_path / "out" / "sequential_scaling.md").read_text()
 
 
 def test_the_confirmation_needs_both_codes_rising_over_their_seeds():

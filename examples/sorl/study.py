@@ -587,18 +587,13 @@ def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: i
     return (command, out / "authors.log", csvs[max(steps)]), csvs
 
 
-def sequential(args: argparse.Namespace) -> None:
-    """Issue 20's screening: every (task, network) trained once to the larger budget with a checkpoint at each
-    budget, the M x N grid evaluated on both checkpoints (50 episodes per cell). With ``--python`` and
-    ``--reference``, the authors' code is then trained on each candidate's data and settings (a rise of at least
-    ``CANDIDATE_RISE``) at that budget, for every seed of ours that reached it, and shown beside ours."""
-    if (args.python is None) != (args.reference is None):
-        raise SystemExit("the authors' side needs both --python and --reference")
+def _ours_sequential(args: argparse.Namespace, settings: list[tuple[str, str]], seeds: list[int]) -> list[tuple]:
+    """Our runs of ``settings`` x ``seeds``: each trained to the larger budget with a checkpoint at each budget and
+    the M x N grid evaluated on both (run here unless ``--report-only``); their ``(code, task, network, seed, step,
+    csv)`` rows."""
     budget = max(SEQUENTIAL_BUDGETS)
-    train_jobs, eval_jobs, rows, refused = [], [], [], []
-    settings = [(t, n) for t in SEQUENTIAL_TASKS for n in SEQUENTIAL_NETWORKS
-                if not args.settings or f"{t}-{n}" in args.settings]
-    for seed in args.seeds:
+    train_jobs, eval_jobs, rows = [], [], []
+    for seed in seeds:
         for task, net in settings:
             run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
             done = run_dir / "checkpoints" / f"checkpoint-{budget:012d}"
@@ -616,31 +611,70 @@ def sequential(args: argparse.Namespace) -> None:
     if not args.report_only:
         _pool(train_jobs, args.jobs)
         _pool(eval_jobs, args.jobs)
+    return rows
+
+
+def _authors_sequential(args: argparse.Namespace, keys: list[tuple], seeds: list[int], refused: list[str]
+                        ) -> list[tuple]:
+    """The authors' code on each ``(task, network, step)`` of ``keys`` for ``seeds``: one run per (setting, seed)
+    to its largest step, on our run's data with its settings, evaluated at each step (run unless
+    ``--report-only``); a setting their code cannot express goes to ``refused``. Their rows, as ours."""
+    jobs, rows = [], []
+    for task, net in sorted({(task, net) for task, net, _ in keys}):
+        steps = sorted(step for t, n, step in keys if (t, n) == (task, net))
+        for seed in seeds:
+            run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
+            if not (run_dir / ".hydra" / "config.yaml").is_file():
+                print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
+                continue
+            try:
+                job, csvs = _authors_jobs(args, run_dir, f"{task}-{net}", seed, steps)
+            except ValueError as error:  # a setting their code cannot express: named on the page, not run
+                refused.append(f"{task}-{net}: {error}")
+                continue
+            jobs.append(job)
+            rows += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
+    if not args.report_only:
+        _pool(jobs, args.jobs)
+    return rows
+
+
+def _rising(found: list[dict], code: str, seed: int) -> set[tuple]:
+    """The ``(task, network, step)`` where ``code``'s run of ``seed`` rises by at least ``CANDIDATE_RISE``."""
+    keys = {(r["task"], r["network"], r["step"]) for r in found if (r["code"], r["seed"]) == (code, seed)}
+    return {key for key in keys if rises([r for r in found if (r["code"], r["seed"], r["task"], r["network"],
+                                                                r["step"]) == (code, seed, *key)]) >= CANDIDATE_RISE}
+
+
+def sequential(args: argparse.Namespace) -> None:
+    """Issue 20's search, the plan's steps in order (docs/results/sequential_scaling/plan.md): (1) screening: every
+    (task, network) with the first seed, trained to the larger budget with a checkpoint at each budget, the M x N
+    grid evaluated on both (50 episodes per cell); (3) with ``--python`` and ``--reference``, the authors' code on
+    each candidate's data and settings (a rise of at least ``CANDIDATE_RISE``) at that budget (``--authors-on all``:
+    on every setting); (4) the other seeds, of both codes, on each candidate that stays (their code rises too; with
+    no authors' side, every candidate). The page shows them side by side, with the step-4 table."""
+    if (args.python is None) != (args.reference is None):
+        raise SystemExit("the authors' side needs both --python and --reference")
+    budget = max(SEQUENTIAL_BUDGETS)
+    first, rest = min(args.seeds), sorted(set(args.seeds) - {min(args.seeds)})
+    settings = [(t, n) for t in SEQUENTIAL_TASKS for n in SEQUENTIAL_NETWORKS
+                if not args.settings or f"{t}-{n}" in args.settings]
+    refused: list[str] = []
+    rows = _ours_sequential(args, settings, [first])
     found = _found(rows)
-    if args.python is not None:  # the judge: the authors' code on each candidate (or, --authors-on all, each setting)
-        screened = {(r["task"], r["network"], r["step"]) for r in found if r["seed"] == min(args.seeds)}
-        candidates = [key for key in sorted(screened) if args.authors_on == "all" or rises(
-            [r for r in found if (r["task"], r["network"], r["step"], r["seed"]) == (*key, min(args.seeds))]
-        ) >= CANDIDATE_RISE]
-        jobs, theirs = [], []
-        for task, net in sorted({(task, net) for task, net, _ in candidates}):
-            steps = sorted(step for t, n, step in candidates if (t, n) == (task, net))
-            for seed in args.seeds:
-                if not (args.runs / f"{task}-{net}" / f"seed{seed}" / ".hydra" / "config.yaml").is_file():
-                    print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
-                    continue
-                try:
-                    job, csvs = _authors_jobs(args, args.runs / f"{task}-{net}" / f"seed{seed}", f"{task}-{net}", seed,
-                                              steps)
-                except ValueError as error:  # a setting their code cannot express: named on the page, not run
-                    refused.append(f"{task}-{net}: {error}")
-                    continue
-                jobs.append(job)
-                theirs += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
-        if not args.report_only:
-            _pool(jobs, args.jobs)
+    stays = _rising(found, "ours", first)
+    if args.python is not None:  # the judge
+        judged = {(r["task"], r["network"], r["step"]) for r in found} if args.authors_on == "all" else stays
+        theirs = _authors_sequential(args, sorted(judged), [first], refused)
         found += _found(theirs)
         rows += theirs
+        stays &= _rising(found, AUTHORS, first)
+    if rest and stays:  # the confirmation
+        more = _ours_sequential(args, sorted({(task, net) for task, net, _ in stays}), rest)
+        if args.python is not None:
+            more += _authors_sequential(args, sorted(stays), rest, refused)
+        found += _found(more)
+        rows += more
     for r in found:
         r["setting"] = f"{r['task']}-{r['network']}"
     keys = ["code", "setting", "step", "num_samples"]
@@ -675,9 +709,11 @@ def sequential(args: argparse.Namespace) -> None:
         "updates (two checkpoints of one run), 50 episodes per cell, each task's own settings otherwise. A "
         f"candidate rises by at least {CANDIDATE_RISE} at N = 1; the authors' code (`authors`) is then trained on its "
         "data with its settings (`authors_settings`).", "",
-        f"Regenerate: `python examples/sorl/study.py sequential --runs {args.runs} --out {args.out}` (add "
-        "`--python <jax venv>/bin/python --reference <their checkout>` for the authors' side, `--authors-on all` "
-        "for every setting, not only the candidates).", "",
+        f"Regenerate (every step of the plan, resumable; runs nothing that is done): `python examples/sorl/study.py "
+        f"sequential --runs {args.runs} --out {args.out} --seeds {' '.join(map(str, args.seeds))}"
+        + (" --python <jax venv>/bin/python --reference <their SORL checkout>" if args.python else "")
+        + (" --authors-on all" if args.authors_on == "all" else "") + " --jobs 2`. The first seed screens every "
+        "setting; the others confirm the candidates that stay.", "",
         *[f"Not evaluated yet: {', '.join(missing)}.\n" for missing in [[
             f"{code} {task}-{net} seed {seed} at {step}" for code, task, net, seed, step, path in rows
             if not path.is_file()]] if missing],
