@@ -702,7 +702,7 @@ def sequential(args: argparse.Namespace) -> None:
             plot_cells(shown, args.out / name, series_keys=series, title=title)
     confirmed = confirmation(found)
     page = [
-        "# Does success rise with M? The screening", "",
+        "# Does success rise with M? The search: screening, the authors' code as judge, confirmation", "",
         "Screening of the pre-declared grid ([plan](plan.md)): " + "; ".join(
             f"`{t}`: {' '.join(o)}" for t, o in SEQUENTIAL_TASKS.items()) + "; networks " + "; ".join(
             f"`{n}`: {' '.join(o)}" for n, o in SEQUENTIAL_NETWORKS.items()) + f"; budgets {SEQUENTIAL_BUDGETS} "
