@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import math
 import sys
@@ -269,3 +270,23 @@ def test_the_authors_settings_refuse_what_their_code_cannot_run():
     reference = OmegaConf.create(compose_cfg(["output_dir=.", "optim.optimizer_mode=reference", "loss.detach_next_action=false",
                                               "optim.grad_clip_norm=null"]))
     assert "grad_clip_norm=0.0" in study.authors_settings(reference)  # their 0.0 is no clipping
+
+
+def test_the_authors_job_asks_only_for_the_steps_not_evaluated_yet(tmp_path):
+    runs = tmp_path / "runs"
+    run = runs / "cube-3x128" / "seed0"
+    (run / ".hydra").mkdir(parents=True)
+    config = compose_cfg([f"output_dir={run}", "ogbench=cube-single-play", "network=small"])
+    OmegaConf.save(OmegaConf.create(config), run / ".hydra" / "config.yaml")
+    args = argparse.Namespace(runs=runs, python="/jax/python", reference="/their/SORL", num_steps=[1, 4],
+                                    num_samples=[1])
+    (command, log, done), csvs = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
+    assert "--steps=40000" in command and command[command.index("--eval-at") + 1:][:2] == ["15000", "40000"]
+    assert (log.name, done) == ("authors.log", csvs[40000])
+    _write_rows(csvs[40000], [{"num_steps": 1, "num_samples": 1, "success_rate": 0.5}])  # the 40k grid is there
+    (command, log, done), _ = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
+    assert "--steps=15000" in command and command[command.index("--eval-at") + 1] == "15000"
+    assert command[command.index("--eval-at") + 2].startswith("--out=")  # 15k only, and the 40k log is kept
+    assert (log.name, done) == ("authors_step15000.log", csvs[15000])
+    _write_rows(csvs[15000], [{"num_steps": 1, "num_samples": 1, "success_rate": 0.5}])
+    assert study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])[0][2].is_file()  # all there: skipped

@@ -573,18 +573,21 @@ def confirmation(found: list[dict]) -> list[str]:
 
 
 def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, steps: list[int]) -> tuple:
-    """The authors' code trained to the largest of ``steps`` on ``run_dir``'s data with its settings
-    (:func:`authors_settings`), the same M x N grid evaluated at each of ``steps`` of that one run: a ``(command,
-    log, done)`` job and ``{step: the CSV it writes}``."""
+    """The authors' code trained on ``run_dir``'s data with its settings (:func:`authors_settings`), the same M x N
+    grid evaluated at each of ``steps`` whose CSV is not there yet, in one run to the largest of them: a
+    ``(command, log, done)`` job and ``{step: the CSV it writes}`` (every step). When every CSV is there, ``done``
+    exists and the job is skipped."""
     config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     out = (args.runs / AUTHORS / setting / f"seed{seed}").resolve()
+    csvs = {step: out / f"step{step}.csv" for step in steps}
+    todo = [step for step in steps if not csvs[step].is_file()] or steps
     command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
                f"--dataset-dir={dataset_path(config.task).parent.resolve()}", f"--env-name={config.task.name}",
-               f"--seed={seed}", f"--steps={max(steps)}", "--eval-at", *map(str, steps),
+               f"--seed={seed}", f"--steps={max(todo)}", "--eval-at", *map(str, todo),
                f"--out={out / 'step{step}.csv'}", *(f"--set={flag}" for flag in authors_settings(config)),
                "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
-    csvs = {step: out / f"step{step}.csv" for step in steps}
-    return (command, out / "authors.log", csvs[max(steps)]), csvs
+    log = out / ("authors.log" if todo == steps else f"authors_step{'_'.join(map(str, todo))}.log")
+    return (command, log, csvs[max(todo)]), csvs
 
 
 def _ours_sequential(args: argparse.Namespace, settings: list[tuple[str, str]], seeds: list[int]) -> list[tuple]:
