@@ -16,12 +16,12 @@
     # the rule is picked on --tune-seeds and judged on the other seeds (docs/results/verifier)
     python examples/sorl/study.py verifier --runs runs/collapse --authors runs/authors --out docs/results/verifier \
         --rules lcb:0.5 lcb:1 lcb:2 margin:0.02 margin:0.05 margin:0.1 consensus:0.01 consensus:0.05 --tune-seeds 0 1 2 3 4
-    # issue 20's bounded search for sequential scaling (docs/results/sequential_scaling/plan.md): 3 tasks x 2 network
-    # sizes, one run each with checkpoints at both budgets, the M x N grid on each; screening seed 0
-    python examples/sorl/study.py sequential --runs runs/sequential --out docs/results/sequential_scaling --jobs 2
-    # ... then the authors' code on each candidate (a rise of >= 0.15), and the 3 + 3 seed confirmation of one
-    python examples/sorl/study.py sequential --python /path/to/jaxvenv/bin/python --reference /path/to/SORL --jobs 2
-    python examples/sorl/study.py sequential --seeds 0 1 2 --settings cube-3x128 --python ... --reference ... --jobs 2
+    # issue 20's bounded search for sequential scaling (docs/results/sequential_scaling/plan.md), every step in one
+    # command: the screening with seed 0 (each task x network once, checkpoints at both budgets, the M x N grid on
+    # each), the authors' code on each candidate (a rise of >= 0.15; --authors-on all: on every setting), then seeds
+    # 1 and 2 of both codes on each candidate that stays; --settings cube-3x128 ... limits it to some settings
+    python examples/sorl/study.py sequential --runs runs/sequential --out docs/results/sequential_scaling \
+        --seeds 0 1 2 --python /path/to/jaxvenv/bin/python --reference /path/to/SORL --jobs 2
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
