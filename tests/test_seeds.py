@@ -279,7 +279,7 @@ def test_the_authors_job_asks_only_for_the_steps_not_evaluated_yet(tmp_path):
     config = compose_cfg([f"output_dir={run}", "ogbench=cube-single-play", "network=small"])
     OmegaConf.save(OmegaConf.create(config), run / ".hydra" / "config.yaml")
     args = argparse.Namespace(runs=runs, python="/jax/python", reference="/their/SORL", num_steps=[1, 4],
-                                    num_samples=[1])
+                              num_samples=[1])
     (command, log, done), csvs = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
     assert "--steps=40000" in command and command[command.index("--eval-at") + 1:][:2] == ["15000", "40000"]
     assert (log.name, done) == ("authors.log", csvs[40000])

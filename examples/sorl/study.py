@@ -539,6 +539,14 @@ def rises(rows: list[dict]) -> float:
 CANDIDATE_RISE = 0.15  # the screening's bar (docs/results/sequential_scaling/plan.md)
 
 
+def _by_run(found: list[dict]) -> dict[tuple, list[dict]]:
+    """``found``'s rows grouped by run: ``(code, task, network, seed, step)``, in first-seen order."""
+    runs: dict[tuple, list[dict]] = {}
+    for r in found:
+        runs.setdefault((r["code"], r["task"], r["network"], r["seed"], r["step"]), []).append(r)
+    return runs
+
+
 def confirmation(found: list[dict]) -> list[str]:
     """The plan's step 4 as markdown: per (setting, budget) with at least two seeds in some code, each code's rise
     per seed (:func:`rises`), its mean and 95% Student-t interval; **confirmed** when every code's interval
@@ -552,10 +560,8 @@ def confirmation(found: list[dict]) -> list[str]:
         '| cube-3x128 | 1 | ours: +0.20 / +0.22 / +0.24, mean +0.22 [0.17, 0.27]; authors: +0.20 / +0.22 / +0.24, mean +0.22 [0.17, 0.27] | yes |'
     """
     runs: dict[tuple, dict[str, dict[int, float]]] = {}
-    for key in {(r["task"], r["network"], r["step"], r["code"], r["seed"]) for r in found}:
-        task, net, step, code, seed = key
-        rise = rises([r for r in found if (r["task"], r["network"], r["step"], r["code"], r["seed"]) == key])
-        runs.setdefault((f"{task}-{net}", step), {}).setdefault(code, {})[seed] = rise
+    for (code, task, net, seed, step), run in _by_run(found).items():
+        runs.setdefault((f"{task}-{net}", step), {}).setdefault(code, {})[seed] = rises(run)
     lines = ["| setting | updates | rise per seed (M = 4 or 8 over M = 1, N = 1), mean [95% interval] | confirmed |",
              "|---|---|---|---|"]
     for (setting, step), codes in sorted(runs.items()):
@@ -644,9 +650,8 @@ def _authors_sequential(args: argparse.Namespace, keys: list[tuple], seeds: list
 
 def _rising(found: list[dict], code: str, seed: int) -> set[tuple]:
     """The ``(task, network, step)`` where ``code``'s run of ``seed`` rises by at least ``CANDIDATE_RISE``."""
-    keys = {(r["task"], r["network"], r["step"]) for r in found if (r["code"], r["seed"]) == (code, seed)}
-    return {key for key in keys if rises([r for r in found if (r["code"], r["seed"], r["task"], r["network"],
-                                                                r["step"]) == (code, seed, *key)]) >= CANDIDATE_RISE}
+    return {(task, net, step) for (c, task, net, s, step), run in _by_run(found).items()
+            if (c, s) == (code, seed) and rises(run) >= CANDIDATE_RISE}
 
 
 def sequential(args: argparse.Namespace) -> None:
@@ -686,10 +691,9 @@ def sequential(args: argparse.Namespace) -> None:
         raise SystemExit(f"no evaluated run under {args.runs} yet")
     lines = ["| code | task | network | updates | seed | N = 1 success at M = 1 / 2 / 4 / 8 / 16 | rise (M = 4 or 8 "
              "over M = 1) |", "|---|---|---|---|---|---|---|"]
+    by_run = _by_run(found)
     for code, task, net, seed, step, _ in rows:
-        run = [r for r in found if (r["code"], r["task"], r["network"], r["seed"], r["step"]) ==
-               (code, task, net, seed, step)]
-        if run:
+        if run := by_run.get((code, task, net, seed, step)):
             ones = {r["num_steps"]: r["success_rate"] for r in run if r["num_samples"] == 1}
             lines.append(f"| {code} | {task} | {net} | {step} | {seed} | "
                          f"{' / '.join(f'{ones[m]:.2f}' for m in sorted(ones))} | {rises(run):+.2f} |")
