@@ -82,6 +82,7 @@ def signals_deferred(signals: tuple[signal.Signals, ...] = _HELD) -> Iterator[No
 
     Examples:
         >>> import os
+        >>> inherited = signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job ignores it
         >>> try:
         ...     with signals_deferred():
         ...         os.kill(os.getpid(), signal.SIGINT)
@@ -90,6 +91,7 @@ def signals_deferred(signals: tuple[signal.Signals, ...] = _HELD) -> Iterator[No
         ...     print("then the interrupt")
         the write finished
         then the interrupt
+        >>> _ = signal.signal(signal.SIGINT, inherited)
     """
     if threading.current_thread() is not threading.main_thread():
         yield

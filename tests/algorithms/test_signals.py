@@ -59,6 +59,16 @@ class _InterruptedWhileSaved:
         pass
 
 
+@pytest.fixture
+def python_sigint_handler():
+    """Python's own SIGINT handler, whatever this process inherited: a background job or a pytest-xdist worker
+    starts with SIGINT ignored, and an ignored interrupt is (rightly) still ignored after the write."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.usefixtures("python_sigint_handler")
 def test_an_interrupt_during_a_checkpoint_write_waits_for_the_write_then_surfaces_as_itself(tmp_path):
     trainer = checkpointing_trainer(tmp_path, 6)
     trainer.checkpoint.register("interrupter", _InterruptedWhileSaved())
