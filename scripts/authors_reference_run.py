@@ -15,6 +15,10 @@ call is also what keeps it correct. Success rates go to a CSV with the columns o
         --dataset-dir data_cache/generated/pointmaze-medium-navigate-v0-300ep-defaultsteps-seed0 \\
         --seed 2 --out runs/authors/seed2.csv
 
+With ``--checkpoint FILE`` the run resumes from FILE when it exists and rewrites it every ``--checkpoint-every``
+updates (their whole agent with its optimiser state and key, and numpy's sampling RNG; a file written for other
+data, task, seed or settings is refused), so a killed run goes on with the very updates it would have made.
+
 The agent's settings default to our embedded default (3 x 128 networks, lr 1e-3, tau 0.02, 15k updates, batch
 256); every other value is the authors' ``agents/sorl.py`` default. SORL: Espinosa-Dice et al., arXiv 2505.22866.
 """
@@ -24,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
+import os
 import random
 import sys
 import time
@@ -86,6 +91,50 @@ def _with_params(agent, path: Path):
     return agent.replace(network=agent.network.replace(params=params))
 
 
+def _identity(args: argparse.Namespace, config: dict) -> str:
+    """What a checkpoint must match to be resumed: the data, task, seed and every agent setting."""
+    return repr([str(args.dataset_dir.resolve()), args.env_name, args.seed, sorted(config.items())])
+
+
+def _save(agent, step: int, args: argparse.Namespace, config: dict) -> None:
+    """Write ``args.checkpoint`` whole or not at all (a temporary file renamed over it)."""
+    import pickle
+
+    import flax
+    import numpy as np
+
+    state = {"identity": _identity(args, config), "step": step, "agent": flax.serialization.to_bytes(agent),
+             "numpy_rng": np.random.get_state(), "python_rng": random.getstate()}  # noqa: NPY002
+    args.checkpoint.parent.mkdir(parents=True, exist_ok=True)
+    partial = args.checkpoint.with_name(args.checkpoint.name + ".partial")
+    with partial.open("wb") as file:
+        pickle.dump(state, file)
+        file.flush()
+        os.fsync(file.fileno())
+    partial.replace(args.checkpoint)
+
+
+def _resume(agent, args: argparse.Namespace, config: dict):
+    """``(agent, step)`` from ``args.checkpoint`` when it exists (refused if it was written for another run), else
+    ``(agent, 0)``."""
+    import pickle
+
+    import flax
+    import numpy as np
+
+    if not args.checkpoint.is_file():
+        return agent, 0
+    with args.checkpoint.open("rb") as file:
+        state = pickle.load(file)  # noqa: S301 - our own file, written by _save
+    if state["identity"] != _identity(args, config):
+        raise SystemExit(f"--checkpoint {args.checkpoint} was written by another run (data, task, seed or "
+                         f"settings differ): move it away or name another file")
+    np.random.set_state(state["numpy_rng"])  # noqa: NPY002
+    random.setstate(state["python_rng"])
+    print(f"resumed from {args.checkpoint} at step {state['step']}", flush=True)
+    return flax.serialization.from_bytes(agent, state["agent"]), state["step"]
+
+
 def _settings(config, pairs: list[str]) -> dict:
     """``KEY=VALUE`` pairs as config values of the type the key already has; an unknown key is refused."""
     values = {}
@@ -138,6 +187,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--params", type=Path, default=None,
                         help="no training: act with these parameters (a --save-params file, or one of ours through "
                              "scripts/transplant.py ours-as-flax), the cross-evaluation")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="resume from this file when it exists, and write it every --checkpoint-every updates "
+                             "(their whole agent, optimiser state and key included, and numpy's sampling RNG): a "
+                             "killed run goes on where it was, and the same updates follow as without the break")
+    parser.add_argument("--checkpoint-every", type=int, default=5000)
     parser.add_argument("--save-params", type=Path, default=None,
                         help="also write the trained agent's parameters here (.npz, '/'-joined Flax paths), for "
                              "the cross-evaluation that moves them into our BestOfNActor")
@@ -171,13 +225,24 @@ def main(argv: list[str] | None = None) -> None:
     agent = agents[config["agent_name"]].create(args.seed, example["observations"], example["actions"], config)
     if args.params is not None:  # evaluate those parameters, no training
         agent, eval_at = _with_params(agent, args.params), [0]
-    start, done = time.time(), 0
+    done = 0
+    if args.checkpoint is not None and args.params is None:
+        agent, done = _resume(agent, args, dict(config))
+        csv_at = {t: Path(str(args.out).format(step=t)) for t in eval_at}
+        past = [t for t in eval_at if t < done or (t == done and csv_at[t].is_file())]
+        if missing := [t for t in past if not csv_at[t].is_file()]:
+            raise SystemExit(f"--checkpoint {args.checkpoint} is at step {done}, past --eval-at {missing} whose "
+                             f"CSVs are not there: those evaluations cannot be made from it")
+        eval_at = [t for t in eval_at if t not in past]
+    start, first = time.time(), done
     for target in eval_at:
         for step in range(done + 1, target + 1):
             agent, info = agent.update(train_dataset.sample(config["batch_size"]))
             if step % 1000 == 0:
                 losses = {k: float(v) for k, v in info.items() if k.endswith("loss")}
-                print(f"step {step}: {step / (time.time() - start):.1f} updates/s, {losses}", flush=True)
+                print(f"step {step}: {(step - first) / (time.time() - start):.1f} updates/s, {losses}", flush=True)
+            if args.checkpoint is not None and step % args.checkpoint_every == 0:
+                _save(agent, step, args, dict(config))
         done = target
         _evaluate(agent, make_eval_env, args, Path(str(args.out).format(step=target)))
     if args.save_params is not None:

@@ -582,7 +582,8 @@ def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: i
     """The authors' code trained on ``run_dir``'s data with its settings (:func:`authors_settings`), the same M x N
     grid evaluated at each of ``steps`` whose CSV is not there yet, in one run to the largest of them: a
     ``(command, log, done)`` job and ``{step: the CSV it writes}`` (every step). When every CSV is there, ``done``
-    exists and the job is skipped."""
+    exists and the job is skipped. The run checkpoints itself (one file per target step), so a killed one goes on
+    where it was when the study runs again."""
     config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     out = (args.runs / AUTHORS / setting / f"seed{seed}").resolve()
     csvs = {step: out / f"step{step}.csv" for step in steps}
@@ -590,7 +591,8 @@ def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: i
     command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
                f"--dataset-dir={dataset_path(config.task).parent.resolve()}", f"--env-name={config.task.name}",
                f"--seed={seed}", f"--steps={max(todo)}", "--eval-at", *map(str, todo),
-               f"--out={out / 'step{step}.csv'}", *(f"--set={flag}" for flag in authors_settings(config)),
+               f"--out={out / 'step{step}.csv'}", f"--checkpoint={out / f'agent_to{max(todo)}.ckpt'}",
+               *(f"--set={flag}" for flag in authors_settings(config)),
                "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
     log = out / ("authors.log" if todo == steps else f"authors_step{'_'.join(map(str, todo))}.log")
     return (command, log, csvs[max(todo)]), csvs
