@@ -225,10 +225,9 @@ def main(argv: list[str] | None = None) -> None:
     agent = agents[config["agent_name"]].create(args.seed, example["observations"], example["actions"], config)
     if args.params is not None:  # evaluate those parameters, no training
         agent, eval_at = _with_params(agent, args.params), [0]
-    done = 0
+    done, csv_at = 0, {t: Path(str(args.out).format(step=t)) for t in eval_at}
     if args.checkpoint is not None and args.params is None:
         agent, done = _resume(agent, args, dict(config))
-        csv_at = {t: Path(str(args.out).format(step=t)) for t in eval_at}
         past = [t for t in eval_at if t < done or (t == done and csv_at[t].is_file())]
         if missing := [t for t in past if not csv_at[t].is_file()]:
             raise SystemExit(f"--checkpoint {args.checkpoint} is at step {done}, past --eval-at {missing} whose "
@@ -244,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
             if args.checkpoint is not None and step % args.checkpoint_every == 0:
                 _save(agent, step, args, dict(config))
         done = target
-        _evaluate(agent, make_eval_env, args, Path(str(args.out).format(step=target)))
+        _evaluate(agent, make_eval_env, args, csv_at[target])
     if args.save_params is not None:
         flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(leaf)
                 for path, leaf in jax.tree_util.tree_flatten_with_path(agent.network.params)[0]}
