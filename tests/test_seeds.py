@@ -245,6 +245,12 @@ def test_sequential_runs_the_authors_code_on_candidates_only_with_the_runs_setti
     authors = [" ".join(c) for c, _, _ in jobs if "scripts/authors_reference_run.py" in c]
     assert [a.split("--seed=")[1][0] for a in authors] == ["0", "1", "2"] and all("cube" in a for a in authors)
     assert "--seeds 0 1 2 --python <jax venv>/bin/python" in (tmp_path / "out" / "sequential_scaling.md").read_text()
+    # our seed 2 not started yet (no settings for the authors' run to take): both codes' seed 2 are named as not run
+    (runs / "cube-3x128" / "seed2" / ".hydra" / "config.yaml").unlink()
+    study.main(["sequential", "--runs", str(runs), "--out", str(tmp_path / "out"), "--python", "/jax/python",
+                "--reference", "/their/SORL", "--num-steps", "1", "4", "8", "--seeds", "0", "1", "2", "--report-only"])
+    missing = (tmp_path / "out" / "sequential_scaling.md").read_text().split("Not evaluated yet: ")[1].split(".\n")[0]
+    assert "ours cube-3x128 seed 2 at 15000" in missing and "authors cube-3x128 seed 2 at 15000" in missing
 
 
 def test_the_confirmation_needs_both_codes_rising_over_their_seeds():

@@ -578,6 +578,11 @@ def confirmation(found: list[dict]) -> list[str]:
     return lines if len(lines) > 2 else []
 
 
+def _authors_csvs(runs: Path, setting: str, seed: int, steps: list[int]) -> dict[int, Path]:
+    """Where the authors' run of ``setting`` and ``seed`` writes its M x N grid at each of ``steps``."""
+    return {step: (runs / AUTHORS / setting / f"seed{seed}" / f"step{step}.csv").resolve() for step in steps}
+
+
 def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, steps: list[int]) -> tuple:
     """The authors' code trained on ``run_dir``'s data with its settings (:func:`authors_settings`), the same M x N
     grid evaluated at each of ``steps`` whose CSV is not there yet, in one run to the largest of them: a
@@ -586,7 +591,7 @@ def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: i
     where it was when the study runs again."""
     config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     out = (args.runs / AUTHORS / setting / f"seed{seed}").resolve()
-    csvs = {step: out / f"step{step}.csv" for step in steps}
+    csvs = _authors_csvs(args.runs, setting, seed, steps)
     todo = [step for step in steps if not csvs[step].is_file()] or steps
     command = [str(args.python), "scripts/authors_reference_run.py", f"--reference={args.reference}",
                f"--dataset-dir={dataset_path(config.task).parent.resolve()}", f"--env-name={config.task.name}",
@@ -635,8 +640,10 @@ def _authors_sequential(args: argparse.Namespace, keys: list[tuple], seeds: list
         steps = sorted(step for t, n, step in keys if (t, n) == (task, net))
         for seed in seeds:
             run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
-            if not (run_dir / ".hydra" / "config.yaml").is_file():
+            if not (run_dir / ".hydra" / "config.yaml").is_file():  # named on the page as not evaluated yet
                 print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
+                csvs = _authors_csvs(args.runs, f"{task}-{net}", seed, steps)
+                rows += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
                 continue
             try:
                 job, csvs = _authors_jobs(args, run_dir, f"{task}-{net}", seed, steps)
