@@ -42,8 +42,13 @@ def _updates(reference: dict[str, np.ndarray]) -> int:
     return len({k.split("/")[0] for k in reference if k.startswith("update")})
 
 
+def _under(reference: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    """The fixture's entries under ``prefix``, keyed by the rest of their path."""
+    return {k.removeprefix(prefix): v for k, v in reference.items() if k.startswith(prefix)}
+
+
 def _batch(reference, u: int) -> TensorDict:
-    b = {k.rsplit("/", 1)[1]: torch.from_numpy(v) for k, v in reference.items() if k.startswith(f"update{u}/batch/")}
+    b = {k: torch.from_numpy(v) for k, v in _under(reference, f"update{u}/batch/").items()}
     n = b["observations"].shape[0]
     return TensorDict({
         "observation": b["observations"], "action": b["actions"],
@@ -54,7 +59,7 @@ def _batch(reference, u: int) -> TensorDict:
 
 def _replay_draws(loss: SORLLoss, reference, u: int) -> None:
     """Make ``loss`` draw update ``u``'s recorded numbers instead of its own."""
-    d = {k.rsplit("/", 1)[1]: v for k, v in reference.items() if k.startswith(f"update{u}/draw/")}
+    d = _under(reference, f"update{u}/draw/")
     steps = iter([int(d["critic_k"]), int(d["actor_k"])])  # the updater draws the critic's k first
     sections = 2.0 ** d["consistency_log2_d"]
     assert np.array_equal(d["consistency_log2_d"], loss.consistency_log2_steps(len(sections)).numpy())
@@ -73,7 +78,7 @@ def _our_update(reference, fused: bool, detach_next_action: bool = False) -> tup
     loss = SORLLoss(ShortcutActor(ShortcutNet(obs_dim, action_dim, hidden_sizes=HIDDEN)),
                     make_sorl_critic(obs_dim, action_dim, hidden_sizes=HIDDEN), detach_next_action=detach_next_action)
     loss.make_value_estimator(gamma=0.99)
-    load_flax_into_loss(loss, {k.removeprefix("before/"): v for k, v in reference.items() if k.startswith("before/")})
+    load_flax_into_loss(loss, _under(reference, "before/"))
     updater = SORLUpdater(loss, lr=LR, tau=TAU, grad_clip_norm=1.0, optimizer="reference", fused=fused)
     metrics = []
     for u in range(_updates(reference)):
@@ -90,7 +95,7 @@ def ours(request, reference):
 def test_every_update_computes_the_reference_losses(reference, ours):
     _, metrics = ours
     for u, m in enumerate(metrics):
-        info = {k.rsplit("/", 1)[1]: float(v) for k, v in reference.items() if k.startswith(f"update{u}/info/")}
+        info = {k: float(v) for k, v in _under(reference, f"update{u}/info/").items()}
         got = {"critic_loss": m["critic/loss"], "bc_flow_loss": m["actor/flow_mse"],
                "consistency_loss": m["actor/consistency_mse"], "q_loss": m["actor/loss_q"] / 100.0,
                "actor_loss": m["actor/loss"]}
