@@ -266,6 +266,10 @@ def test_the_confirmation_needs_both_codes_rising_over_their_seeds():
     one_fails = study.confirmation(rows("ours", [0.20, 0.22, 0.24]) + rows("authors", [0.3, -0.1, 0.1]))
     assert one_fails[-1].endswith("| no |")  # the authors' interval holds 0
     assert study.confirmation(rows("ours", [0.20, 0.22, 0.24]))[-1].endswith("| no |")  # their code is the judge
+    one_seed = study.confirmation(rows("ours", [0.20, 0.22, 0.24]) + rows("authors", [0.3]))[-1]
+    assert "authors: +0.30, mean +0.30 (one seed, no interval) | no |" in one_seed
+    wide = study.confirmation(rows("ours", [0.9, 0.46, 0.8]) + rows("authors", [0.98, 0.82, 0.94]))[-1]
+    assert "mean +0.72 [0.15, 1.00]" in wide and "mean +0.91 [0.71, 1.00]" in wide  # shown within [-1, 1]
 
 
 def test_the_authors_settings_refuse_what_their_code_cannot_run():

@@ -572,8 +572,9 @@ def confirmation(found: list[dict]) -> list[str]:
             values = [codes[code][seed] for seed in sorted(codes[code])]
             mean, half = t_interval(values)
             confirmed &= mean - half > 0
-            parts.append(f"{code}: {' / '.join(f'{v:+.2f}' for v in values)}, mean {mean:+.2f} "
-                         f"[{mean - half:.2f}, {mean + half:.2f}]")
+            spread = (f"[{max(mean - half, -1.0):.2f}, {min(mean + half, 1.0):.2f}]" if len(values) > 1
+                      else "(one seed, no interval)")  # a rise lies in [-1, 1]
+            parts.append(f"{code}: {' / '.join(f'{v:+.2f}' for v in values)}, mean {mean:+.2f} {spread}")
         lines.append(f"| {setting} | {step} | {'; '.join(parts)} | {'yes' if confirmed else 'no'} |")
     return lines if len(lines) > 2 else []
 
