@@ -1,0 +1,37 @@
+"""``+demo=sequential_scaling``: issue 20's confirmed setting as one command (docs/results/sequential_scaling/)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "sorl"))
+import study  # noqa: E402  (examples/sorl/study.py: the search that found the setting)
+
+from tests.trainer.configs import ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides  # noqa: E402
+
+SETTING = ("pointmaze_noise0.1_reference", "4x256")
+
+
+def test_the_demo_is_the_setting_the_search_confirmed():
+    demo = compose_cfg(["+demo=sequential_scaling", "output_dir=/x"])
+    task, net = SETTING
+    searched = compose_cfg(["output_dir=/x", *study.SEQUENTIAL_TASKS[task], *study.SEQUENTIAL_NETWORKS[net],
+                            f"optim.gradient_steps={min(study.SEQUENTIAL_BUDGETS)}", "eval.interval=0",
+                            "eval.final=false", "eval.sweep.num_samples=[1,4,16]", "eval.sweep.num_episodes=50"])
+    assert demo == searched  # the same data, networks, update and budget; the study's M x N grid on 50 episodes
+    assert demo["eval"]["sweep"]["num_steps"] == [1, 2, 4, 8, 16] and demo["eval"]["sweep"]["num_episodes"] == 50
+
+
+def test_the_demo_command_runs_at_tiny_scale(tmp_path):
+    out = tmp_path / "run"
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "examples/sorl/train.py"), "+demo=sequential_scaling",
+         *tiny_overrides(tmp_path / "data", out, steps=4), f"hydra.run.dir={out}"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "| M |" in run.stdout or "success" in run.stdout
+    assert any("noise0.1" in p.name for p in (tmp_path / "data").iterdir())  # the less noisy oracle's data
+    assert (out / "scaling" / "scaling.csv").is_file()
