@@ -100,6 +100,8 @@ nav:
       - Sequential extrapolation: results/extrapolation/extrapolation.md
       - "Sequential scaling on a CPU: the search plan": results/sequential_scaling/plan.md
       - "Sequential scaling on a CPU: the screening": results/sequential_scaling/sequential_scaling.md
+      - "Sequential scaling on a CPU: the demo": results/sequential_scaling_demo/demo.md
+      - "Sequential scaling on a CPU: the demo's M x N report": results/sequential_scaling_demo/scaling.md
       - Benchmarks: results/benchmarks.md
   - API reference:
       - api/index.md
