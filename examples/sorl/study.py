@@ -643,15 +643,13 @@ def _authors_sequential(args: argparse.Namespace, keys: list[tuple], seeds: list
             run_dir = args.runs / f"{task}-{net}" / f"seed{seed}"
             if not (run_dir / ".hydra" / "config.yaml").is_file():  # named on the page as not evaluated yet
                 print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
-                csvs = _authors_csvs(args.runs, f"{task}-{net}", seed, steps)
-                rows += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
-                continue
-            try:
-                job, csvs = _authors_jobs(args, run_dir, f"{task}-{net}", seed, steps)
-            except ValueError as error:  # a setting their code cannot express: named on the page, not run
-                refused.append(f"{task}-{net}: {error}")
-                continue
-            jobs.append(job)
+            else:
+                try:
+                    jobs.append(_authors_jobs(args, run_dir, f"{task}-{net}", seed, steps)[0])
+                except ValueError as error:  # a setting their code cannot express: named on the page, not run
+                    refused.append(f"{task}-{net}: {error}")
+                    continue
+            csvs = _authors_csvs(args.runs, f"{task}-{net}", seed, steps)
             rows += [(AUTHORS, task, net, seed, step, csvs[step]) for step in steps]
     if not args.report_only:
         _pool(jobs, args.jobs)
