@@ -290,15 +290,16 @@ def test_the_authors_job_asks_only_for_the_steps_not_evaluated_yet(tmp_path):
     OmegaConf.save(OmegaConf.create(config), run / ".hydra" / "config.yaml")
     args = argparse.Namespace(runs=runs, python="/jax/python", reference="/their/SORL", num_steps=[1, 4],
                               num_samples=[1])
-    (command, log, done), csvs = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
+    command, log, done = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
+    csvs = study._authors_csvs(runs, "cube-3x128", 0, [15000, 40000])
     assert "--steps=40000" in command and command[command.index("--eval-at") + 1:][:2] == ["15000", "40000"]
     assert (log.name, done) == ("authors.log", csvs[40000])
     assert f"--checkpoint={run.parent.parent / 'authors' / 'cube-3x128' / 'seed0' / 'agent_to40000.ckpt'}" in command
     _write_rows(csvs[40000], [{"num_steps": 1, "num_samples": 1, "success_rate": 0.5}])  # the 40k grid is there
-    (command, log, done), _ = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
+    command, log, done = study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])
     assert "--steps=15000" in command and command[command.index("--eval-at") + 1] == "15000"
     assert command[command.index("--eval-at") + 2].startswith("--out=")  # 15k only, and the 40k log is kept
     assert (log.name, done) == ("authors_step15000.log", csvs[15000])
     assert any(c.endswith("agent_to15000.ckpt") for c in command)  # not the 40k run's checkpoint, which is past 15k
     _write_rows(csvs[15000], [{"num_steps": 1, "num_samples": 1, "success_rate": 0.5}])
-    assert study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])[0][2].is_file()  # all there: skipped
+    assert study._authors_jobs(args, run, "cube-3x128", 0, [15000, 40000])[2].is_file()  # all there: skipped

@@ -110,6 +110,7 @@ SEQUENTIAL_NETWORKS = {
     "4x256": ["network.actor_hidden=[256,256,256,256]", "network.critic_hidden=[256,256,256,256]"],
 }
 SEQUENTIAL_BUDGETS = (15_000, 40_000)
+SEQUENTIAL_NUM_SAMPLES = [1, 4, 16]  # the plan's best-of-N values (M is every subcommand's 1-16)
 FIDELITY = ("reference", "separate", "bc")  # SORL's optimiser modes and shortcut BC
 BASELINES = ("separate", "bc", "fql", "fql_own_lr")  # SORL (the embedded default), shortcut BC, FQL (two lr/tau)
 AUTHORS = "authors"  # the variant name of the authors' JAX runs (scripts/authors_reference_run.py)
@@ -586,9 +587,9 @@ def _authors_csvs(runs: Path, setting: str, seed: int, steps: list[int]) -> dict
 
 def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: int, steps: list[int]) -> tuple:
     """The authors' code trained on ``run_dir``'s data with its settings (:func:`authors_settings`), the same M x N
-    grid evaluated at each of ``steps`` whose CSV is not there yet, in one run to the largest of them: a
-    ``(command, log, done)`` job and ``{step: the CSV it writes}`` (every step). When every CSV is there, ``done``
-    exists and the job is skipped. The run checkpoints itself (one file per target step), so a killed one goes on
+    grid evaluated at each of ``steps`` whose CSV is not there yet (:func:`_authors_csvs`), in one run to the
+    largest of them: a ``(command, log, done)`` job. When every CSV is there, ``done`` exists and the job is
+    skipped. The run checkpoints itself (one file per target step), so a killed one goes on
     where it was when the study runs again."""
     config = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     out = (args.runs / AUTHORS / setting / f"seed{seed}").resolve()
@@ -601,7 +602,7 @@ def _authors_jobs(args: argparse.Namespace, run_dir: Path, setting: str, seed: i
                *(f"--set={flag}" for flag in authors_settings(config)),
                "--num-steps", *map(str, args.num_steps), "--num-samples", *map(str, args.num_samples)]
     log = out / ("authors.log" if todo == steps else f"authors_step{'_'.join(map(str, todo))}.log")
-    return (command, log, csvs[max(todo)]), csvs
+    return command, log, csvs[max(todo)]
 
 
 def _ours_sequential(args: argparse.Namespace, settings: list[tuple[str, str]], seeds: list[int]) -> list[tuple]:
@@ -645,7 +646,7 @@ def _authors_sequential(args: argparse.Namespace, keys: list[tuple], seeds: list
                 print(f"missing: our {task}-{net} seed {seed} (its settings are what the authors' run takes)")
             else:
                 try:
-                    jobs.append(_authors_jobs(args, run_dir, f"{task}-{net}", seed, steps)[0])
+                    jobs.append(_authors_jobs(args, run_dir, f"{task}-{net}", seed, steps))
                 except ValueError as error:  # a setting their code cannot express: named on the page, not run
                     refused.append(f"{task}-{net}: {error}")
                     continue
@@ -826,7 +827,7 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument("--report-only", action="store_true", help="aggregate what exists, run nothing")
     co.set_defaults(num_steps=[1, 2, 4, 8])  # the collapse study's grid (collapse_plan.md)
     ve.set_defaults(num_steps=[1, 2, 4])  # the issue's "M <= 4"
-    sq.set_defaults(num_samples=[1, 4, 16])
+    sq.set_defaults(num_samples=SEQUENTIAL_NUM_SAMPLES)
     args = parser.parse_args(argv)
     studies = {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors,
                "collapse": collapse, "verifier": verifier, "sequential": sequential}

@@ -19,7 +19,8 @@ def test_the_demo_is_the_setting_the_search_confirmed():
     task, net = SETTING
     searched = compose_cfg(["output_dir=/x", *study.SEQUENTIAL_TASKS[task], *study.SEQUENTIAL_NETWORKS[net],
                             f"optim.gradient_steps={min(study.SEQUENTIAL_BUDGETS)}", "eval.interval=0",
-                            "eval.final=false", "eval.sweep.num_samples=[1,4,16]", "eval.sweep.num_episodes=50"])
+                            "eval.final=false", f"eval.sweep.num_samples={study.SEQUENTIAL_NUM_SAMPLES}",
+                            "eval.sweep.num_episodes=50"])
     assert demo == searched  # the same data, networks, update and budget; the study's M x N grid on 50 episodes
     assert demo["eval"]["sweep"]["num_steps"] == [1, 2, 4, 8, 16] and demo["eval"]["sweep"]["num_episodes"] == 50
 
@@ -32,6 +33,6 @@ def test_the_demo_command_runs_at_tiny_scale(tmp_path):
         capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,
     )
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "| M |" in run.stdout or "success" in run.stdout
+    assert "| M | num_samples=1 | num_samples=2 |" in run.stdout  # the printed table
     assert any("noise0.1" in p.name for p in (tmp_path / "data").iterdir())  # the less noisy oracle's data
     assert (out / "scaling" / "scaling.csv").is_file()
