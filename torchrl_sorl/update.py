@@ -2,8 +2,8 @@
 
 Espinosa-Dice et al., arXiv 2505.22866 (reference ``agents/sorl.py`` and ``utils/flax_utils.py``): critic step,
 critic target update, actor step, actor target update; Adam with global-norm clipping. Each optimiser mode is
-written once (:meth:`SORLUpdater._reference_update`, :meth:`SORLUpdater._separate_update`); the losses are the
-loss's own :meth:`~torchrl_sorl.SORLLoss.critic_terms` / :meth:`~torchrl_sorl.SORLLoss.actor_terms`, called
+written once, for every method, in :class:`Updater` (whose target update is TorchRL's ``SoftUpdate``,
+:class:`PolyakUpdate`); SORL's two losses (:class:`SORLUpdater`) are the loss's own :meth:`~torchrl_sorl.SORLLoss.critic_terms` / :meth:`~torchrl_sorl.SORLLoss.actor_terms`, called
 either through the TorchRL modules or, on the fast path, through the networks' plain-tensor forms.
 
 Both paths first run one batch check (:func:`batch_entries`: keys, widths, dtypes) and, unless
@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import partial
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.objectives import SoftUpdate
+from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_sorl.checkpoint import NonFiniteLossError
 from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
@@ -31,7 +31,8 @@ from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.objectives.sorl import SORLNetworks, _next, summed_actor_terms
 
-__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "OptimizerStates", "SORLUpdater", "StateCopy", "adam_options",
+__all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "PolyakUpdate", "SORLUpdater", "StateCopy", "Updater",
+           "adam_options",
            "batch_entries", "clip_global_norm_", "global_norm", "plain_tensor_networks", "refuse_non_finite",
            "trainable"]
 
@@ -96,10 +97,6 @@ def trainable(params: TensorDictBase) -> list[torch.Tensor]:
         torch.Size([2])
     """
     return [p for p in params.values(True, True) if p.requires_grad]
-
-
-def _leaves(params: TensorDictBase) -> list[torch.Tensor]:
-    return list(params.values(True, True))
 
 
 def plain_tensor_networks(loss: SORLLoss) -> tuple[FunctionalShortcut, FunctionalCritic]:
@@ -220,35 +217,201 @@ class StateCopy:
             opt.state.pop(p, None)
 
 
-class OptimizerStates:
-    """Checkpointing of an updater's ``optimizers`` (a dict by name), refusing a state of another ``mode``.
+class PolyakUpdate(SoftUpdate):
+    """TorchRL's :class:`~torchrl.objectives.SoftUpdate`, stepped as one fused lerp over every target leaf, towards
+    the live sources or towards a snapshot of them (the reference's pre-step parameters).
 
-    Shared by :class:`SORLUpdater` and :class:`~torchrl_sorl.baselines.FQLUpdater`; ``_restorable`` adapts a
-    saved optimiser state before it is loaded.
+    The one target-update rule of every updater here (``SORLUpdater``, ``FQLUpdater``): ``step()`` is
+    ``target <- (1 - tau) * target + tau * source`` for the sources TorchRL's updater found (the trainable leaves
+    behind each ``target_*_params``); ``step(sources)`` reads ``sources`` (aligned with :attr:`keys`) instead.
+
+    Examples:
+        >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+        >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+        >>> updater = PolyakUpdate(loss, tau=0.5)
+        >>> with torch.no_grad():
+        ...     _ = [source.fill_(1.0) for source in updater.sources], [target.zero_() for target in updater.targets]
+        >>> updater.step()
+        >>> float(updater.targets[0].mean()), len(updater.keys)  # half-way; actor and critic leaves
+        (0.5, 10)
     """
 
-    optimizers: dict[str, torch.optim.Optimizer]
-    mode: str
+    def __init__(self, loss_module: LossModule, *, tau: float) -> None:
+        super().__init__(loss_module, tau=tau)
+        self.keys: list[tuple[str, ...]] = list(self._sources.keys(True, True))
+        self.sources = [getattr(loss_module, key[0]).get(key[1:]) for key in self.keys]
+        self.targets = [getattr(loss_module, f"target_{key[0]}").get(key[1:]) for key in self.keys]
 
+    def step(self, sources: list[torch.Tensor] | None = None) -> None:
+        """Average every target towards its source (or towards ``sources``) by ``tau``."""
+        with torch.no_grad():
+            torch._foreach_lerp_(self.targets, self.sources if sources is None else sources, 1.0 - self.eps)
+
+
+class Updater:
+    """The one optimiser step of every method (:class:`SORLUpdater`, :class:`~torchrl_sorl.baselines.FQLUpdater`).
+
+    A method names its networks (``name -> parameter container``) and writes its update as one or more calls of
+    :meth:`_apply` (one per loss, in the method's order) inside ``_phases``; this class owns what is the same for
+    every method, each written once:
+
+    - ``optimizer="reference"`` (the authors' code): ONE Adam over all networks; each :meth:`_apply` sets a
+      gradient on every parameter (zero, not absent, where the loss does not reach it, so Adam's moments still
+      move it), clips over their union (optax's rule, :func:`clip_global_norm_`) and steps it. The targets
+      average towards the parameters from before the update (a snapshot taken at its start: the reference's
+      one-step lag).
+    - ``optimizer="separate"``: one Adam per network, each clipped on its own (``torch.nn.utils.clip_grad_norm_``);
+      :meth:`_apply` steps only the networks it names. The targets average towards the updated parameters.
+    - the target update: :class:`PolyakUpdate` (TorchRL's ``SoftUpdate``), stepped once at the end of the update;
+    - the finite-update guard (``check_finite``): the update runs on a copy-protected state (:class:`StateCopy`);
+      a non-finite batch entry, loss or gradient norm puts parameters, targets and Adam states back and raises
+      :class:`NonFiniteUpdateError`;
+    - checkpoints of the optimiser states (``state_dict`` / ``load_state_dict``, refusing the other mode's).
+
+    ``completed_updates`` reads the Adam step counter (so it is restored with a checkpoint): in the reference
+    mode the joint Adam steps ``PHASES`` times per update, in the separate mode the ``COUNTED`` network's once.
+    """
+
+    PHASES: int = 1
+    COUNTED: str = ""
+
+    def __init__(self, loss: LossModule, networks: Mapping[str, TensorDictBase], *, lr: float,
+                 betas: tuple[float, float], grad_clip_norm: float | None, tau: float, optimizer: str,
+                 adam: Mapping[str, Any], check_finite: bool) -> None:
+        if optimizer not in OPTIMIZER_MODES:
+            raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
+        if grad_clip_norm is not None and not grad_clip_norm > 0:
+            raise ValueError(f"grad_clip_norm must be > 0, or None for no clipping; got {grad_clip_norm!r}.")
+        self.loss, self.mode, self.tau, self.grad_clip_norm = loss, optimizer, tau, grad_clip_norm
+        self.params = {name: trainable(params) for name, params in networks.items()}
+        self.joint_params = [p for params in self.params.values() for p in params]
+        self._adam_options = dict(adam)
+        groups = ({"optimizer": self.joint_params} if optimizer == "reference"
+                  else {f"{name}_optimizer": params for name, params in self.params.items()})
+        self.optimizers = {name: torch.optim.Adam(params, lr=lr, betas=betas, **self._adam_options)
+                           for name, params in groups.items()}
+        self.target_updater = PolyakUpdate(loss, tau=tau)
+        names = dict.fromkeys(key[0] for key in self.target_updater.keys)
+        # the reference mode's pre-step snapshot of the target sources' networks (every leaf), kept between steps
+        self._pre = {name: getattr(loss, name).detach().clone() for name in names}
+        self._live = [p for name in names for p in getattr(loss, name).values(True, True)]
+        self._pre_leaves = [p for name in names for p in self._pre[name].values(True, True)]
+        self._pre_sources = [self._pre[key[0]].get(key[1:]) for key in self.target_updater.keys]
+        self._zeros = {id(p): torch.zeros_like(p) for p in self.joint_params} if optimizer == "reference" else {}
+        self.check_finite = check_finite
+        leaves = [p for params in networks.values() for p in params.values(True, True)]
+        self._saved = StateCopy(leaves + self.target_updater.targets, list(self.optimizers.values()))
+
+    # -- what a method writes -----------------------------------------------------------------------------
+    def _batch_entries(self, batch: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
+        """The batch's checked floating entries (the guard tests them); refuses a batch that does not fit."""
+        raise NotImplementedError
+
+    def _draws(self) -> tuple:
+        """The update's random draws made outside any graph (e.g. SORL's step counts); none by default."""
+        return ()
+
+    def _inputs(self, batch: TensorDictBase) -> Any:
+        return batch
+
+    def _phases(self, inputs: Any, *draws: Any) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The method's losses, each applied with :meth:`_apply`; returns (metrics, the terms the guard checks)."""
+        raise NotImplementedError
+
+    def _run(self, inputs: Any, draws: tuple) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        return self._update(inputs, *draws)
+
+    # -- the one step ---------------------------------------------------------------------------------------
+    def step(self, batch: TensorDictBase) -> TensorDict:
+        """One update on ``batch``; returns the detached metrics.
+
+        Raises :class:`NonFiniteUpdateError` (state unchanged) on a non-finite batch, loss or gradient norm when
+        ``check_finite``; ``ValueError`` / ``KeyError`` naming the key for a batch that does not fit.
+        """
+        entries = self._batch_entries(batch)
+        draws = self._draws()
+        inputs = self._inputs(batch)
+        if self.check_finite:
+            self._saved.save()
+        metrics, checked = self._run(inputs, draws)
+        if self.check_finite:
+            refuse_non_finite(batch, entries, checked, self._undo, lambda: self.completed_updates,
+                              type(self).__name__)
+        return TensorDict(metrics, batch_size=[])
+
+    def _update(self, inputs: Any, *draws: Any) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Snapshot (reference mode), the method's phases, the target update: what a CUDA graph captures."""
+        if self.mode == "reference":
+            with torch.no_grad():
+                torch._foreach_copy_(self._pre_leaves, self._live)
+        out = self._phases(inputs, *draws)
+        self.target_updater.step(self._pre_sources if self.mode == "reference" else None)
+        return out
+
+    def _apply(self, value: torch.Tensor, networks: list[str]) -> dict[str, torch.Tensor]:
+        """Step on the gradient of ``value``; returns the gradient norm(s) before clipping, by optimiser name.
+
+        Reference mode: every parameter's gradient (zero where ``value`` does not reach), the joint clip, one step
+        of the joint Adam. Separate mode: the gradients of ``networks`` only, each clipped and stepped on its own,
+        in the order given.
+        """
+        if self.mode == "reference":
+            self._set_grads(value, self.joint_params)
+            grads = [p.grad for p in self.joint_params]
+            clip = self.grad_clip_norm
+            norm = global_norm(grads) if clip is None else clip_global_norm_(grads, clip)
+            self.optimizers["optimizer"].step()
+            return {"optimizer": norm}
+        self._set_grads(value, [p for name in networks for p in self.params[name]])
+        norms = {}
+        for name in networks:
+            params = self.params[name]
+            if self.grad_clip_norm is None:
+                norms[f"{name}_optimizer"] = global_norm([p.grad for p in params if p.grad is not None])
+            else:
+                norms[f"{name}_optimizer"] = torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
+            self.optimizers[f"{name}_optimizer"].step()
+        return norms
+
+    def _set_grads(self, value: torch.Tensor, params: list[torch.Tensor]) -> None:
+        """``p.grad`` for ``params``; where ``value`` does not reach ``p``: the reference's zero, else ``None``."""
+        grads = torch.autograd.grad(value, params, allow_unused=True)
+        for p, g in zip(params, grads, strict=True):
+            p.grad = self._zeros.get(id(p)) if g is None else g.contiguous()  # fused Adam reads p's layout
+
+    def _undo(self) -> None:
+        self._saved.restore()
+        for zero in self._zeros.values():  # the joint clip scaled them in place (NaN * 0)
+            zero.zero_()
+
+    @property
+    def completed_updates(self) -> int:
+        """Updates this updater's Adam state has taken (restored with it from a checkpoint)."""
+        name, per_update = ("optimizer", self.PHASES) if self.mode == "reference" else (f"{self.COUNTED}_optimizer", 1)
+        opt = self.optimizers[name]
+        state = opt.state.get(opt.param_groups[0]["params"][0])
+        return int(state["step"]) // per_update if state else 0
+
+    # -- checkpoints ----------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Optimiser states by name (the loss's own ``state_dict`` holds networks and targets)."""
         return {name: opt.state_dict() for name, opt in self.optimizers.items()}
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore optimiser states; refuses a state saved by the other optimiser mode."""
+        """Restore optimiser states (keeping this updater's Adam implementation flags); refuses a state saved by
+        the other optimiser mode."""
         if set(state) != set(self.optimizers):
             raise ValueError(
                 f"optimiser state holds {sorted(state)} but this updater (optimizer={self.mode!r}) has "
                 f"{sorted(self.optimizers)}: it was saved with the other optimizer mode."
             )
         for name, opt in self.optimizers.items():
-            opt.load_state_dict(self._restorable(dict(state[name])))
+            saved = dict(state[name])
+            groups = [{**group, **self._adam_options} for group in saved["param_groups"]]
+            opt.load_state_dict({**saved, "param_groups": groups})
 
-    def _restorable(self, saved: dict) -> dict:
-        return saved
 
-
-class SORLUpdater(OptimizerStates):
+class SORLUpdater(Updater):
     """Owns the optimiser(s) and target updates of a :class:`~torchrl_sorl.SORLLoss` and performs updates.
 
     ``step(batch)`` runs the reference order: critic loss -> clip -> Adam step -> actor loss -> clip -> Adam
@@ -300,6 +463,9 @@ class SORLUpdater(OptimizerStates):
         >>> metrics = updater.step(batch)  # doctest: +SKIP
     """
 
+    PHASES = 2  # the reference mode's joint Adam steps once per loss
+    COUNTED = "critic"  # the separate mode's critic Adam steps once per update (the actor's twice with the leak)
+
     def __init__(
         self,
         loss: SORLLoss,
@@ -315,43 +481,17 @@ class SORLUpdater(OptimizerStates):
         cudagraph: bool = False,
         check_finite: bool = True,
     ) -> None:
-        if optimizer not in OPTIMIZER_MODES:
-            raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
-        if grad_clip_norm is not None and not grad_clip_norm > 0:
-            raise ValueError(f"grad_clip_norm must be > 0, or None for no clipping; got {grad_clip_norm!r}.")
         if loss.reduction == "none":
             raise ValueError("SORLUpdater steps on a scalar loss: the loss has reduction='none' (use 'mean' or 'sum').")
-        self.loss = loss
-        self.mode = optimizer
-        self.tau = tau
-        self.grad_clip_norm = grad_clip_norm
         self.fused = _fast_path(loss, fused, precision, cudagraph)
         self.precision, self.cudagraph = precision, cudagraph
         if precision == "bf16":
             say_if_bf16_is_slow("SORLUpdater", next(loss.parameters()).device)
-        self.actor_params = trainable(loss.actor_network_params)
-        self.critic_params = trainable(loss.qvalue_network_params)
-        self.joint_params = self.actor_params + self.critic_params
-        self._adam_options = adam_options(self.fused, cudagraph)
-        if optimizer == "reference":
-            self.optimizers = {"optimizer": self._adam(self.joint_params, lr, betas)}
-        else:
-            self.optimizers = {
-                "actor_optimizer": self._adam(self.actor_params, lr, betas),
-                "critic_optimizer": self._adam(self.critic_params, lr, betas),
-            }
-        # registered in both modes (TorchRL warns about a loss with targets and no updater); its weight 1 - eps
-        # moves the separate mode's targets, the reference mode averages towards its pre-step snapshot by tau
-        self.target_updater = SoftUpdate(loss, tau=tau)
-        online = (loss.actor_network_params, loss.qvalue_network_params)
-        targets = (loss.target_actor_network_params, loss.target_qvalue_network_params)
-        self._sources = [p for params in online for p in _leaves(params)]  # every leaf (buffers too), as SoftUpdate
-        self._targets = [target.get(k) for params, target in zip(online, targets, strict=True)
-                         for k in params.keys(True, True)]
-        # the reference mode's pre-step snapshot, kept between steps; its actor's Q term reads the critic part
-        self._pre_critic = loss.qvalue_network_params.detach().clone()
-        self._pre = _leaves(loss.actor_network_params.detach().clone()) + _leaves(self._pre_critic)
-        self._zeros = {id(p): torch.zeros_like(p) for p in self.joint_params} if optimizer == "reference" else {}
+        super().__init__(loss, {"actor": loss.actor_network_params, "critic": loss.qvalue_network_params}, lr=lr,
+                         betas=betas, grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer,
+                         adam=adam_options(self.fused, cudagraph), check_finite=check_finite)
+        self.actor_params, self.critic_params = self.params["actor"], self.params["critic"]
+        self._pre_critic = self._pre["qvalue_network_params"]  # the reference mode's actor Q term reads it
         forwards = (self._module_critic_forward, self._module_actor_forward)
         if self.fused:
             forwards = self._plain_tensor_forwards()
@@ -361,11 +501,6 @@ class SORLUpdater(OptimizerStates):
             self._critic_forward = torch.compile(self._critic_forward, dynamic=False)
             self._actor_forward = torch.compile(self._actor_forward, dynamic=False)
         self._graphs: dict[tuple[str, int, int], object] = {}
-        self.check_finite = check_finite
-        self._saved = StateCopy(self._sources + self._targets, list(self.optimizers.values()))
-
-    def _adam(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
-        return torch.optim.Adam(params, lr=lr, betas=betas, **self._adam_options)
 
     # -- the losses: through the TorchRL modules, or on plain tensors ------------------------------------
     def _module_critic_forward(self, batch: TensorDictBase, num_steps: int) -> tuple[torch.Tensor, dict]:
@@ -439,123 +574,43 @@ class SORLUpdater(OptimizerStates):
             return "pre" if pre else "live"
         return self._pre_critic if pre else None
 
-    # -- gradients ----------------------------------------------------------------------------------------
-    def _set_grads(self, value: torch.Tensor, params: list[torch.Tensor]) -> None:
-        """``p.grad`` for ``params``; where ``value`` does not reach ``p``: the reference's zero, else ``None``.
+    # -- the update: critic step, then actor step (Updater._update adds the snapshot and the target step) -----
+    def _batch_entries(self, batch: TensorDictBase) -> dict[NestedKey, torch.Tensor]:
+        return batch_entries(self.loss, batch)
 
-        A zero gradient still moves Adam's moments (the reference's joint optimiser); ``None`` skips the
-        parameter (one Adam per network).
-        """
-        grads = torch.autograd.grad(value, params, allow_unused=True)
-        for p, g in zip(params, grads, strict=True):
-            p.grad = self._zeros.get(id(p)) if g is None else g.contiguous()  # fused Adam reads p's layout
+    def _draws(self) -> tuple[int, int]:
+        return self.loss.draw_num_steps(), self.loss.draw_num_steps()
 
-    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
-        """Clip ``params``' gradients (unless ``grad_clip_norm=None``); their norm before clipping."""
-        if self.grad_clip_norm is None:
-            return global_norm([p.grad for p in params if p.grad is not None])
-        return torch.nn.utils.clip_grad_norm_(params, self.grad_clip_norm)
-
-    def _joint_step(self) -> torch.Tensor:
-        grads = [p.grad for p in self.joint_params]
-        norm = global_norm(grads) if self.grad_clip_norm is None else clip_global_norm_(grads, self.grad_clip_norm)
-        self.optimizers["optimizer"].step()
-        return norm
-
-    # -- the two optimiser modes, each once -------------------------------------------------------------
-    def _reference_update(self, inputs, critic_k: int, actor_k: int) -> tuple:
-        """The authors' update: one Adam stepped twice, joint clipping, pre-step critic and target sources."""
-        with torch.no_grad():
-            torch._foreach_copy_(self._pre, self._sources)
-        critic_loss, critic_info = self._critic_forward(inputs, critic_k)
-        self._set_grads(critic_loss, self.joint_params)
-        critic_norm = self._joint_step()
-        actor_loss, actor_info = self._actor_forward(inputs, actor_k, self._policy_critic(pre=True))
-        self._set_grads(actor_loss, self.joint_params)
-        actor_norm = self._joint_step()
-        with torch.no_grad():
-            torch._foreach_lerp_(self._targets, self._pre, self.tau)
-        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm, {}
-
-    def _separate_update(self, inputs, critic_k: int, actor_k: int) -> tuple:
-        """One Adam per network, each clipped on its own; the actor reads the stepped critic."""
-        actor_opt, critic_opt = self.optimizers["actor_optimizer"], self.optimizers["critic_optimizer"]
+    def _phases(self, inputs, critic_k: int, actor_k: int) -> tuple[dict, dict]:
+        """Critic loss -> its step; actor loss (its Q term on the pre-step critic in the reference mode) -> its
+        step. With the TD loss's actor gradient kept (``detach_next_action=False``) the critic step also steps
+        the actor: jointly clipped (reference), or clipped on its own (separate, ``critic/actor_grad_norm``)."""
         leak = not self.loss.detach_next_action
         critic_loss, critic_info = self._critic_forward(inputs, critic_k)
-        self._set_grads(critic_loss, self.critic_params + (self.actor_params if leak else []))
-        critic_norm = self._clip(self.critic_params)
-        critic_opt.step()
-        checked = {}
-        if leak:
-            checked["critic/actor_grad_norm"] = self._clip(self.actor_params)  # the TD loss's actor gradient
-            actor_opt.step()
-        actor_loss, actor_info = self._actor_forward(inputs, actor_k, self._policy_critic(pre=False))
-        self._set_grads(actor_loss, self.actor_params)
-        actor_norm = self._clip(self.actor_params)
-        actor_opt.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(self._targets, self._sources, 1.0 - self.target_updater.eps)
-        return critic_loss.detach(), critic_info, critic_norm, actor_loss.detach(), actor_info, actor_norm, checked
-
-    def step(self, batch: TensorDictBase) -> TensorDict:
-        """One full update on ``batch``; returns detached metrics (``critic/...``, ``actor/...``).
-
-        Raises :class:`NonFiniteUpdateError` (state unchanged) on a non-finite batch, loss or gradient norm
-        when ``check_finite``; ``ValueError`` / ``KeyError`` naming the key for a batch that does not fit.
-        """
-        entries = batch_entries(self.loss, batch)
-        critic_k, actor_k = self.loss.draw_num_steps(), self.loss.draw_num_steps()
-        update = self._reference_update if self.mode == "reference" else self._separate_update
-        inputs = self._inputs(batch)
-        if self.check_finite:
-            self._saved.save()
-        if self.cudagraph:
-            out = self._graphed(update, critic_k, actor_k)(_pack(inputs))
-        else:
-            out = update(inputs, critic_k, actor_k)
-        critic_loss, critic_info, critic_norm, actor_loss, actor_info, actor_norm, checked = out
-        metrics = {"critic/loss": critic_loss, "critic/grad_norm": critic_norm.detach()}
+        critic_norms = self._apply(critic_loss, ["critic", "actor"] if leak else ["critic"])
+        actor_loss, actor_info = self._actor_forward(inputs, actor_k, self._policy_critic(pre=self.mode == "reference"))
+        actor_norms = self._apply(actor_loss, ["actor"])
+        critic_norm, actor_norm = next(iter(critic_norms.values())), next(iter(actor_norms.values()))
+        metrics = {"critic/loss": critic_loss.detach(), "critic/grad_norm": critic_norm.detach()}
         metrics.update({f"critic/{k}": v for k, v in critic_info.items()})
-        metrics.update({"actor/loss": actor_loss, "actor/grad_norm": actor_norm.detach()})
+        metrics.update({"actor/loss": actor_loss.detach(), "actor/grad_norm": actor_norm.detach()})
         metrics.update({f"actor/{k}": v for k, v in actor_info.items()})
-        if self.check_finite:
-            terms = {key: metrics[key] for key in ("critic/loss", "actor/loss", "critic/grad_norm", "actor/grad_norm")}
-            self._refuse_non_finite(batch, entries, {**terms, **checked})
-        return TensorDict(metrics, batch_size=[])
+        checked = {key: metrics[key] for key in ("critic/loss", "actor/loss", "critic/grad_norm", "actor/grad_norm")}
+        if leak and self.mode == "separate":
+            checked["critic/actor_grad_norm"] = critic_norms["actor_optimizer"]  # the TD loss's actor gradient
+        return metrics, checked
 
-    @property
-    def completed_updates(self) -> int:
-        """Updates this updater's optimiser state has taken (restored with it from a checkpoint).
-
-        The critic's Adam (``"separate"``) steps once per update, the joint one (``"reference"``) twice.
-        """
-        name, per_update = ("optimizer", 2) if self.mode == "reference" else ("critic_optimizer", 1)
-        opt = self.optimizers[name]
-        state = opt.state.get(opt.param_groups[0]["params"][0])
-        return int(state["step"]) // per_update if state else 0
-
-    def _refuse_non_finite(self, batch: TensorDictBase, entries: dict, terms: dict[str, torch.Tensor]) -> None:
-        def undo() -> None:
-            self._saved.restore()
-            for zero in self._zeros.values():  # the joint clip scaled them in place (NaN * 0)
-                zero.zero_()
-
-        refuse_non_finite(batch, entries, terms, undo, lambda: self.completed_updates, "SORLUpdater")
-
-    def _graphed(self, update, critic_k: int, actor_k: int):
-        """One ``CudaGraphModule`` per ``(mode, critic k, actor k)``, built on first use."""
-        key = (self.mode, critic_k, actor_k)
+    def _run(self, inputs, draws: tuple[int, int]) -> tuple[dict, dict]:
+        """The update, eagerly or (``cudagraph=True``) replayed from one CUDA graph per pair of step counts."""
+        if not self.cudagraph:
+            return self._update(inputs, *draws)
+        key = (self.mode, *draws)
         if key not in self._graphs:
             from tensordict.nn import CudaGraphModule
 
-            self._graphs[key] = CudaGraphModule(lambda data: update(_unpack(data), critic_k, actor_k),
+            self._graphs[key] = CudaGraphModule(lambda data: self._update(_unpack(data), *draws),
                                                 warmup=3, in_keys=[], out_keys=[])
-        return self._graphs[key]
-
-    # -- checkpoints --------------------------------------------------------------------------------------
-    def _restorable(self, saved: dict) -> dict:
-        # keep this updater's Adam implementation (fused or not) whatever saved it
-        return {**saved, "param_groups": [{**group, **self._adam_options} for group in saved["param_groups"]]}
+        return self._graphs[key](_pack(inputs))
 
 
 def refuse_non_finite(batch: TensorDictBase, entries: dict[NestedKey, torch.Tensor], terms: dict[str, torch.Tensor],

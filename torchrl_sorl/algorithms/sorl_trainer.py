@@ -20,10 +20,10 @@ from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.collectors import BaseCollector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.offline_to_online import OfflineToOnlineReplayBuffer
-from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import Logger
 from torchrl.trainers import Trainer
 from torchrl.trainers.algorithms.offline_to_online import OfflineToOnlineTrainer
+from torchrl.trainers.trainers import TargetNetUpdaterHook
 from tqdm import tqdm
 
 from torchrl_sorl.algorithms.stepper import SORLOptimizationStepper
@@ -118,15 +118,6 @@ def _parameter_norm(module: torch.nn.Module) -> float:
     """The L2 norm of all of ``module``'s parameters together (non-finite if any is)."""
     norms = [torch.linalg.vector_norm(p.detach().float()) for p in module.parameters()]
     return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0
-
-
-class _TargetsUpdatedInTheStep(SoftUpdate):
-    """The target updater SORLTrainer gives TorchRL's trainer (which requires one and steps it after each
-    update): stepping it does nothing, because the updater (``SORLUpdater``, ``FQLUpdater``) updates both targets
-    inside its own step, towards the pre-step parameters in the reference mode, which a post-update hook cannot see."""
-
-    def step(self) -> None:
-        """Nothing: the update step has already updated the targets."""
 
 
 def with_learning_rates(state: Any, source: Any) -> Any:
@@ -305,7 +296,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 loss_module=loss_module,
                 replay_buffer=replay_buffer,
                 offline_steps=offline_steps,
-                target_net_updater=_TargetsUpdatedInTheStep(loss_module, eps=float(updater.target_updater.eps)),
+                target_net_updater=updater.target_updater,
                 collector=collector,
                 total_frames=total_frames,
                 optim_steps_per_batch=optim_steps_per_batch,
@@ -342,6 +333,14 @@ class SORLTrainer(OfflineToOnlineTrainer):
             self.register_op("shutdown", self._close_bar)
         self.optimization_stepper = SORLOptimizationStepper(updater, stop_on_nonfinite=stop_on_nonfinite)
         self.optimization_stepper.register(self)
+
+    def register_op(self, dest: str, op: Callable, **kwargs: Any) -> None:
+        """TorchRL's ``register_op``, except its post-optim step of ``target_net_updater``: the updater's target
+        update is part of its own step (inside the finite-update guard, and towards the pre-step parameters in
+        the reference mode), so a second step after it would move the targets twice."""
+        if isinstance(op, TargetNetUpdaterHook) and op.target_params_updater is self.target_net_updater:
+            return
+        super().register_op(dest, op, **kwargs)
 
     def train(self) -> Any:
         """TorchRL's ``train()``; a Ctrl-C or a pre-emption signal stops it with its own exception

@@ -12,22 +12,15 @@ from collections.abc import Sequence
 from typing import Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy, ValueOperator
-from torchrl.objectives import FQLLoss, SoftUpdate
+from torchrl.objectives import FQLLoss
 
 from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
 from torchrl_sorl.modules.networks import MLP, make_sorl_critic
 from torchrl_sorl.modules.verifier import select_best
-from torchrl_sorl.update import (
-    OPTIMIZER_MODES,
-    OptimizerStates,
-    StateCopy,
-    clip_global_norm_,
-    refuse_non_finite,
-    trainable,
-)
+from torchrl_sorl.update import Updater
 
 __all__ = ["FQLBestOfN", "FQLUpdater", "fql_loss_terms", "fql_policy", "make_fql_actor", "make_fql_critic",
            "make_fql_flow", "make_fql_loss"]
@@ -125,8 +118,9 @@ def fql_loss_terms(loss: FQLLoss, batch: TensorDictBase) -> dict[str, torch.Tens
     }
 
 
-class FQLUpdater(OptimizerStates):
-    """Owns the Adam optimiser(s) and the critic's target update of an ``FQLLoss``; ``step(batch)`` updates once.
+class FQLUpdater(Updater):
+    """The optimiser step of an ``FQLLoss`` (:class:`~torchrl_sorl.update.Updater`'s, as SORL's): ``step(batch)``
+    updates once.
 
     The gradient of ``flow + actor + critic`` (:func:`fql_loss_terms`) is taken at the pre-step parameters; each
     term reaches only its own network (the actor's Q term reads detached critic weights, the TD target's next
@@ -136,12 +130,11 @@ class FQLUpdater(OptimizerStates):
       their union, and the target critic averages towards the critic's *pre-step* parameters, as the reference's
       ``target_update`` reads ``self.network`` (TorchRL's ``FQLTrainer`` uses the updated critic instead).
     - ``"separate"``: one Adam per network, each clipped on its own, the target averages towards the updated
-      critic (TorchRL's ``SoftUpdate`` after the step). Without clipping the Adam steps are the same as above.
+      critic. Without clipping the Adam steps are the same as above.
 
-    ``grad_clip_norm=None`` (the reference) does not clip. ``check_finite=True`` (default) is
-    :class:`~torchrl_sorl.trainer.SORLUpdater`'s finite-update guard: an update whose batch, losses or gradient
-    norms are non-finite is undone (parameters, target and Adam states as before it) and refused with
-    ``NonFiniteUpdateError``. Same interface as ``SORLUpdater``: ``step``, ``state_dict``, ``load_state_dict``.
+    ``grad_clip_norm=None`` (the reference) does not clip. ``check_finite=True`` (default) is the finite-update
+    guard: an update whose batch, losses or gradient norms are non-finite is undone (parameters, target and Adam
+    states as before it) and refused with ``NonFiniteUpdateError``.
 
     Examples:
         >>> loss = make_fql_loss(3, 2, actor_hidden=(8,), critic_hidden=(8,))
@@ -149,6 +142,8 @@ class FQLUpdater(OptimizerStates):
         >>> sorted(updater.state_dict())
         ['optimizer']
     """
+
+    COUNTED = "qvalue_network"
 
     def __init__(
         self,
@@ -161,68 +156,19 @@ class FQLUpdater(OptimizerStates):
         optimizer: Literal["reference", "separate"] = "reference",
         check_finite: bool = True,
     ) -> None:
-        if optimizer not in OPTIMIZER_MODES:
-            raise ValueError(f"optimizer must be one of {OPTIMIZER_MODES}, got {optimizer!r}.")
-        if grad_clip_norm is not None and not grad_clip_norm > 0:
-            raise ValueError(f"grad_clip_norm must be > 0, or None for no clipping; got {grad_clip_norm!r}.")
-        self.loss = loss
-        self.mode = optimizer
-        self.tau = tau
-        self.grad_clip_norm = grad_clip_norm
-        self.params = {name: trainable(getattr(loss, f"{name}_params")) for name in NETWORKS}
-        if optimizer == "reference":
-            groups = {"optimizer": [p for params in self.params.values() for p in params]}
-        else:
-            groups = {f"{name}_optimizer": params for name, params in self.params.items()}
-        self.optimizers = {name: torch.optim.Adam(params, lr=lr, betas=betas) for name, params in groups.items()}
-        self.groups = groups
-        self.target_updater = SoftUpdate(loss, tau=tau)
-        self.check_finite = check_finite
-        targets = list(loss.target_qvalue_network_params.values(True, True))
-        self._saved = StateCopy([p for params in self.params.values() for p in params] + targets,
-                                 list(self.optimizers.values()))
+        super().__init__(loss, {name: getattr(loss, f"{name}_params") for name in NETWORKS}, lr=lr, betas=betas,
+                         grad_clip_norm=grad_clip_norm, tau=tau, optimizer=optimizer, adam={},
+                         check_finite=check_finite)
 
-    @property
-    def completed_updates(self) -> int:
-        """Updates this updater's Adam state has taken (each optimiser steps once per update)."""
-        opt = next(iter(self.optimizers.values()))
-        state = opt.state.get(opt.param_groups[0]["params"][0])
-        return int(state["step"]) if state else 0
+    def _batch_entries(self, batch: TensorDictBase) -> dict:
+        return {key: batch.get(key) for key in self.loss.in_keys if batch.get(key).is_floating_point()}
 
-    def step(self, batch: TensorDictBase) -> TensorDict:
-        """One update on ``batch``; returns detached metrics (``flow/...``, ``actor/...``, ``critic/...``).
-
-        Raises ``NonFiniteUpdateError`` (state unchanged) on a non-finite batch, loss or gradient norm when
-        ``check_finite``."""
-        if self.check_finite:
-            self._saved.save()
-        pre_critic = self.loss.qvalue_network_params.detach().clone() if self.mode == "reference" else None
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
+    def _phases(self, batch: TensorDictBase) -> tuple[dict, dict]:
         terms = fql_loss_terms(self.loss, batch)
-        (terms["flow/loss"] + terms["actor/loss"] + terms["critic/loss"]).backward()
+        norms = self._apply(terms["flow/loss"] + terms["actor/loss"] + terms["critic/loss"], list(NETWORKS))
         metrics = {name: value.detach() for name, value in terms.items()}
-        for name, params in self.groups.items():
-            metrics[f"grad_norm/{name}"] = self._clip(params)
-        for opt in self.optimizers.values():
-            opt.step()
-        if pre_critic is None:
-            self.target_updater.step()
-        else:
-            target = self.loss.target_qvalue_network_params
-            keys = list(pre_critic.keys(True, True))
-            torch._foreach_lerp_([target[k] for k in keys], [pre_critic[k] for k in keys], self.tau)
-        if self.check_finite:
-            entries = {key: batch.get(key) for key in self.loss.in_keys if batch.get(key).is_floating_point()}
-            refuse_non_finite(batch, entries, metrics, self._saved.restore, lambda: self.completed_updates,
-                              "FQLUpdater")
-        return TensorDict(metrics, batch_size=[])
-
-    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
-        grads = [p.grad for p in params if p.grad is not None]
-        if self.grad_clip_norm is None:
-            return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).detach()
-        return clip_global_norm_(grads, self.grad_clip_norm).detach()
+        metrics.update({f"grad_norm/{name}": norm.detach() for name, norm in norms.items()})
+        return metrics, metrics
 
 
 class FQLBestOfN(TensorDictModuleBase):
@@ -234,6 +180,7 @@ class FQLBestOfN(TensorDictModuleBase):
 
     Examples:
         >>> loss = make_fql_loss(3, 2, actor_hidden=(8,), critic_hidden=(8,))
+        >>> from tensordict import TensorDict
         >>> out = FQLBestOfN(loss, num_samples=4)(TensorDict(observation=torch.zeros(5, 3), batch_size=[5]))
         >>> out["action"].shape, out["chosen_action_value"].shape
         (torch.Size([5, 2]), torch.Size([5, 1]))
@@ -274,6 +221,7 @@ def fql_policy(loss: FQLLoss, num_samples: int = 1) -> TensorDictModuleBase:
 
     Examples:
         >>> loss = make_fql_loss(3, 2, actor_hidden=(8,), critic_hidden=(8,))
+        >>> from tensordict import TensorDict
         >>> fql_policy(loss)(TensorDict(observation=torch.zeros(4, 3), batch_size=[4]))["action"].shape
         torch.Size([4, 2])
     """
