@@ -105,6 +105,8 @@ SEQUENTIAL_TASKS = {
     "pointmaze_noise0.1_reference": ["task.generate.noise=0.1", "optim.optimizer_mode=reference",
                                      "loss.detach_next_action=false"],
 }
+# the setting added to the grid after the screening had been seen (plan.md, note of 2026-12-21); the pages say so
+SEQUENTIAL_ADDED = "pointmaze_noise0.1_reference"
 SEQUENTIAL_NETWORKS = {
     "3x128": ["network=small"],
     "4x256": ["network.actor_hidden=[256,256,256,256]", "network.critic_hidden=[256,256,256,256]"],
@@ -719,12 +721,17 @@ def sequential(args: argparse.Namespace) -> None:
     confirmed = confirmation(found)
     page = [
         "# Does success rise with M? The search: screening, the authors' code as judge, confirmation", "",
-        "Screening of the pre-declared grid ([plan](plan.md)): " + "; ".join(
+        "Screening of the grid declared in the [plan](plan.md) before any run, with one setting added to it after "
+        f"the screening had been seen (`{SEQUENTIAL_ADDED}`, declared in the plan's note of 2026-12-21 before it "
+        "ran): " + "; ".join(
             f"`{t}`: {' '.join(o)}" for t, o in SEQUENTIAL_TASKS.items()) + "; networks " + "; ".join(
             f"`{n}`: {' '.join(o)}" for n, o in SEQUENTIAL_NETWORKS.items()) + f"; budgets {SEQUENTIAL_BUDGETS} "
         "updates (two checkpoints of one run), 50 episodes per cell, each task's own settings otherwise. A "
         f"candidate rises by at least {CANDIDATE_RISE} at N = 1; the authors' code (`authors`) is then trained on its "
         "data with its settings (`authors_settings`).", "",
+        f"Read the confirmation with this in mind: the one confirmed setting (`{SEQUENTIAL_ADDED}-4x256`) is the "
+        "setting added after the screening had been seen, and its confirmation's three seeds of each code include "
+        "seed 0, the run that screened it (ours) and judged it (the authors'), so only seeds 1 and 2 are new.", "",
         f"Regenerate (every step of the plan, resumable; runs nothing that is done): `python examples/sorl/study.py "
         f"sequential --runs {args.runs} --out {args.out} --seeds {' '.join(map(str, args.seeds))}"
         + (" --python <jax venv>/bin/python --reference <their SORL checkout>" if args.python else "")
