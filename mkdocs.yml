@@ -88,6 +88,7 @@ nav:
       - Deploy a policy (torch.export, AOTInductor, ONNX): export.md
   - Results:
       - results/index.md
+      - "The main job: what it prints, what it took": results/main_job.md
       - Embedded default (M x N): results/default/scaling.md
       - "Matched-budget study: optimiser modes, BC, authors": results/fidelity/fidelity.md
       - "Best-of-N collapse study: the plan": results/fidelity/collapse_plan.md
