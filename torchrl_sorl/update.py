@@ -26,6 +26,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_sorl.checkpoint import NonFiniteLossError
 from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
+from torchrl_sorl.modules.ensemble import q_inputs
 from torchrl_sorl.modules.inputs import check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.objectives import SORLLoss
@@ -524,9 +525,8 @@ class SORLUpdater(Updater):
         keys = loss.tensor_keys
 
         def q(weights: list[torch.Tensor], states, action: torch.Tensor, num_steps: int) -> torch.Tensor:
-            inputs = {observation_key: states[observation_key], keys.action: action,
-                      keys.num_steps: action.new_full((action.shape[0], 1), float(num_steps))}
-            return critic(weights, inputs)
+            return critic(weights, q_inputs({observation_key: states[observation_key]}, action, num_steps,
+                                            action_key=keys.action, num_steps_key=keys.num_steps))
 
         target_critic_w = critic.weights(loss.target_qvalue_network_params)
         self._policy_critic_w = {"live": [w.detach() for w in critic_w],

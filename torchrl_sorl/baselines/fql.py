@@ -17,7 +17,12 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy, ValueOperator
 from torchrl.objectives import FQLLoss
 
-from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
+from torchrl_sorl.modules.ensemble import (
+    aggregate_members,
+    per_candidate,
+    step_conditioned_values,
+    validate_q_agg,
+)
 from torchrl_sorl.modules.networks import MLP, make_sorl_critic
 from torchrl_sorl.modules.verifier import select_best
 from torchrl_sorl.update import Updater
@@ -201,7 +206,7 @@ class FQLBestOfN(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss = self.loss
         observation = tensordict.get(self.observation_key)
-        obs_n = observation.expand(self.num_samples, *observation.shape)
+        obs_n = per_candidate(observation, self.num_samples)
         noise = torch.randn(*obs_n.shape[:-1], loss.actor_network.module.action_dim, device=observation.device,
                             dtype=observation.dtype)
         with loss.actor_network_params.to_module(loss.actor_network):

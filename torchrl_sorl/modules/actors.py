@@ -21,7 +21,7 @@ from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_sorl.modules.ensemble import check_qvalue_keys, step_conditioned_values
+from torchrl_sorl.modules.ensemble import check_qvalue_keys, per_candidate, step_conditioned_values
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 from torchrl_sorl.modules.verifier import Verifier, select_best
 
@@ -404,11 +404,7 @@ class BestOfNActor(TensorDictModuleBase):
 
     def member_values(self, tensordict: TensorDictBase, candidates: torch.Tensor, num_steps: int) -> torch.Tensor:
         """Each ensemble member's Q of ``candidates`` ``[N, *B, A]`` at the states of ``tensordict``: ``[E, N, *B]``."""
-        batch = candidates.shape[:-1]
-        states = {}
-        for key in self._state_keys:
-            value = tensordict.get(key)
-            states[key] = value.expand(*batch, *value.shape[len(batch) - 1 :])
+        states = {key: per_candidate(tensordict.get(key), candidates.shape[0]) for key in self._state_keys}
         return step_conditioned_values(
             self.qvalue_network, self.qvalue_params, states, candidates, num_steps,
             action_key=self.action_key, num_steps_key=self.num_steps_key, value_key=self.state_action_value_key,
@@ -421,8 +417,7 @@ class BestOfNActor(TensorDictModuleBase):
             check_finite_observation(observation, self.actor.in_keys[0])
         num_steps = self.num_steps
         noise = self.actor.initial_noise(observation, self.num_samples)
-        obs_n = observation.expand(self.num_samples, *observation.shape)
-        candidates = self.actor.sample(obs_n, num_steps=num_steps, noise=noise)
+        candidates = self.actor.sample(per_candidate(observation, self.num_samples), num_steps=num_steps, noise=noise)
         action, value, values = self.verifier.choose(candidates, self.member_values(tensordict, candidates, num_steps))
         tensordict.set(self.action_key, action)
         tensordict.set(self.chosen_action_value_key, value)

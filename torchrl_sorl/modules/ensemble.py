@@ -10,7 +10,35 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["aggregate_members", "check_qvalue_keys", "ensemble_values", "step_conditioned_values", "validate_q_agg"]
+__all__ = ["aggregate_members", "check_qvalue_keys", "ensemble_values", "per_candidate", "q_inputs",
+           "step_conditioned_values", "validate_q_agg"]
+
+
+def per_candidate(value: torch.Tensor, num_samples: int) -> torch.Tensor:
+    """``value`` ``[*B, D]`` once per candidate, ``[N, *B, D]`` (a view, candidate-major as
+    :func:`~torchrl_sorl.modules.actors.draw_initial_noise` lays out best-of-N's noise): the one expansion of the
+    states that best-of-N's candidates are sampled at and scored at.
+
+    Examples:
+        >>> per_candidate(torch.zeros(5, 3), 4).shape
+        torch.Size([4, 5, 3])
+    """
+    return value.expand(num_samples, *value.shape)
+
+
+def q_inputs(states: Mapping[NestedKey, torch.Tensor], action: torch.Tensor, num_steps: int, *,
+             action_key: NestedKey, num_steps_key: NestedKey) -> dict[NestedKey, torch.Tensor]:
+    """The Q network's inputs: ``states``, ``action`` and the step count that produced it, ``k`` as a float
+    ``[*B, 1]`` (SORL's critic is conditioned on k, Espinosa-Dice et al., arXiv 2505.22866): the one place the
+    k tag is made, for the module and the plain-tensor critics alike.
+
+    Examples:
+        >>> q_inputs({"observation": torch.zeros(2, 3)}, torch.zeros(2, 1), 4, action_key="action",
+        ...          num_steps_key="num_steps")["num_steps"]
+        tensor([[4.],
+                [4.]])
+    """
+    return {**states, action_key: action, num_steps_key: action.new_full((*action.shape[:-1], 1), float(num_steps))}
 
 
 def ensemble_values(
@@ -83,11 +111,10 @@ def step_conditioned_values(
         torch.Size([2, 4])
     """
     check_qvalue_keys(qvalue_network, action_key, value_key)
-    batch = action.shape[:-1]
-    q_input = TensorDict(dict(states), batch_size=batch)
-    q_input.set(action_key, action)
-    if num_steps_key in qvalue_network.in_keys:
-        q_input.set(num_steps_key, action.new_full((*batch, 1), float(num_steps)))
+    inputs = q_inputs(states, action, num_steps, action_key=action_key, num_steps_key=num_steps_key)
+    if num_steps_key not in qvalue_network.in_keys:
+        del inputs[num_steps_key]
+    q_input = TensorDict(inputs, batch_size=action.shape[:-1])
     return ensemble_values(qvalue_network, params, q_input, value_key, randomness).squeeze(-1)
 
 

@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
 from torchrl_sorl.modules.actors import BestOfNActor, ShortcutActor, euler_sample
+from torchrl_sorl.modules.ensemble import per_candidate, q_inputs
 from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
 from torchrl_sorl.modules.verifier import Verifier
@@ -116,14 +117,16 @@ class FastPolicy(TensorDictModuleBase):
         action ``[*B, A]``, its value ``[*B, 1]`` and every candidate's ``[*B, N]``). The one plain-tensor sampler:
         ``forward`` calls it (compiled or not) and :mod:`torchrl_sorl.export` traces it."""
         shape = noise.shape[:-1]
-        obs = observation.expand(*shape, observation.shape[-1]).reshape(-1, observation.shape[-1])
+        if noise.dim() > observation.dim():
+            observation = per_candidate(observation, noise.shape[0])
+        obs = observation.reshape(-1, observation.shape[-1])
         x = euler_sample(partial(self.velocity, actor_w), obs, noise.reshape(-1, noise.shape[-1]), num_steps)
         action = self.actor.from_model_space(x)
         if critic_w is None:
             return (action.reshape(noise.shape),)
         policy = self.policy
-        inputs = {self.actor.in_keys[0]: obs, policy.action_key: action,
-                  policy.num_steps_key: x.new_full((x.shape[0], 1), float(num_steps))}
+        inputs = q_inputs({self.actor.in_keys[0]: obs}, action, num_steps, action_key=policy.action_key,
+                          num_steps_key=policy.num_steps_key)
         members = self.critic(critic_w, inputs)
         chosen_action, chosen, values = verifier.choose(action.reshape(noise.shape),
                                                         members.reshape(members.shape[0], *shape))
