@@ -9,29 +9,23 @@ scores its one-step candidates with its own critic (:func:`~torchrl_sorl.baselin
 from __future__ import annotations
 
 import contextlib
-import logging
 import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from tensordict.nn import TensorDictModuleBase
-from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.baselines import fql_policy
-from torchrl_sorl.compiling import say_once
 from torchrl_sorl.evaluation import evaluate_policy
-from torchrl_sorl.modules import BestOfNActor, FastPolicy
-from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.methods import method_of
 
 __all__ = ["acting_policy", "as_list", "evaluate_steps", "make_policy", "policy_maker"]
-
-_log = logging.getLogger(__name__)
 
 
 def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: str = "argmax") -> TensorDictModuleBase:
     """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1 (ranked
-    by ``verifier``, :class:`~torchrl_sorl.modules.verifier.Verifier`'s text form, with the loss's ``q_agg``).
+    by ``verifier``, :class:`~torchrl_sorl.modules.verifier.Verifier`'s text form, with the loss's ``q_agg``):
+    the loss's method's policy (:class:`~torchrl_sorl.methods.Method`).
 
     SORL: this sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards. The policy
     acts through :class:`~torchrl_sorl.modules.FastPolicy` (plain tensors, eager: the same actions for the same
@@ -41,30 +35,14 @@ def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: st
     Examples:
         >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
     """
-    if isinstance(loss, FQLLoss):
-        if num_steps != 1:
-            raise ValueError(f"FQL acts with its one-step policy: num_steps must be 1, got {num_steps}.")
-        if verifier != "argmax":
-            raise ValueError(f"FQL's best-of-N ranks by its critic's argmax: verifier={verifier!r} is SORL's only.")
-        return fql_policy(loss, num_samples)
-    actor = loss.actor_network
-    actor.num_steps = num_steps
-    policy = actor if num_samples == 1 else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps,
-                                                                   verifier=verifier)
-    try:
-        return FastPolicy(policy, compile=False)
-    except (TypeError, ValueError) as error:
-        say_once(_log, ("acting through the modules", id(loss)),
-                 "acting through the TorchRL modules: no plain-tensor form (%s)", error)
-        return policy
+    return method_of(loss).policy(loss, num_steps, num_samples, verifier)
 
 
 @contextlib.contextmanager
 def policy_maker(loss: LossModule, verifier: str = "argmax") -> Iterator[Callable[[int, int], TensorDictModuleBase]]:
     """:func:`make_policy` bound to ``loss`` (and ``verifier``) for a ``with`` block; a SORL actor's training step
     count is restored."""
-    steps = loss.actor_network.steps(loss.actor_network.num_steps) if isinstance(loss, SORLLoss) else None
-    with steps or contextlib.nullcontext():
+    with method_of(loss).training_steps(loss):
         yield lambda num_steps, num_samples: make_policy(loss, num_steps, num_samples, verifier)
 
 

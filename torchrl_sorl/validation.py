@@ -11,25 +11,17 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
-from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
-from torchrl_sorl.baselines import fql_loss_terms
+from torchrl_sorl.methods import method_of
 
 __all__ = ["loss_terms", "validation_losses"]
 
 
 def loss_terms(loss: LossModule, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-    """Every loss term and diagnostic on ``batch`` without an update, named as the updater's metrics."""
-    if isinstance(loss, FQLLoss):
-        return fql_loss_terms(loss, batch)
-    critic_loss, critic_info = loss.qvalue_loss(batch)
-    actor_loss, actor_info = loss.actor_loss(batch)
-    critic_info.pop("td_error")
-    terms = {"critic/loss": critic_loss, "actor/loss": actor_loss}
-    terms.update({f"critic/{k}": v for k, v in critic_info.items()})
-    terms.update({f"actor/{k}": v for k, v in actor_info.items()})
-    return terms
+    """Every loss term and diagnostic on ``batch`` without an update, named as the updater's metrics (the loss's
+    method's :attr:`~torchrl_sorl.methods.Method.loss_terms`)."""
+    return method_of(loss).loss_terms(loss, batch)
 
 
 def validation_losses(loss: LossModule, buffer: ReplayBuffer, *, seed: int, step: int) -> dict[str, float]:

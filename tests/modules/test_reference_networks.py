@@ -87,13 +87,13 @@ def test_the_transplant_round_trips_a_sorl_loss_through_the_authors_layout():
     from torchrl.data import Bounded
     from transplant import flax_from_loss, load_flax_into_loss
 
-    from torchrl_sorl.trainer.methods import build_method_loss
+    from torchrl_sorl.methods import SORL
 
     spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))
     network = {"actor_hidden": [8, 8], "actor_layer_norm": False, "critic_hidden": [8, 8], "critic_layer_norm": True}
     torch.manual_seed(0)
     loss = {"name": "sorl", "discount": 0.99, "max_k_backprop": 4, "num_qvalue_nets": 2}
-    source, dest = (build_method_loss(3, spec, network, loss) for _ in range(2))
+    source, dest = (SORL.build_loss(3, spec, network, loss) for _ in range(2))
     flat = flax_from_loss(source)
     assert flat["modules_critic/value_net/Dense_0/kernel"].shape == (2, 3 + 2 + 1, 8)  # [E, in, out]
     assert flat["modules_actor/mlp/Dense_2/kernel"].shape == (8, 2)

@@ -37,7 +37,7 @@ class SORLEvaluationHook(TrainerHookBase):
     """Evaluate the trainer's SORL policy in ``env`` every ``interval`` updates and once when training ends.
 
     The trainer's ``loss_module`` may also be TorchRL's ``FQLLoss`` (TorchRL's ``FQLTrainer``): FQL acts with its
-    one-step policy, so ``num_steps`` must then be ``[1]`` (:mod:`torchrl_sorl.trainer.methods`).
+    one-step policy, so ``num_steps`` must then be ``[1]`` (:mod:`torchrl_sorl.methods`).
 
     At every step count in ``num_steps`` (best-of-``num_samples`` when N > 1), ``num_episodes`` episodes with
     :func:`~torchrl_sorl.evaluation.evaluate_policy`; metrics ``eval/M<m>/success_rate``, ``return_mean``, ...

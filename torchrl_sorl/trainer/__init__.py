@@ -1,4 +1,5 @@
-"""Training utilities: the reference SORL update step."""
+"""The Hydra jobs' library side (loop, evaluation, export, configs); ``SORLUpdater`` is re-exported from
+:mod:`torchrl_sorl.update` for older imports."""
 
 from __future__ import annotations
 

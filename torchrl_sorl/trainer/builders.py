@@ -1,4 +1,4 @@
-"""Build SORL's networks and loss from a config, and find or make the task's dataset."""
+"""Find or make a task's dataset from its config (the loss is its method's, :mod:`torchrl_sorl.methods`)."""
 
 from __future__ import annotations
 
@@ -8,49 +8,19 @@ from pathlib import Path
 from typing import Any
 
 from tensordict import TensorDictBase
-from torchrl.data import TensorDictReplayBuffer, TensorSpec
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
 from torchrl_sorl.data.ogbench import dataset_file
 from torchrl_sorl.data.validation import check_widths
-from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
-from torchrl_sorl.objectives import SORLLoss
 
-__all__ = ["build_loss", "check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset"]
+__all__ = ["check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset"]
 
 log = logging.getLogger(__name__)
 
 # OGBench datasets whose generators ship inside the ``ogbench`` package (ant/humanoid need downloaded experts)
 GENERATABLE_PREFIXES = ("cube-", "scene-", "puzzle-", "pointmaze-")
-
-
-def build_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any], loss: Mapping[str, Any]) -> SORLLoss:
-    """``SORLLoss`` with the shortcut actor and critic ensemble described by the ``network``/``loss`` configs.
-
-    ``loss`` holds ``SORLLoss``'s keyword arguments by their own names (``SORLLossSettings``), plus ``discount``
-    (its TD(0) estimator's ``gamma``) and ``name``; other keys it lacks take ``SORLLoss``'s defaults.
-
-    Examples:
-        >>> from torchrl.data import Bounded
-        >>> spec = Bounded(-1, 1, shape=(2,))
-        >>> net = {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False, "critic_layer_norm": True}
-        >>> build_loss(3, spec, net, {"discount": 0.99, "max_k_backprop": 4, "num_qvalue_nets": 2}).k_values
-        [1, 2, 4]
-    """
-    settings = {key: value for key, value in loss.items() if key not in ("name", "discount")}
-    action_dim = action_spec.shape[-1]
-    actor = ShortcutActor(
-        ShortcutNet(obs_dim, action_dim, hidden_sizes=tuple(network["actor_hidden"]),
-                    layer_norm=network["actor_layer_norm"]),
-        spec=action_spec,
-        num_steps=int(loss["max_k_backprop"]),
-    )
-    critics = make_sorl_critic(
-        obs_dim, action_dim, num_qvalue_nets=int(loss["num_qvalue_nets"]),
-        hidden_sizes=tuple(network["critic_hidden"]), layer_norm=network["critic_layer_norm"],
-    )
-    return SORLLoss(actor, critics, **settings).make_value_estimator(gamma=float(loss["discount"]))
 
 
 def dataset_path(task: Mapping[str, Any]) -> Path:

@@ -37,16 +37,16 @@ from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.data.ogbench import ogbench_env_id
 from torchrl_sorl.export import FORMATS
+from torchrl_sorl.methods import METHODS, method_name, method_named
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
-from torchrl_sorl.trainer.methods import method_name
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
-           "default_of", "flatten", "fql_sweep_problems", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
+           "default_of", "flatten", "register_configs", "setting", "validate_evaluate_config",
            "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
 
@@ -402,7 +402,7 @@ def check_settings(cls: type, values: Mapping[str, Any], prefix: str = "") -> No
     _raise(settings_problems(cls, values, prefix), "SORL")
 
 
-TRAIN = {**rules(TrainSettings), "loss.name": choice("sorl", "fql")}
+TRAIN = {**rules(TrainSettings), "loss.name": choice(*METHODS)}
 #: The ``loss`` block's keys, by ``loss.name``.
 LOSSES = {"sorl": rules(SORLLossSettings, "loss."), "fql": rules(FQLLossSettings, "loss.")}
 EVALUATE = rules(EvaluateSettings)
@@ -520,44 +520,6 @@ def _raise(problems: list[str], what: str) -> None:
         raise ConfigError(f"invalid {what} config ({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
 
 
-def one_step_problem(key: str, value: Any) -> str | None:
-    """Why ``value`` is not a step count FQL accepts (only M = 1: it acts with its one-step policy), or ``None``.
-
-    >>> one_step_problem("eval.sweep.num_steps", [1]) is None
-    True
-    >>> one_step_problem("eval.num_steps", [1, 2])
-    'eval.num_steps=[1, 2]: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]'
-    """
-    if value in (1, [1]):
-        return None
-    return f"{key}={value!r}: loss=fql acts with its one-step policy, so M has no meaning; allowed: [1]"
-
-
-def fql_sweep_problems(sweep: Mapping[str, Any], prefix: str) -> list[str]:
-    """What an M x N sweep (its keys under ``prefix``) asks of FQL that it cannot do: M other than 1, or a ranking
-    rule other than its critic's argmax.
-
-    >>> fql_sweep_problems({"num_steps": [1], "verifier": "lcb:1"}, "sweep.")
-    ["sweep.verifier='lcb:1': loss=fql's best-of-N ranks by its critic's argmax; allowed: 'argmax'"]
-    """
-    problems = [p for p in [one_step_problem(f"{prefix}num_steps", sweep["num_steps"])] if p]
-    if sweep["verifier"] != "argmax":
-        problems.append(f"{prefix}verifier={sweep['verifier']!r}: loss=fql's best-of-N ranks by its critic's argmax; "
-                        "allowed: 'argmax'")
-    return problems
-
-
-def _fql_problems(cfg: Mapping[str, Any]) -> list[str]:
-    """FQL acts in one step (M = 1 only) and has no compiled or fused update."""
-    problems = [p for p in [one_step_problem("eval.num_steps", cfg["eval"]["num_steps"])] if p]
-    problems += fql_sweep_problems(cfg["eval"]["sweep"], "eval.sweep.")
-    fast = {f"compile.{k}": v for k, v in cfg["compile"].items() if k in ("enabled", "fused", "cudagraph") and v is True}
-    if cfg["compile"].get("precision", "fp32") != "fp32":
-        fast["compile.precision"] = cfg["compile"]["precision"]
-    problems += [f"{key}={value!r}: not available with loss=fql (allowed: false / fp32)" for key, value in fast.items()]
-    return problems
-
-
 def validate_train_config(cfg: Mapping[str, Any]) -> None:
     """Raise :class:`ConfigError` listing every problem of a composed training config (nothing is written).
 
@@ -570,7 +532,10 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
     problems = _schema_problems(flatten(cfg), {**TRAIN, **LOSSES.get(name, {})})
     if problems:  # the checks below read the values the schema has vetted
         _raise(problems, "training")
-    problems = _fql_problems(cfg) if name == "fql" else []
+    method = method_named(name)
+    problems = [p for p in [method.step_problem("eval.num_steps", cfg["eval"]["num_steps"])] if p]
+    problems += method.sweep_problems(cfg["eval"]["sweep"], "eval.sweep.")
+    problems += method.update_problems(cfg["compile"])
     problems += [p for p in [_device_problem(cfg["device"])] if p]
     if cfg["resume"] and cfg["overwrite"]:
         problems.append("resume=True and overwrite=True: allowed: at most one of them")

@@ -22,14 +22,13 @@ from torchrl_sorl.checkpoint import (
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import load_exported
 from torchrl_sorl.interrupts import interrupts_kept
+from torchrl_sorl.methods import method_name, method_named, method_of
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.config_schema import (
     ConfigError,
-    fql_sweep_problems,
     validate_evaluate_config,
 )
 from torchrl_sorl.trainer.loop import scaling_sweep
-from torchrl_sorl.trainer.methods import build_method_loss, method_of
 
 __all__ = ["evaluate_checkpoint", "load_trained_loss", "rebuild_loss", "task_of"]
 
@@ -48,7 +47,8 @@ def rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
     """The loss module (untrained) that the checkpoint's own config describes, sized by ``env``."""
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
     if "trainer" not in train_cfg:
-        return build_method_loss(obs_dim, env.action_spec_unbatched, train_cfg["network"], train_cfg["loss"])
+        method = method_named(method_name(train_cfg["loss"]))
+        return method.build_loss(obs_dim, env.action_spec_unbatched, train_cfg["network"], train_cfg["loss"])
     # imported here, not at the top: it fills TorchRL's ConfigStore groups (one is named "checkpoint"), which
     # examples/sorl/evaluate.py's own config must not see; it registers the ${ogbench_dim:...} resolver
     import torchrl_sorl.trainer.torchrl_configs  # noqa: F401, PLC0415
@@ -87,11 +87,11 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     task = task_of(state["config"])
     env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
     loss = rebuild_loss(state["config"], env)
-    if method_of(loss) == "fql":
-        problems = fql_sweep_problems(cfg["sweep"], "sweep.")
-        if problems:
-            raise ConfigError(f"invalid evaluation config ({len(problems)} problem(s)):\n  "
-                              + "\n  ".join(f"{p} (the checkpoint is FQL's)" for p in problems))
+    method = method_of(loss)
+    problems = method.sweep_problems(cfg["sweep"], "sweep.")
+    if problems:
+        raise ConfigError(f"invalid evaluation config ({len(problems)} problem(s)):\n  "
+                          + "\n  ".join(f"{p} (the checkpoint is {method.name.upper()}'s)" for p in problems))
     loss = load_trained_loss(path, state, env)
     loss.to(cfg["device"])
     with interrupts_kept():

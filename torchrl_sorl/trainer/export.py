@@ -18,9 +18,9 @@ from torchrl_sorl.acting import acting_policy
 from torchrl_sorl.checkpoint import DIGEST_KEY, read_checkpoint, resolve_checkpoint
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import export_policy
+from torchrl_sorl.methods import method_of
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
 from torchrl_sorl.trainer.evaluate import load_trained_loss, rebuild_loss, task_of
-from torchrl_sorl.trainer.methods import method_of, sweep_extra
 
 __all__ = ["export_checkpoint"]
 
@@ -42,16 +42,17 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
     task = task_of(state["config"])
     env = make_ogbench_env(task)
     try:
-        if method_of(rebuild_loss(state["config"], env)) == "fql":
-            raise ConfigError(f"invalid export config (1 problem(s)):\n  checkpoint={cfg['checkpoint']!r}: an FQL "
-                              "checkpoint; export covers SORL's shortcut-model policies only")
+        method = method_of(rebuild_loss(state["config"], env))
+        if not method.exportable:
+            raise ConfigError(f"invalid export config (1 problem(s)):\n  checkpoint={cfg['checkpoint']!r}: an "
+                              f"{method.name.upper()} checkpoint; export covers SORL's shortcut-model policies only")
         loss = load_trained_loss(path, state, env).cpu()
     finally:
         env.close()
     num_steps, num_samples = int(cfg["num_steps"]), int(cfg["num_samples"])
-    source = {"task": task, "method": "sorl", "checkpoint": str(path),
+    source = {"task": task, "method": method.name, "checkpoint": str(path),
               "checkpoint_digest": Checkpoint.manifest(path).get("metadata", {}).get(DIGEST_KEY),
-              "loss_settings": sweep_extra(loss)}
+              "loss_settings": method.settings(loss)}
     with acting_policy(loss, num_steps, num_samples) as policy:
         metadata = export_policy(policy, cfg["output"], num_steps=num_steps, num_samples=num_samples,
                                  format=cfg["format"], noise_input=bool(cfg["noise_input"]), threads=cfg["threads"],

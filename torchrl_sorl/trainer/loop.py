@@ -1,7 +1,7 @@
 """The offline SORL (or, with ``loss=fql``, FQL) run behind ``examples/sorl/train.py``, on TorchRL's trainer.
 
 dataset -> replay buffer -> loss -> optimisers -> checkpoint; actor -> OGBench env -> evaluation. What depends on
-the method (loss, updater, acting policy) comes from :mod:`torchrl_sorl.trainer.methods` and
+the method (loss, updater, acting policy) comes from :mod:`torchrl_sorl.methods` and
 :mod:`torchrl_sorl.acting`. The updates
 run in :class:`~torchrl_sorl.algorithms.SORLTrainer` (TorchRL's offline-to-online trainer) with SORL's hooks
 (validation losses, evaluation at every M) and this module's own around it: whole-config validation, the run
@@ -34,6 +34,7 @@ from torchrl_sorl.checkpoint import (
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.evaluation import record_video
 from torchrl_sorl.interrupts import interrupts_kept, stop_requested_by_signal
+from torchrl_sorl.methods import method_name, method_named, method_of
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
@@ -41,13 +42,6 @@ from torchrl_sorl.trainer.builders import (
     load_validation_dataset,
 )
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
-from torchrl_sorl.trainer.methods import (
-    build_method_loss,
-    build_updater,
-    method_name,
-    method_of,
-    sweep_extra,
-)
 from torchrl_sorl.trainer.resume import resume_run
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
@@ -138,8 +132,9 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002 (the global generators, saved in every checkpoint)
     torch.manual_seed(seed)
-    loss = build_method_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
-    updater = build_updater(loss, optim, cfg["compile"])
+    method = method_named(method_name(cfg["loss"]))
+    loss = method.build_loss(obs_dim, env.action_spec_unbatched, cfg["network"], cfg["loss"]).to(device)
+    updater = method.make_updater(loss, optim, cfg["compile"])
     identity = run_identity(cfg, fingerprint)
 
     logger = _make_logger(cfg, out_dir)
@@ -193,7 +188,7 @@ def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, ou
             make, env,
             num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
             num_episodes=int(sweep["num_episodes"]), seed=seed,
-            extra={**sweep_extra(loss), "verifier": sweep["verifier"]},
+            extra={**method_of(loss).settings(loss), "verifier": sweep["verifier"]},
         )
-    report = write_scaling_report(rows, out_dir, title=f"{method_of(loss).upper()} on {task}")
+    report = write_scaling_report(rows, out_dir, title=f"{method_of(loss).name.upper()} on {task}")
     return rows, report
