@@ -200,6 +200,11 @@ BAD_NATIVE = [
     (["dataset.generate.enabled=false"], r"dataset.dataset_dir=.*does not exist; .*dataset.generate.enabled=true"),
     (["dataset.generate.num_workers=0"], r"dataset.generate.num_workers=0: allowed: an integer >= 1"),
     (["dataset.name=pointmaze-medium-navigate-singletask-task9-v0"], r"dataset.name=.*task9.*OGBench does not register"),
+    (["trainer.total_frames=-5"], r"trainer.total_frames=-5: allowed: an integer >= 0"),
+    (["trainer.offline_fraction=1.5"], r"trainer.offline_fraction=1.5: allowed: .*number in \[0, 1\]"),
+    (["trainer.save_trainer_interval=0"], r"trainer.save_trainer_interval=0: allowed: an integer >= 1"),
+    (["trainer.max_norm_growth=0.5"], r"trainer.max_norm_growth=0.5: allowed: "),
+    (["trainer.lr=0.5", "optimizer.lr=1e-3"], r"trainer.lr=0.5 and optimizer.lr=0.001: two learning rates"),
 ]
 
 

@@ -629,6 +629,10 @@ NATIVE = {
         "eval_interval": TRAIN["eval.interval"], "eval_num_episodes": TRAIN["eval.num_episodes"],
         "eval_num_steps": TRAIN["eval.num_steps"], "eval_num_samples": TRAIN["eval.num_samples"],
         "log_interval": TRAIN["logger.log_interval"], "validation_interval": TRAIN["logger.validation_interval"],
+        "total_frames": integer(0), "offline_fraction": nullable(number(0, 1)),
+        "optim_steps_per_batch": POSITIVE, "save_trainer_interval": POSITIVE,
+        "max_norm_growth": nullable(number(1, low_open=True)), "eval_final": BOOLEAN,
+        "stop_on_nonfinite": BOOLEAN, "progress_bar": BOOLEAN,
     },
     _NATIVE + "make_ogbench_dataset": {
         **rules(TaskSettings), "storage": TRAIN["replay_buffer.storage"], "batch_size": TRAIN["optim.batch_size"],
@@ -701,8 +705,20 @@ def validate_native_config(cfg: DictConfig) -> None:
             found += [f"{name}.{p}" for p in [_device_problem(str(device))] if p]
         if not found and target == _NATIVE + "make_ogbench_dataset" and values.get("split") == "train":
             found += _task_problems(values, f"{name}.")
+        if not found and target == _NATIVE + "make_sorl_trainer":
+            found += _learning_rate_problems(name, values)
         problems += found
     _raise(problems, "TorchRL-native training")
+
+
+def _learning_rate_problems(name: str, trainer: Mapping[str, Any]) -> list[str]:
+    """With an ``optimizer`` group the learning rate is the optimizer's; a ``trainer.lr`` that says otherwise would
+    be silently ignored, so two different values are refused (the native config derives one from the other)."""
+    optimizer = trainer.get("optimizer")
+    if not isinstance(optimizer, Mapping) or "lr" not in optimizer or float(optimizer["lr"]) == float(trainer["lr"]):
+        return []
+    return [f"{name}.lr={trainer['lr']!r} and optimizer.lr={optimizer['lr']!r}: two learning rates; with an "
+            f"optimizer group the update uses optimizer.lr (set {name}.lr only with optimizer=null)"]
 
 
 #: ``conf/`` of this checkout (``examples/`` and the tests compose it); its environments give ``task=`` options.

@@ -76,6 +76,7 @@ trainer:
   loss_module: ${loss}
   replay_buffer: ${dataset}
   optimizer: ${optimizer}
+  lr: ${optimizer.lr}         # one learning rate: the optimizer's (a different trainer.lr is refused)
   optimizer_mode: separate    # or reference: the authors' joint Adam (with loss.detach_next_action=false)
   tau: 0.02
   gradient_steps: 15000       # offline updates (optim.gradient_steps of examples/sorl/train.py)
