@@ -34,7 +34,7 @@ plugins:
       default_handler: python
       handlers:
         python:
-          paths: [.]
+          paths: [., examples/sorl]   # examples/sorl: sorl_lab, the studies' code (not installed)
           options:
             docstring_style: google
             docstring_options:
@@ -114,5 +114,5 @@ nav:
       - Environments and evaluation: api/evaluation.md
       - Export: api/export.md
       - Scaling report: api/scaling.md
-      - Sweep results: api/results.md
       - Checkpoints: api/checkpoint.md
+      - "Study code (sorl_lab, not installed)": api/lab.md

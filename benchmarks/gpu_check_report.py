@@ -99,7 +99,8 @@ def section(logs: Path, job: Path, dry_run: bool) -> str:
 
 def sweep_jobs(multirun_yaml: Path) -> list[tuple[str, ...]]:
     """The jobs that a sweep's composed config (``--cfg all``, or its ``multirun.yaml``) launches."""
-    from torchrl_sorl.results.runs import expected_jobs
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "sorl"))
+    from sorl_lab.sweep_runs import expected_jobs  # the studies' code, not the installed package
 
     return expected_jobs(multirun_yaml)
 

@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from torchrl_sorl.results import write_sweep_report
+from sorl_lab.paper_table import write_sweep_report
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -45,8 +45,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from torchrl_sorl.checkpoint import saved_steps
-from torchrl_sorl.seeds import (
+from sorl_lab.seeds import (
     aggregate_seeds,
     cells_table,
     chance_of_harm,
@@ -57,6 +56,7 @@ from torchrl_sorl.seeds import (
     write_cells_csv,
     write_seed_report,
 )
+from torchrl_sorl.checkpoint import saved_steps
 from torchrl_sorl.trainer.builders import dataset_path
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -20,7 +20,9 @@ def build(tmp_path: Path, docs_dir: Path | None = None) -> subprocess.CompletedP
     return subprocess.run(
         [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(config), "-d", str(tmp_path / "site")],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
-        env={**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONPATH": str(ROOT)},
+        # mkdocstrings' paths are relative to the config file, which may be a copy elsewhere: the sources by path
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1",
+             "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "examples" / "sorl")])},
     )  # fmt: skip
 
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
+from sorl_lab.paper_table import write_sweep_report
+from sorl_lab.seeds import t_interval
 from tests.trainer.configs import ROOT, SCRIPT_ENV, tiny_overrides
 from torchrl_sorl.checkpoint import read_checkpoint, saved_steps
-from torchrl_sorl.results import write_sweep_report
-from torchrl_sorl.seeds import t_interval
 
 pytest.importorskip("hydra_plugins.hydra_joblib_launcher", reason="needs hydra-joblib-launcher (.[sweep-local])")
 

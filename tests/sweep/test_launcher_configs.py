@@ -14,9 +14,9 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
+from sorl_lab.published import PUBLISHED_SUCCESS
+from sorl_lab.sweep_runs import expected_jobs
 from tests.trainer.configs import CONF, compose_cfg, conf_initialized
-from torchrl_sorl.results.published import PUBLISHED_SUCCESS
-from torchrl_sorl.results.runs import expected_jobs
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 
 

@@ -2,7 +2,7 @@
 
 Used by the matched-budget studies (``examples/sorl/study.py``) on the rows that
 :func:`torchrl_sorl.scaling.run_scaling_sweep` writes, one row per (seed, M, N), and by the sweep report
-(:mod:`torchrl_sorl.results.report`). SORL, arXiv 2505.22866.
+(:mod:`sorl_lab.paper_table`). SORL, arXiv 2505.22866.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 Each finished run's ``scaling/scaling.csv`` gives one success rate per (M, N). For an environment, a seed's value
 is the mean over the environment's tasks in the sweep, and only seeds with every one of those tasks finished
 count (the others are listed as left out); the table shows the mean over those seeds and the 95% Student-t
-interval of that mean (:func:`torchrl_sorl.seeds.t_interval`, clipped to [0, 1]) beside the published numbers
-(:mod:`torchrl_sorl.results.published`). Written to ``out_dir``: ``table.md``, ``environments.csv``,
+interval of that mean (:func:`sorl_lab.seeds.t_interval`, clipped to [0, 1]) beside the published numbers
+(:mod:`sorl_lab.published`). Written to ``out_dir``: ``table.md``, ``environments.csv``,
 ``tasks.csv`` (per task, over seeds) and ``success_vs_steps.png`` (one panel per environment, one line per N,
 the published SORL number dashed). SORL: Espinosa-Dice et al., arXiv 2505.22866.
 """
@@ -17,8 +17,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl_sorl.results.published import CITATION, PUBLISHED_SUCCESS, published_success
-from torchrl_sorl.results.runs import (
+from sorl_lab.published import CITATION, PUBLISHED_SUCCESS, published_success
+from sorl_lab.seeds import aggregate_seeds, plot_cells, write_cells_csv
+from sorl_lab.sweep_runs import (
     FAILED,
     FINISHED,
     MISSING,
@@ -27,7 +28,6 @@ from torchrl_sorl.results.runs import (
     Run,
     find_runs,
 )
-from torchrl_sorl.seeds import aggregate_seeds, plot_cells, write_cells_csv
 
 __all__ = ["environment_cells", "run_rows", "write_sweep_report"]
 

@@ -11,9 +11,10 @@ import pytest
 import yaml
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
-from torchrl_sorl.results import find_runs, published_success, write_sweep_report
-from torchrl_sorl.results.runs import expected_jobs
-from torchrl_sorl.seeds import t_interval
+from sorl_lab.paper_table import write_sweep_report
+from sorl_lab.published import published_success
+from sorl_lab.seeds import t_interval
+from sorl_lab.sweep_runs import expected_jobs, find_runs
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "sorl"))
 import aggregate  # noqa: E402
@@ -126,7 +127,7 @@ def test_cli_prints_the_table_and_refuses_an_empty_directory(sweep, tmp_path, ca
 
 
 def test_published_numbers_are_the_papers():
-    from torchrl_sorl.results.published import PUBLISHED_SUCCESS
+    from sorl_lab.published import PUBLISHED_SUCCESS
 
     assert len(PUBLISHED_SUCCESS) == 8
     assert PUBLISHED_SUCCESS["antmaze-large-navigate"] == {"BC": 11, "IQL": 53, "ReBRAC": 81, "IDQL": 21,

@@ -12,8 +12,7 @@ import matplotlib.image
 import pytest
 from omegaconf import OmegaConf
 
-from tests.trainer.configs import compose_cfg
-from torchrl_sorl.seeds import (
+from sorl_lab.seeds import (
     aggregate_seeds,
     chance_of_harm,
     fisher_exact,
@@ -21,8 +20,9 @@ from torchrl_sorl.seeds import (
     wilson_interval,
     write_seed_report,
 )
+from tests.trainer.configs import compose_cfg
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "sorl"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples" / "sorl"))
 import study  # noqa: E402
 
 
