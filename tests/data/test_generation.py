@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import subprocess
@@ -164,19 +163,15 @@ def test_workers_exit_when_the_generating_process_is_killed(tmp_path):
             os.kill(pid, signal.SIGKILL)
 
 
-def test_cli_generate_info_convert(tmp_path, capsys):
+def test_cli_generate_convert(tmp_path, capsys):
     out = tmp_path / "pointmaze-medium-navigate-v0.npz"
     args = ["generate", "pointmaze-medium-navigate-v0", str(out), "--num-episodes", "2",
             "--max-episode-steps", "30", "--workers", "1", "--no-progress"]  # fmt: skip
     assert main(args) == 0
     assert capsys.readouterr().out.split() == [str(out), str(out).replace(".npz", "-val.npz")]
-    assert main(["info", str(out), "--task", "pointmaze-medium-singletask-task1-v0"]) == 0
-    stats = json.loads(capsys.readouterr().out)
-    assert stats["num_episodes"] == 2 and stats["episode_length_mean"] == 30
-    assert len(stats["action_mean"]) == 2 and 0.0 <= stats["success_rate_episodes"] <= 1.0
-    assert main(["compare", str(out), str(out)]) == 0
-    table = capsys.readouterr().out.splitlines()
-    assert table[0] == "| statistic | reference | candidate |" and "| action_std[1] |" in table[-1]
+    with pytest.raises(SystemExit):  # a file's statistics are the studies' (examples/sorl/compare_dataset.py)
+        main(["info", str(out)])
+    capsys.readouterr()
     name = "pointmaze-medium-navigate-singletask-task1-v0"
     assert (
         main(["convert", name, "--dataset-path", str(out), "--cache-dir", str(tmp_path / "c")]) == 0

@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import time
@@ -170,9 +169,9 @@ def test_missing_qpos_for_singletask(tmp_path):
         load_ogbench(MAZE, dataset_path=path, use_cache=False)
 
 
-def test_a_file_of_another_task_is_refused_by_loader_info_and_convert(tmp_path, capsys):
-    """Observation width 4 for pointmaze (2): load_ogbench (so convert and training), info and compare
-    refuse it with both widths, before relabelling; info takes the trainer's single-task name."""
+def test_a_file_of_another_task_is_refused_by_loader_and_convert(tmp_path, capsys):
+    """Observation width 4 for pointmaze (2): load_ogbench (so convert and training) refuses it with both
+    widths, before relabelling (examples/sorl/compare_dataset.py's info and compare: tests/lab)."""
     from torchrl_sorl.data.__main__ import main as data_cli
 
     arrays = {**_good(), "qpos": np.zeros((10, 2), np.float32)}
@@ -181,20 +180,8 @@ def test_a_file_of_another_task_is_refused_by_loader_info_and_convert(tmp_path, 
              r"'pointmaze-medium-singletask-task1-v0' has width 2: the file belongs to another task")
     with pytest.raises(ValueError, match=match):
         load_ogbench(MAZE, dataset_path=path, use_cache=False)
-    for argv in (["info", str(path), "--task", MAZE], ["compare", str(path), str(path), "--task", MAZE],
-                 ["convert", MAZE, "--dataset-path", str(path), "--cache-dir", str(tmp_path / "cache")]):
-        assert data_cli(argv) == 2, argv
-        assert re.search(match, capsys.readouterr().err), argv
-
-
-def test_info_takes_the_trainer_s_single_task_name(maze_npz, capsys):
-    from torchrl_sorl.data.__main__ import main as data_cli
-
-    assert data_cli(["info", str(maze_npz), "--task", MAZE]) == 0  # a gymnasium traceback before
-    by_name = json.loads(capsys.readouterr().out)
-    assert data_cli(["info", str(maze_npz), "--task", "pointmaze-medium-singletask-task1-v0"]) == 0
-    by_env = json.loads(capsys.readouterr().out)
-    assert by_name["success_rate_states"] == by_env["success_rate_states"] and by_name["task"] == MAZE
+    assert data_cli(["convert", MAZE, "--dataset-path", str(path), "--cache-dir", str(tmp_path / "cache")]) == 2
+    assert re.search(match, capsys.readouterr().err)
 
 
 def test_an_object_array_is_named_as_such(tmp_path):

@@ -1,4 +1,6 @@
-"""Command line: ``python -m torchrl_sorl.data {generate,info,compare,convert} ...`` (see ``docs/data.md``).
+"""Command line: ``python -m torchrl_sorl.data {generate,convert} ...`` (see ``docs/data.md``).
+
+A file's statistics, and two files' side by side, are the studies' ``examples/sorl/compare_dataset.py``.
 
 >>> main(["generate", "pointmaze-medium-navigate-v0", "/tmp/pm.npz", "--num-episodes", "2"])  # doctest: +SKIP
 """
@@ -6,14 +8,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
 
 from torchrl_sorl.data.generation import generate_ogbench_dataset
 from torchrl_sorl.data.ogbench import OGBenchName, load_ogbench
-from torchrl_sorl.data.stats import comparison_table, npz_statistics
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,18 +36,6 @@ def _parser() -> argparse.ArgumentParser:
     )
     gen.add_argument("--noise-smoothing", type=float, help="plan-oracle noise smoothing (0.5)")
     gen.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-
-    info = sub.add_parser("info", help="statistics of an OGBench .npz file")
-    info.add_argument("path")
-    info.add_argument(
-        "--task", help="single-task env or task name for success rates, e.g. cube-single-singletask-task2-v0 "
-        "or cube-single-play-singletask-task2-v0 (the file's widths must be the env's)"
-    )
-
-    comp = sub.add_parser("compare", help="markdown table of two OGBench files' statistics")
-    comp.add_argument("reference")
-    comp.add_argument("candidate")
-    comp.add_argument("--task", help="single-task env or task name for success rates")
 
     conv = sub.add_parser("convert", help="convert an OGBench file into the memmap cache")
     conv.add_argument("name", help="e.g. cube-single-play-singletask-task2-v0")
@@ -90,11 +78,6 @@ def _run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
         print(*paths, sep="\n")
-    elif args.command == "info":
-        print(json.dumps(npz_statistics(args.path, args.task), indent=2))
-    elif args.command == "compare":
-        stats = [npz_statistics(p, args.task) for p in (args.reference, args.candidate)]
-        print(comparison_table(*stats, names=("reference", "candidate")))
     else:
         OGBenchName.parse(args.name)
         for split in ("train", "val"):

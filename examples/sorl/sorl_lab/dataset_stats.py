@@ -1,4 +1,7 @@
-"""Summary statistics of an OGBench file, used by ``python -m torchrl_sorl.data info`` and the docs.
+"""Summary statistics of an OGBench file, to compare a generated dataset with OGBench's own.
+
+Used by ``examples/sorl/compare_dataset.py`` (``info``, ``compare``) and the comparison in ``docs/data.md``.
+
 
 >>> s = npz_statistics("cube-single-play-v0.npz", task_env="cube-single-singletask-task2-v0")  # doctest: +SKIP
 >>> sorted(s)  # doctest: +SKIP
