@@ -239,14 +239,14 @@ def _compose(overrides: list[str], config_name: str = "config") -> dict:
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-    import torchrl_sorl.trainer.config_schema  # noqa: F401  (stores the declared defaults conf/ lists)
+    from torchrl_sorl.trainer.config_schema import CONF_DIR  # (stores the defaults conf/ lists)
 
     repo = ConfigStore.instance().repo
-    names = {p.name for p in (ROOT / "conf").iterdir() if p.is_dir() and p.name != "hydra"}
+    names = {p.name for p in CONF_DIR.iterdir() if p.is_dir() and p.name != "hydra"}
     names |= {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}  # checkpoint=
     hidden = {name: repo.pop(name) for name in names if name in repo}
     try:
-        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)
     finally:
         repo.update(hidden)

@@ -13,13 +13,14 @@ import logging
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_sorl.trainer.config_schema import CONF_DIR
 from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
 from torchrl_sorl.trainer.loop import exit_on_user_error
 
 log = logging.getLogger(__name__)
 
 
-@hydra.main(config_path="../../conf", config_name="evaluate", version_base="1.3")
+@hydra.main(config_path=str(CONF_DIR), config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     with exit_on_user_error():
         rows, report = evaluate_checkpoint(OmegaConf.to_container(cfg, resolve=True))

@@ -14,11 +14,12 @@ import json
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_sorl.trainer.config_schema import CONF_DIR
 from torchrl_sorl.trainer.export import export_checkpoint
 from torchrl_sorl.trainer.loop import exit_on_user_error
 
 
-@hydra.main(config_path="../../conf", config_name="export", version_base="1.3")
+@hydra.main(config_path=str(CONF_DIR), config_name="export", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     with exit_on_user_error():
         path, metadata = export_checkpoint(OmegaConf.to_container(cfg, resolve=True))

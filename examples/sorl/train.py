@@ -21,13 +21,14 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_sorl.trainer.config_schema import CONF_DIR
 from torchrl_sorl.trainer.loop import exit_on_user_error, train
 from torchrl_sorl.trainer.task_override import expand_task_overrides
 
 log = logging.getLogger(__name__)
 
 
-@hydra.main(config_path="../../conf", config_name="config", version_base="1.3")
+@hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     with exit_on_user_error(reraise=HydraConfig.get().mode == RunMode.MULTIRUN):  # multirun: fail this job only
         summary = train(OmegaConf.to_container(cfg, resolve=True))

@@ -1,4 +1,4 @@
-"""Composed trainer configs for tests: the real ``conf/`` with overrides that make a run take seconds."""
+"""Composed trainer configs for tests: the real ``conf/`` (package data) with overrides that make a run take seconds."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
-import torchrl_sorl.trainer.config_schema  # noqa: F401  (stores the declared defaults that conf/ lists)
+from torchrl_sorl.trainer.config_schema import CONF_DIR  # (stores the defaults conf/ lists)
 from torchrl_sorl.trainer.task_override import expand_task_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
-CONF = ROOT / "conf"
+CONF = CONF_DIR  # torchrl_sorl/conf/, package data (the top-level conf is a symlink to it)
 #: For scripts run as subprocesses: import this checkout's package, not whichever one the venv has installed.
 SCRIPT_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 

@@ -91,6 +91,14 @@ def test_compose_api_refuses_a_task_it_does_not_know():
         _hydra_compose(["task=antmaze-giant-navigate"])
 
 
+def test_the_config_tree_is_package_data_and_the_top_level_conf_is_a_link_to_it():
+    """One tree: ``torchrl_sorl/conf/`` ships in the wheel (tests/test_wheel.py); ``conf`` in a checkout points there."""
+    from torchrl_sorl.trainer.config_schema import CONF_DIR
+
+    assert CONF_DIR == ROOT / "torchrl_sorl" / "conf" and (CONF_DIR / "config.yaml").is_file()
+    assert (ROOT / "conf").is_symlink() and (ROOT / "conf").resolve() == CONF_DIR.resolve()
+
+
 def test_every_setting_is_declared_once_and_yaml_only_changes_values():
     """conf/'s defaults are the declarations' (SORLLoss's / SORLUpdater's signatures); loss/sorl.yaml sets none."""
     from torchrl_sorl import SORLLoss

@@ -45,7 +45,7 @@ from torchrl_sorl.trainer.methods import method_name
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
+__all__ = ["CONF_DIR", "ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
            "default_of", "flatten", "fql_sweep_problems", "one_step_problem", "register_configs", "setting", "validate_evaluate_config",
            "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
@@ -740,8 +740,10 @@ def validate_native_config(cfg: DictConfig) -> None:
     _raise(problems, "TorchRL-native training")
 
 
-#: ``conf/`` of this checkout (``examples/`` and the tests compose it); its environments give ``task=`` options.
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+#: The trainer's config tree, package data of ``torchrl_sorl`` (``torchrl_sorl/conf/``; the checkout's top-level
+#: ``conf`` is a symlink to it), so that an installed wheel composes it too: the example scripts' ``config_path``,
+#: the tests and :func:`register_configs` (its environments give ``task=`` options) all read this one path.
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
 def register_configs(conf_dir: Path = CONF_DIR) -> None:
