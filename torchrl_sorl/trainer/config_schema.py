@@ -45,8 +45,8 @@ from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings", "check_settings",
-           "default_of", "flatten", "register_configs", "setting", "validate_evaluate_config",
+__all__ = ["CONF_DIR", "ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings",
+           "check_settings", "default_of", "flatten", "register_configs", "setting", "validate_evaluate_config",
            "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
 
@@ -721,8 +721,10 @@ def _learning_rate_problems(name: str, trainer: Mapping[str, Any]) -> list[str]:
             f"optimizer group the update uses optimizer.lr (set {name}.lr only with optimizer=null)"]
 
 
-#: ``conf/`` of this checkout (``examples/`` and the tests compose it); its environments give ``task=`` options.
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+#: The trainer's config tree, package data of ``torchrl_sorl`` (``torchrl_sorl/conf/``; the checkout's top-level
+#: ``conf`` is a symlink to it), so that an installed wheel composes it too: the example scripts' ``config_path``,
+#: the tests and :func:`register_configs` (its environments give ``task=`` options) all read this one path.
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
 def register_configs(conf_dir: Path = CONF_DIR) -> None:
