@@ -12,11 +12,14 @@ another dataset. Espinosa-Dice et al., arXiv 2505.22866 (the reference saves fla
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import logging
 import os
-from collections.abc import Collection, Mapping
+import shutil
+from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +33,12 @@ __all__ = [
     "DIGEST_KEY",
     "CheckpointError",
     "CheckpointMismatchError",
+    "CheckpointWriteError",
     "DatasetIdentity",
     "DivergedError",
     "NonFiniteLossError",
     "check_finite",
+    "checkpoint_write",
     "content_digest",
     "dataset_fingerprint",
     "parameter_shapes",
@@ -56,6 +61,55 @@ class CheckpointError(RuntimeError):
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint written by a different run (task, dataset or network shapes)."""
+
+
+class CheckpointWriteError(CheckpointError):
+    """A checkpoint that could not be written (no space, no permission, an I/O error); the earlier ones are intact."""
+
+
+def _size(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def _mb(size: int) -> str:
+    return f"{size / 2**20:.1f} MB"
+
+
+@contextlib.contextmanager
+def checkpoint_write(directory: str | os.PathLike, step: int, estimate: int) -> Iterator[None]:
+    """Around one checkpoint write into ``directory``: make sure of the space first, and turn a failed write into
+    :class:`CheckpointWriteError`, with the partial staging directory removed and the earlier checkpoints kept.
+
+    The space needed is the newest checkpoint's size there, or ``estimate`` bytes before the first, plus a quarter
+    and 256 KB. It is checked before writing because TorchRL writes tensors through memory maps, and a memory-mapped
+    write to a full disk kills the process with SIGBUS instead of raising ``ENOSPC``. A write that fails anyway
+    (``OSError``: no space, no permission, I/O) is named with the folder and the error.
+
+    Examples:
+        >>> import tempfile
+        >>> with checkpoint_write(tempfile.mkdtemp(), step=10, estimate=2**70):
+        ...     pass
+        Traceback (most recent call last):
+        ...
+        torchrl_sorl.checkpoint.CheckpointWriteError: not enough space to write the checkpoint of update 10 in ...
+    """
+    directory = Path(directory)
+    existing = list(saved_steps(directory).values())
+    needed = int((_size(existing[-1]) if existing else estimate) * 1.25) + 2**18
+    free = shutil.disk_usage(directory if directory.exists() else directory.parent).free
+    kept = f"the earlier checkpoints ({len(existing)}) are intact" if existing else "no checkpoint was written yet"
+    if free < needed:
+        raise CheckpointWriteError(
+            f"not enough space to write the checkpoint of update {step} in {directory}: it needs about "
+            f"{_mb(needed)}, {_mb(free)} are free; {kept} (free some space, or move the run, then resume)")
+    try:
+        yield
+    except OSError as error:
+        for stage in directory.glob(".checkpoint-*"):  # TorchRL removes its stage itself unless that failed too
+            shutil.rmtree(stage, ignore_errors=True)
+        code = errno.errorcode.get(error.errno or 0, "I/O error")
+        raise CheckpointWriteError(f"could not write the checkpoint of update {step} in {directory}: "
+                                   f"{error.strerror or error} ({code}); {kept}") from None
 
 
 class DivergedError(FloatingPointError):

@@ -5,8 +5,9 @@
   writer) surfaces as itself, so that submitit requeues a pre-empted job instead of failing it.
 - :func:`signals_deferred`: a checkpoint write finishes before a signal that arrives during it is acted on.
 - :func:`stop_requested_by_signal`: SIGTERM (and SIGUSR1 / SIGUSR2, unless a launcher such as submitit handles
-  them) stops training at the next update boundary with a last checkpoint, then exits with the conventional code
-  (128 + the signal's number) and says how to resume.
+  them) and an interactive Ctrl-C stop training at the next update boundary with a last checkpoint, then exit
+  with the conventional code (128 + the signal's number: 130 for Ctrl-C) and say how to resume; a second
+  Ctrl-C stops at once (after a checkpoint write in progress), with one line, not a traceback.
 """
 
 from __future__ import annotations
@@ -115,15 +116,28 @@ def stop_requested_by_signal(trainer: Any, resume: str) -> Iterator[None]:
     ``Trainer.stop_on_signal``; the trainer writes its last checkpoint), then logs "stopped at step N on SIGTERM;
     resume with <resume>" and raises ``SystemExit(128 + signal)``, the exit status a scheduler expects.
 
-    A signal that a launcher handles itself (submitit's SIGUSR2, which requeues the job) is left to it.
+    Ctrl-C (SIGINT, when Python's own handler is installed: an interactive run, not a background job that
+    ignores it) is such a signal too, exit status 130. A second one during the stop raises at once (a checkpoint
+    write in progress finishes first, :func:`signals_deferred`) and ends the run with one line naming the last
+    checkpoint's step and the same exit status. A signal that a launcher handles itself (submitit's SIGUSR2,
+    which requeues the job) is left to it.
 
     Examples:
         >>> # with stop_requested_by_signal(trainer, "resume=true"):
         >>> #     trainer.train()
     """
     ours = [number for number, handler in _handlers(STOP_SIGNALS).items() if handler == signal.SIG_DFL]
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        ours.append(signal.SIGINT)
     with trainer.stop_on_signal(ours) as stop:
-        yield
+        try:
+            yield
+        except KeyboardInterrupt:
+            if not stop.requested:
+                raise
+            log.warning("stopped at once at step %d on a second %s; resume with %s (from the last checkpoint)",
+                        trainer.completed_steps, stop.signal_name, resume)
+            raise SystemExit(128 + signal.Signals[stop.signal_name]) from None
     if stop.requested:
         log.warning("stopped at step %d on %s; resume with %s", trainer.completed_steps, stop.signal_name, resume)
         raise SystemExit(128 + signal.Signals[stop.signal_name])

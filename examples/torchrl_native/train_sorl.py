@@ -19,7 +19,8 @@ from hydra.types import RunMode
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
-from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
+from torchrl_sorl.trainer.config_schema import validate_native_config
+from torchrl_sorl.trainer.loop import USER_ERRORS
 from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
@@ -33,10 +34,10 @@ def main(cfg) -> None:
         with own_output_dir(checkpoints.parent, resume=cfg.resume is not None, overwrite=cfg.overwrite,
                             checkpoints=checkpoints.name):
             trainer = instantiate_sorl_trainer(cfg)  # resume=: changed settings checked and recorded
-            # SIGTERM / SIGUSR1: stop at the next update, write a last checkpoint, exit 128 + the signal
+            # SIGTERM / SIGUSR1 / Ctrl-C: stop at the next update, write a last checkpoint, exit 128 + the signal
             with stop_requested_by_signal(trainer, f"resume={checkpoints}"):
                 trainer.train()
-    except ConfigError as err:
+    except USER_ERRORS as err:  # a bad setting, or a checkpoint that cannot be read or written
         if HydraConfig.get().mode == RunMode.MULTIRUN:  # fail this job only
             raise
         print(f"error: {err}", file=sys.stderr)

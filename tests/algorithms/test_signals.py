@@ -25,19 +25,33 @@ def data_dir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("data")
 
 
-@pytest.mark.parametrize("sent", [signal.SIGTERM, signal.SIGUSR1])
-def test_a_stop_signal_writes_a_last_checkpoint_and_exits_with_its_code(data_dir, tmp_path, sent):
+def _interactive() -> None:
+    """In the child before exec: SIGINT not ignored (an xdist worker's children inherit it ignored), so the
+    child's Python installs its own Ctrl-C handler, as in a terminal."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _training_job(data_dir: Path, tmp_path: Path) -> tuple[subprocess.Popen, Path, Path]:
+    """``examples/sorl/train.py`` on a long budget, started as in a terminal; returns once it has a checkpoint."""
     out = tmp_path / "run"
     overrides = [*tiny_overrides(data_dir, out, steps=100_000), "checkpoint.interval=50", f"hydra.run.dir={out}"]
     log = tmp_path / "train.log"
     with log.open("w") as output:
         job = subprocess.Popen([sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides], cwd=ROOT,
-                               env={**SCRIPT_ENV, "OMP_NUM_THREADS": "1"}, stdout=output, stderr=subprocess.STDOUT)
+                               env={**SCRIPT_ENV, "OMP_NUM_THREADS": "1"}, stdout=output, stderr=subprocess.STDOUT,
+                               preexec_fn=_interactive)
     deadline = time.monotonic() + 180
     while not saved_steps(out / "checkpoints"):
         assert job.poll() is None, log.read_text()[-3000:]
         assert time.monotonic() < deadline, "no checkpoint within 180 s"
         time.sleep(0.05)
+    return job, out, log
+
+
+@pytest.mark.parametrize("sent", [signal.SIGTERM, signal.SIGUSR1, signal.SIGINT])
+def test_a_stop_signal_writes_a_last_checkpoint_and_exits_with_its_code(data_dir, tmp_path, sent):
+    """SIGTERM, SIGUSR1 and a Ctrl-C (SIGINT, exit 130) alike: the current update ends, a last checkpoint, the hint."""
+    job, out, log = _training_job(data_dir, tmp_path)
     job.send_signal(sent)
     assert job.wait(timeout=120) == 128 + sent, log.read_text()[-3000:]
     stopped = re.search(rf"stopped at step (\d+) on {sent.name}; resume with resume=true", log.read_text())
@@ -46,6 +60,19 @@ def test_a_stop_signal_writes_a_last_checkpoint_and_exits_with_its_code(data_dir
     assert max(saved_steps(out / "checkpoints")) == step >= 50  # the last checkpoint is the stopped update's
     assert read_checkpoint(out / "checkpoints", ["trainer_state"])["trainer_state"]["_optim_count"] == step
     assert "Traceback" not in log.read_text()
+
+
+def test_a_second_ctrl_c_stops_at_once_with_one_line_and_the_checkpoints_intact(data_dir, tmp_path):
+    job, out, log = _training_job(data_dir, tmp_path)
+    job.send_signal(signal.SIGINT)
+    job.send_signal(signal.SIGINT)
+    assert job.wait(timeout=120) == 130, log.read_text()[-3000:]
+    text = log.read_text()
+    assert "Traceback" not in text, text[-3000:]
+    assert re.search(r"stopped (at once )?at step \d+ on (a second )?SIGINT; resume with resume=true", text), text[-3000:]
+    newest = max(saved_steps(out / "checkpoints"))
+    assert read_checkpoint(out / "checkpoints", ["trainer_state"])["trainer_state"]["_optim_count"] == newest
+    assert not list((out / "checkpoints").glob(".checkpoint-*"))  # no half-written stage left behind
 
 
 class _InterruptedWhileSaved:

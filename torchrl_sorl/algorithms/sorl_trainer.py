@@ -7,6 +7,7 @@ fine-tuning (``total_frames`` env steps acting with the current policy, one upda
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import pathlib
 import time
@@ -31,6 +32,7 @@ from torchrl_sorl.checkpoint import (
     DIGEST_KEY,
     DatasetIdentity,
     DivergedError,
+    checkpoint_write,
     content_digest,
     read_checkpoint,
     resolve_checkpoint,
@@ -388,10 +390,20 @@ class SORLTrainer(OfflineToOnlineTrainer):
                 f"the parameters' norm grew from {self._good_norm:.4g} to {norm:.4g} at update {self.completed_steps} "
                 f"(more than max_norm_growth={self.max_norm_growth:g} times): training diverged and this state is "
                 f"not saved; {last} (lower the learning rate and resume from it)")
-        with signals_deferred():
+        rotation = self.checkpoint_rotation
+        write = (checkpoint_write(rotation.directory, self.completed_steps, self._state_bytes())
+                 if rotation is not None else contextlib.nullcontext())
+        with signals_deferred(), write:
             super().save_trainer(force_save=force_save)
         if force_save:
             self._saved_step, self._good_norm = self.completed_steps, norm
+
+    def _state_bytes(self) -> int:
+        """The tensors a checkpoint holds at least (networks, targets, optimiser states): the first one's size."""
+        tensors = list(self.loss_module.state_dict().values())
+        for optimizer in self.updater.optimizers.values():
+            tensors += [v for state in optimizer.state.values() for v in state.values() if isinstance(v, torch.Tensor)]
+        return sum(t.numel() * t.element_size() for t in tensors)
 
     def record_update(self, step: int, losses: TensorDictBase) -> None:
         """Log the update metrics and ``time/updates_per_s`` at every multiple of ``log_interval`` updates and at
