@@ -61,3 +61,15 @@ def test_a_file_of_another_task_is_refused(tmp_path, capsys):
         assert re.search(match, capsys.readouterr().err), argv
     assert compare_dataset.main(["info", str(tmp_path / "none.npz")]) == 2  # a missing file: one line, no traceback
     assert capsys.readouterr().err.startswith("error: ")
+
+
+@pytest.mark.parametrize(("name", "match"), [("missing.npz", r"OGBench dataset file not found: .*missing.npz"),
+                                             ("terminals.npz", r"terminals.npz: key 'terminals' has shape \(10, 2\)")])
+def test_a_bad_file_is_one_line_and_exit_2(name, match, tmp_path, capsys):
+    term = np.zeros((10, 2), bool)
+    term[-1] = True
+    np.savez(tmp_path / "terminals.npz", observations=np.zeros((10, 4), np.float32),
+             actions=np.zeros((10, 2), np.float32), terminals=term)
+    assert compare_dataset.main(["info", str(tmp_path / name)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and re.search(match, err), err

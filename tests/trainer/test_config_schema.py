@@ -24,6 +24,8 @@ from torchrl_sorl.trainer.loop import train
 NO_CUDA = "cuda" if not torch.cuda.is_available() else "cuda:99"
 
 BAD_TRAIN = [
+    (["eval.sweep.num_steps=[1,1]"], r"eval.sweep.num_steps=\[1, 1\]: allowed: a non-empty list of distinct values"),
+    (["eval.sweep.num_samples=[4,1,4]"], r"eval.sweep.num_samples=\[4, 1, 4\]: allowed: a non-empty list of distinct"),
     (["optim.tau=2"], r"optim.tau=2: allowed: a number in \(0, 1\]"),
     (["optim.batch_size=0"], r"optim.batch_size=0: allowed: an integer >= 1"),
     (["optim.batch_size=32.5"], r"optim.batch_size=32.5: allowed: an integer >= 1"),
@@ -189,8 +191,6 @@ BAD_DATA_CLI = [
     (["generate", "pointmaze-medium-navigate-v0", "{tmp}/x.txt"], r"out_path must end in .npz"),
     (["generate", "pointmaze-medium-navigate-v0", "{tmp}/adir.npz"], r"adir.npz is a directory"),
     (["generate", "pointmaze-medium-navigate-v0", "{tmp}/afile/x.npz"], r"afile"),
-    (["info", "{tmp}/missing.npz"], r"OGBench dataset file not found: .*missing.npz"),
-    (["info", "{tmp}/terminals.npz"], r"terminals.npz: key 'terminals' has shape \(10, 2\)"),
     (["convert", "cube", "--dataset-path", "{tmp}/x.npz"], r"not an OGBench dataset name"),
 ]
 
@@ -225,3 +225,22 @@ def test_data_cli_as_a_program_exits_2_without_a_traceback(tmp_path):
     )
     assert result.returncode == 2
     _one_line_error(result.stderr, r"max_episode_steps must be an integer >= 1 .*got -1")
+
+
+def test_an_exported_file_refuses_a_grid_or_verifier_it_would_drop():
+    """The file is fixed at one (M, N) and one ranking rule: a sweep asking for others is refused by name."""
+    from torchrl_sorl.trainer.config_schema import SweepSettings
+    from torchrl_sorl.trainer.evaluate import exported_sweep_problems
+
+    defaults = {"num_steps": SweepSettings().num_steps, "num_samples": SweepSettings().num_samples,
+                "verifier": SweepSettings().verifier}
+    best_of_8 = {"num_steps": 8, "num_samples": 8, "verifier": "argmax"}
+    assert exported_sweep_problems(defaults, best_of_8, "p.onnx") == []  # the defaults mean "the file's cell"
+    assert exported_sweep_problems({**defaults, "num_steps": [8], "verifier": "argmax"}, best_of_8, "p.onnx") == []
+    problems = exported_sweep_problems({**defaults, "num_steps": [1, 2], "verifier": "lcb:1"}, best_of_8, "p.onnx")
+    assert problems == ["sweep.num_steps=[1, 2]: p.onnx is fixed at num_steps=8; omit it or give [8]",
+                        "sweep.verifier='lcb:1': p.onnx ranks its best-of-8 by 'argmax', fixed at export "
+                        "(export.py verifier=lcb:1 writes one that ranks by it)"]
+    one = {"num_steps": 4, "num_samples": 1, "verifier": None}
+    assert exported_sweep_problems({**defaults, "verifier": "lcb:1"}, one, "p.pt2") == [
+        "sweep.verifier='lcb:1': p.pt2 samples one action (N = 1), no rule ranks it"]

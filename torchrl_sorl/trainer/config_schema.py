@@ -45,7 +45,7 @@ from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["CONF_DIR", "ConfigError", "FQLLossSettings", "SORLLossSettings", "TrainSettings", "UpdateSettings",
+__all__ = ["CONF_DIR", "ConfigError", "FQLLossSettings", "SORLLossSettings", "SweepSettings", "TrainSettings", "UpdateSettings",
            "check_settings", "default_of", "flatten", "register_configs", "setting", "validate_evaluate_config",
            "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
 
@@ -118,10 +118,20 @@ def choice(*values: Any) -> Rule:
     return Rule("one of " + ", ".join(map(repr, values)), lambda v: v in values)
 
 
-def list_of(item: Rule, *, nonempty: bool = True) -> Rule:
-    """A list whose every element passes ``item``."""
-    text = f"a {'non-empty ' if nonempty else ''}list, each element {item.allowed}"
-    return Rule(text, lambda v: isinstance(v, list) and (bool(v) or not nonempty) and all(map(item.test, v)))
+def list_of(item: Rule, *, nonempty: bool = True, distinct: bool = False) -> Rule:
+    """A list whose every element passes ``item`` (``distinct``: no value twice, e.g. a sweep's grid, where a
+    repeated value would run its cells twice and write duplicate rows).
+
+    >>> list_of(POSITIVE, distinct=True).test([1, 1]), list_of(POSITIVE).test([1, 1])
+    (False, True)
+    """
+    text = f"a {'non-empty ' if nonempty else ''}list{' of distinct values' if distinct else ''}, each element {item.allowed}"
+
+    def test(value: Any) -> bool:
+        return (isinstance(value, list) and (bool(value) or not nonempty) and all(map(item.test, value))
+                and (not distinct or len(set(map(repr, value))) == len(value)))
+
+    return Rule(text, test)
 
 
 def nullable(rule: Rule) -> Rule:
@@ -137,7 +147,7 @@ def optional(rule: Rule) -> Rule:
 BOOLEAN = Rule("true or false", lambda v: isinstance(v, bool))
 STRING = Rule("a non-empty string", lambda v: isinstance(v, str) and bool(v))
 POSITIVE = integer(1)
-STEP_COUNTS = list_of(power_of_two())
+STEP_COUNTS = list_of(power_of_two(), distinct=True)
 VERIFIER = Rule(FORMS, _is_verifier)
 STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
                             lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
@@ -235,7 +245,7 @@ class SweepSettings:
 
     enabled: bool = setting(True, BOOLEAN, "run the M x best-of-N sweep after training")
     num_steps: list[int] = setting([1, 2, 4, 8, 16], STEP_COUNTS, "the Euler step counts M")
-    num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE), "the best-of-N sample counts N")
+    num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE, distinct=True), "the best-of-N sample counts N")
     num_episodes: int = setting(50, POSITIVE, "episodes per cell")
     verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction>, consensus:<weight> or improve:<beta> (torchrl_sorl.modules.verifier)")
 
@@ -341,6 +351,7 @@ class TrainSettings:
     overwrite: bool = setting(False, BOOLEAN, "delete an earlier run's checkpoints in output_dir")
     output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "the run's directory")
     task_id: int = setting(1, POSITIVE, "the OGBench task number")
+    demo_name: str | None = setting(None, nullable(STRING), "the named demo this run is (+demo=<name> sets it, conf/demo/): the settings it fixes may not be changed; null: your own setting")
     task: TaskSettings = group(TaskSettings)
     optim: OptimSettings = group(OptimSettings)
     replay_buffer: ReplayBufferSettings = group(ReplayBufferSettings)
@@ -370,6 +381,7 @@ class ExportSettings:
     checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>) or a run's checkpoints directory (its newest)")
     num_steps: int = setting(1, power_of_two(), "the Euler steps M the policy is fixed at")
     num_samples: int = setting(1, POSITIVE, "best-of-N (N > 1: the Q ensemble goes inside the file)")
+    verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule inside the file (N > 1; as sweep.verifier)")
     format: str = setting("pt2", choice(*FORMATS), "pt2: AOTInductor package; program: torch.export program; onnx: ONNX")
     output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
     noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")
@@ -553,7 +565,28 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
         problems.append(f"compile.cudagraph=true: allowed only on a CUDA device, device={cfg['device']!r}")
     problems += _output_problems("output_dir", Path(cfg["output_dir"]), subdirs)
     problems += _task_problems(cfg["task"])
+    problems += demo_problems(cfg)
     _raise(problems, "training")
+
+
+def demo_problems(cfg: Mapping[str, Any], conf_dir: Path | None = None) -> list[str]:
+    """A named demo (``cfg.demo_name``, set by ``+demo=<name>``) run with one of the settings it fixes changed: it
+    would run another setting under the demo's name and output folder, so each changed key is named.
+
+    >>> demo_problems({"demo_name": None})
+    []
+    """
+    name = cfg.get("demo_name")
+    if name is None:
+        return []
+    path = (conf_dir or CONF_DIR) / "demo" / f"{name}.yaml"
+    if not path.is_file():
+        return [f"demo_name={name!r}: no such demo in {path.parent}"]
+    fixed = flatten({k: v for k, v in OmegaConf.to_container(OmegaConf.load(path)).items() if k not in ("hydra", "demo_name")})
+    found = flatten(cfg)
+    return [f"{key}={found.get(key)!r}: +demo={name} fixes it at {value!r} (its table is of that setting); drop "
+            f"the override, or run your own setting in its own output_dir (without +demo={name}, or with demo_name=null)"
+            for key, value in fixed.items() if found.get(key) != value]
 
 
 def validate_evaluate_config(cfg: Mapping[str, Any]) -> None:

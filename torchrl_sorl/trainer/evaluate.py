@@ -24,10 +24,7 @@ from torchrl_sorl.export import load_exported
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.methods import method_name, method_named, method_of
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
-from torchrl_sorl.trainer.config_schema import (
-    ConfigError,
-    validate_evaluate_config,
-)
+from torchrl_sorl.trainer.config_schema import ConfigError, SweepSettings, validate_evaluate_config
 from torchrl_sorl.trainer.loop import scaling_sweep
 
 __all__ = ["evaluate_checkpoint", "load_trained_loss", "rebuild_loss", "task_of"]
@@ -100,10 +97,32 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     return rows, report
 
 
+def exported_sweep_problems(sweep: Mapping[str, Any], meta: Mapping[str, Any], name: str) -> list[str]:
+    """What a sweep config asks of an exported file that it cannot give: the file is fixed at one (M, N) and, for
+    N > 1, one ranking rule. A grid or verifier left at its default is the file's; one set to anything else than the
+    file's own is refused (it would be dropped), naming the file's.
+
+    >>> exported_sweep_problems({"num_steps": [1, 2, 4, 8, 16], "num_samples": [1, 4, 16, 32], "verifier": "lcb:1"},
+    ...                         {"num_steps": 8, "num_samples": 8, "verifier": "argmax"}, "policy.onnx")
+    ["sweep.verifier='lcb:1': policy.onnx ranks its best-of-8 by 'argmax', fixed at export (export.py verifier=lcb:1 writes one that ranks by it)"]
+    """
+    defaults = SweepSettings()
+    cell = {"num_steps": int(meta["num_steps"]), "num_samples": int(meta["num_samples"])}
+    problems = [f"sweep.{key}={sweep[key]!r}: {name} is fixed at {key}={value}; omit it or give [{value}]"
+                for key, value in cell.items() if sweep[key] not in (getattr(defaults, key), [value])]
+    verifier, own = sweep["verifier"], meta.get("verifier")
+    if verifier != defaults.verifier and verifier != own:
+        problems.append(f"sweep.verifier={verifier!r}: {name} samples one action (N = 1), no rule ranks it" if own is None
+                        else f"sweep.verifier={verifier!r}: {name} ranks its best-of-{cell['num_samples']} by {own!r}, "
+                             f"fixed at export (export.py verifier={verifier} writes one that ranks by it)")
+    return problems
+
+
 def evaluate_exported(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Path]]:
     """An exported policy (``cfg.checkpoint`` a file of ``examples/sorl/export.py``) on the task it records: the one
     (M, N) cell it was exported at, with ``sweep.num_episodes`` episodes and the same seeds as a checkpoint's sweep
-    (so the row is that checkpoint's row for the same cell). ``sweep.num_steps`` / ``num_samples`` are not used.
+    (so the row is that checkpoint's row for the same cell); a grid or verifier that is not the file's is refused
+    (:func:`exported_sweep_problems`), and the report's rows name the file's verifier.
     Refused when its observation width or action bounds are not the task environment's."""
     path = Path(cfg["checkpoint"]).expanduser()
     policy = load_exported(path)
@@ -121,12 +140,16 @@ def evaluate_exported(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Pat
         env.close()
         raise CheckpointMismatchError(f"refusing {path}: exported with " + ", ".join(problems) + f" for {task}.")
     cell = (policy.num_steps, policy.num_samples)
-    log.info("%s is fixed at M=%d, N=%d: evaluating that cell only (sweep.num_steps / num_samples unused)", path, *cell)
+    problems = exported_sweep_problems(cfg["sweep"], meta, path.name)
+    if problems:
+        env.close()
+        raise ConfigError(f"invalid evaluation config ({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
+    log.info("%s is fixed at M=%d, N=%d: evaluating that cell", path, *cell)
     actor = policy.as_actor()
     with interrupts_kept():
         rows = run_scaling_sweep(lambda m, n: actor, env, num_steps=[cell[0]], num_samples=[cell[1]],
                                  num_episodes=int(cfg["sweep"]["num_episodes"]), seed=int(cfg["seed"]),
-                                 extra=meta.get("loss_settings"))
+                                 extra={**(meta.get("loss_settings") or {}), "verifier": meta.get("verifier") or "none"})
         title = f"{meta.get('method', 'sorl').upper()} on {task} (exported policy {path.name}, {meta['format']})"
         report = write_scaling_report(rows, Path(cfg["output_dir"]), title=title)
     env.close()

@@ -14,7 +14,7 @@ from typing import Any
 
 from torchrl.checkpoint import Checkpoint
 
-from torchrl_sorl.acting import acting_policy
+from torchrl_sorl.acting import policy_maker
 from torchrl_sorl.checkpoint import DIGEST_KEY, read_checkpoint, resolve_checkpoint
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import export_policy
@@ -53,7 +53,8 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
     source = {"task": task, "method": method.name, "checkpoint": str(path),
               "checkpoint_digest": Checkpoint.manifest(path).get("metadata", {}).get(DIGEST_KEY),
               "loss_settings": method.settings(loss)}
-    with acting_policy(loss, num_steps, num_samples) as policy:
+    with policy_maker(loss, cfg.get("verifier", "argmax")) as make:
+        policy = make(num_steps, num_samples)
         metadata = export_policy(policy, cfg["output"], num_steps=num_steps, num_samples=num_samples,
                                  format=cfg["format"], noise_input=bool(cfg["noise_input"]), threads=cfg["threads"],
                                  source=source)

@@ -7,7 +7,9 @@
 # this budget (it is gone by 40k updates, where M = 1, 2 and 4 all succeed). The same setting as
 # examples/sorl/study.py's pointmaze_noise0.1_reference-4x256
 # (tests/trainer/test_demo.py checks it).
-# Run: python examples/sorl/train.py +demo=sequential_scaling
+# Run: python examples/sorl/train.py +demo=sequential_scaling (changing a setting below is refused by name)
+demo_name: sequential_scaling
+
 task:
   generate:
     noise: 0.1
