@@ -5,7 +5,7 @@ policy at (M, N), its loss terms for validation, the settings a report copies, a
 ranking rules, fast paths, export). Everything that differs between methods is here; everything else (the
 training loop, evaluation, the config checks, export) asks the loss's method (:func:`method_of`) or the config's
 (:func:`method_named`) instead of testing types or names. A third method is a third :class:`Method` in
-:data:`METHODS` (plus its settings dataclass in ``trainer/config_schema.py`` and its ``conf/loss/<name>.yaml``).
+``METHODS`` (plus its settings dataclass in ``trainer/config_schema.py`` and its ``conf/loss/<name>.yaml``).
 
 SORL: Espinosa-Dice et al., arXiv 2505.22866. FQL: Park, Li and Levine, arXiv 2502.02538.
 """

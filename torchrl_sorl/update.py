@@ -224,7 +224,7 @@ class PolyakUpdate(SoftUpdate):
 
     The one target-update rule of every updater here (``SORLUpdater``, ``FQLUpdater``): ``step()`` is
     ``target <- (1 - tau) * target + tau * source`` for the sources TorchRL's updater found (the trainable leaves
-    behind each ``target_*_params``); ``step(sources)`` reads ``sources`` (aligned with :attr:`keys`) instead.
+    behind each ``target_*_params``); ``step(sources)`` reads ``sources`` (aligned with ``keys``) instead.
 
     Examples:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
@@ -253,16 +253,16 @@ class Updater:
     """The one optimiser step of every method (:class:`SORLUpdater`, :class:`~torchrl_sorl.baselines.FQLUpdater`).
 
     A method names its networks (``name -> parameter container``) and writes its update as one or more calls of
-    :meth:`_apply` (one per loss, in the method's order) inside ``_phases``; this class owns what is the same for
+    ``_apply`` (one per loss, in the method's order) inside ``_phases``; this class owns what is the same for
     every method, each written once:
 
-    - ``optimizer="reference"`` (the authors' code): ONE Adam over all networks; each :meth:`_apply` sets a
+    - ``optimizer="reference"`` (the authors' code): ONE Adam over all networks; each ``_apply`` sets a
       gradient on every parameter (zero, not absent, where the loss does not reach it, so Adam's moments still
       move it), clips over their union (optax's rule, :func:`clip_global_norm_`) and steps it. The targets
       average towards the parameters from before the update (a snapshot taken at its start: the reference's
       one-step lag).
     - ``optimizer="separate"``: one Adam per network, each clipped on its own (``torch.nn.utils.clip_grad_norm_``);
-      :meth:`_apply` steps only the networks it names. The targets average towards the updated parameters.
+      ``_apply`` steps only the networks it names. The targets average towards the updated parameters.
     - the target update: :class:`PolyakUpdate` (TorchRL's ``SoftUpdate``), stepped once at the end of the update;
     - the finite-update guard (``check_finite``): the update runs on a copy-protected state (:class:`StateCopy`);
       a non-finite batch entry, loss or gradient norm puts parameters, targets and Adam states back and raises
@@ -316,7 +316,7 @@ class Updater:
         return batch
 
     def _phases(self, inputs: Any, *draws: Any) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """The method's losses, each applied with :meth:`_apply`; returns (metrics, the terms the guard checks)."""
+        """The method's losses, each applied with ``_apply``; returns (metrics, the terms the guard checks)."""
         raise NotImplementedError
 
     def _run(self, inputs: Any, draws: tuple) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:

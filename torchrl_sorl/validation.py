@@ -20,7 +20,7 @@ __all__ = ["loss_terms", "validation_losses"]
 
 def loss_terms(loss: LossModule, batch: TensorDictBase) -> dict[str, torch.Tensor]:
     """Every loss term and diagnostic on ``batch`` without an update, named as the updater's metrics (the loss's
-    method's :attr:`~torchrl_sorl.methods.Method.loss_terms`)."""
+    method's ``Method.loss_terms``)."""
     return method_of(loss).loss_terms(loss, batch)
 
 
