@@ -263,3 +263,18 @@ def test_an_action_width_mismatch_names_the_action_key(loss):
     for method in (loss.qvalue_loss, loss.actor_loss):
         with pytest.raises(ValueError, match=r"key 'action' has shape \(6, 3\), but the actor's action_dim is 2"):
             method(batch)
+
+
+def test_make_sorl_critic_writes_state_action_value_for_any_action_key():
+    torch.manual_seed(0)
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)), out_keys=["action2"])
+    critics = make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,), action_key="action2")
+    assert all(critic.out_keys == ["state_action_value"] for critic in critics)
+    loss = SORLLoss(actor, critics)
+    loss.set_keys(action="action2")
+    loss.make_value_estimator(gamma=0.99)
+    SoftUpdate(loss, tau=0.01)
+    plain = make_batch()
+    batch = plain.exclude("action").set("action2", plain["action"])
+    out = loss(batch)
+    assert all(torch.isfinite(out[k]) for k in LOSS_TERMS)

@@ -141,17 +141,19 @@ def make_sorl_critic(
     observation_key: str = "observation",
     action_key: str = "action",
     num_steps_key: str = "num_steps",
+    value_key: str = "state_action_value",
 ) -> list[ValueOperator]:
     """The reference critic ensemble: ``num_qvalue_nets`` independently initialised ``ValueOperator``s.
 
     Each member reads ``[observation, action, num_steps]`` (``num_steps`` = the number of Euler steps that
-    produced the action, as a float) and writes ``state_action_value``. Pass the list to ``SORLLoss`` (its
-    parameters are stacked into one ensemble) or to ``BestOfNActor``.
+    produced the action, as a float) and writes ``value_key`` (``state_action_value``, whatever the input keys:
+    TorchRL's ``ValueOperator`` would name it ``state_value`` for an action key other than ``"action"``). Pass the
+    list to ``SORLLoss`` (its parameters are stacked into one ensemble) or to ``BestOfNActor``.
 
     Examples:
         >>> critics = make_sorl_critic(3, 2, hidden_sizes=(16,))
-        >>> len(critics), critics[0].in_keys
-        (2, ['observation', 'action', 'num_steps'])
+        >>> len(critics), critics[0].in_keys, critics[0].out_keys
+        (2, ['observation', 'action', 'num_steps'], ['state_action_value'])
     """
     if num_qvalue_nets < 1:
         raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets}.")
@@ -159,7 +161,8 @@ def make_sorl_critic(
     in_features = obs_dim + action_dim + int(step_conditioned)
     return [
         ValueOperator(
-            ConcatCritic(in_features, hidden_sizes=hidden_sizes, layer_norm=layer_norm), in_keys=in_keys
+            ConcatCritic(in_features, hidden_sizes=hidden_sizes, layer_norm=layer_norm),
+            in_keys=in_keys, out_keys=[value_key],
         )
         for _ in range(num_qvalue_nets)
     ]
