@@ -213,3 +213,23 @@ def test_cudagraph_update_equals_the_plain_update_on_cuda(optimizer, detach_next
         m_graphed = graphed.step(batch)
         torch.testing.assert_close(m_graphed["critic/loss"].cpu(), m_plain["critic/loss"].cpu(), atol=1e-4, rtol=1e-4)
     assert_same_state(plain, graphed, atol=1e-4)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("key", ["observation", ("next", "observation"), ("next", "reward"), "action"])
+def test_a_non_finite_masked_row_is_left_out_of_both_update_paths(fused, key):
+    """The guard and both paths read a masked row (a collector's padding) as removed: NaN there is no error."""
+    from tests.objectives.test_loss_weights import _loss_with_fixed_noise
+
+    valid = torch.tensor([True, True, False, True, True])
+    batch = make_batch(n=5)
+    batch["collector", "mask"] = valid.unsqueeze(-1)
+    batch[key][2] = float("nan")
+    metrics = []
+    for data in (batch, batch[valid].exclude("collector")):
+        updater = SORLUpdater(_loss_with_fixed_noise(5, valid), lr=LR, tau=TAU, fused=fused)
+        torch.manual_seed(3)
+        metrics.append(updater.step(data))
+        assert all(torch.isfinite(p).all() for p in updater.loss.parameters())
+    for name in ("critic/loss", "actor/loss", "critic/grad_norm", "actor/grad_norm"):
+        torch.testing.assert_close(metrics[0][name], metrics[1][name], rtol=1e-5, atol=1e-5, msg=name)

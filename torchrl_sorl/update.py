@@ -133,6 +133,8 @@ def batch_entries(loss: SORLLoss, batch: TensorDictBase) -> dict[NestedKey, torc
     actor reads the batch directly, without an encoder) and rewards or flags that are not one value per
     transition. Both update paths call it first (the action width is the loss's own check,
     ``SORLLoss.critic_batch``), so they refuse the same batches with the same words. Metadata only: no sync.
+    Rows a loss mask marks invalid are returned as zeros (:meth:`~torchrl_sorl.SORLLoss.without_masked_rows`), as
+    the losses read them: a NaN in a collector's padding is not a non-finite batch.
 
     Examples:
         >>> from torchrl_sorl import ShortcutActor, ShortcutNet, make_sorl_critic
@@ -152,8 +154,9 @@ def batch_entries(loss: SORLLoss, batch: TensorDictBase) -> dict[NestedKey, torc
     steps_key = loss.value_estimator.tensor_keys.steps_to_next_obs
     keys += [steps_key] if steps_key in batch.keys(True) else []
     entries = {}
+    checked = loss.without_masked_rows(batch.reshape(-1)).reshape(batch.batch_size)  # padding is no data
     for key in keys:
-        value = batch.get(key)
+        value = checked.get(key)
         if value.is_floating_point():
             if value.dtype != dtype:
                 raise ValueError(f"key {key!r} is {value.dtype}, the networks are {dtype}: convert the batch "
@@ -561,7 +564,7 @@ class SORLUpdater(Updater):
         if not self.fused:
             return batch
         loss = self.loss
-        flat = batch.reshape(-1)
+        flat = loss.without_masked_rows(batch.reshape(-1))
         observation = loss._actor_observation(flat)  # no encoder on this path: the batch's own entries
         critic = loss.critic_batch(flat, loss._actor_observation(flat, ("next",)))
         actor = loss.actor_batch(flat, observation, observation)

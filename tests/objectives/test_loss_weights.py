@@ -18,9 +18,9 @@ from torchrl.objectives import SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
-from tests.helpers import OBS_DIM, AffineVelocity, make_batch
+from tests.helpers import ACTION_DIM, OBS_DIM, AffineVelocity, make_batch
 from tests.objectives.test_loss_values import _loss, _q0, _q1
-from torchrl_sorl import ShortcutActor, SORLLoss, make_sorl_critic
+from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
 
 WEIGHTS = torch.tensor([0.5, 1.0, 2.0, 0.25, 3.0])
 TERMS = ["loss_qvalue", "loss_flow", "loss_consistency", "loss_q"]
@@ -210,3 +210,51 @@ def test_a_dropout_critic_gets_different_randomness_by_default():
         critic.module.mlp.append(nn.Dropout(0.1))
     loss = SORLLoss(ShortcutActor(AffineVelocity()), critics)
     assert loss.vmap_randomness == "different"
+
+
+def _loss_with_fixed_noise(n: int, kept: torch.Tensor) -> SORLLoss:
+    """A small SORL loss whose noise is drawn once for ``n`` rows: a batch of the ``kept`` rows gets theirs."""
+    torch.manual_seed(0)
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    loss = SORLLoss(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)), denoise_timesteps=2)
+    loss.make_value_estimator(gamma=0.9)
+    SoftUpdate(loss, tau=0.01)
+    g = torch.Generator().manual_seed(1)
+    critic = {"next_x0": torch.randn(n, ACTION_DIM, generator=g)}
+    actor = {"flow_t": torch.randint(2, (n, 1), generator=g), "flow_x0": torch.randn(n, ACTION_DIM, generator=g),
+             "consistency_u": torch.rand(n, 1, generator=g), "consistency_x0": torch.randn(n, ACTION_DIM, generator=g),
+             "policy_x0": torch.randn(n, ACTION_DIM, generator=g)}
+
+    def rows(noise: dict, action: torch.Tensor) -> dict:
+        return noise if action.shape[0] == n else {key: value[kept] for key, value in noise.items()}
+
+    loss.draw_critic_noise = lambda action: rows(critic, action)
+    loss.draw_actor_noise = lambda action: rows(actor, action)
+    return loss
+
+
+def _loss_and_grads(loss: SORLLoss, batch: TensorDict) -> tuple[torch.Tensor, dict]:
+    loss.zero_grad()
+    value = loss.qvalue_loss(batch, num_steps=2)[0] + loss.actor_loss(batch, num_steps=2)[0]
+    value.backward()
+    return value.detach(), {name: p.grad for name, p in loss.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+@pytest.mark.parametrize("key", ["observation", ("next", "observation"), ("next", "reward"), "action",
+                                 "priority_weight"])
+@pytest.mark.parametrize("mask_key", [("collector", "mask"), "shifted_valid"])
+def test_a_non_finite_masked_row_is_left_out_of_the_loss_and_every_gradient(key, bad, mask_key):
+    """A collector's padding may hold anything: 0 x NaN is NaN, so the row must not reach any arithmetic."""
+    valid = torch.tensor([True, True, False, True, True])
+    batch = make_batch(n=5)
+    batch["priority_weight"] = WEIGHTS
+    batch[mask_key] = valid.unsqueeze(-1)
+    batch[key][2] = bad
+    value, grads = _loss_and_grads(_loss_with_fixed_noise(5, valid), batch)
+    expected, expected_grads = _loss_and_grads(_loss_with_fixed_noise(5, valid), batch[valid].exclude(mask_key))
+    torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-5)
+    assert grads.keys() == expected_grads.keys() and grads
+    for name, grad in grads.items():
+        assert torch.isfinite(grad).all(), name
+        torch.testing.assert_close(grad, expected_grads[name], rtol=1e-5, atol=1e-5, msg=name)

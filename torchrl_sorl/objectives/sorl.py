@@ -56,7 +56,8 @@ class SORLLoss(LossModule):
     Prioritized replay and masks follow TorchRL's losses (``TD3BCLoss``, ``FQLLoss``): every per-sample term is
     weighted by the input's ``tensor_keys.priority_weight`` entry when present (``use_prioritized_weights``) and
     positions marked invalid by the entries of ``loss_mask_key`` (``"auto"``: ``("collector", "mask")`` and
-    ``"shifted_valid"``) are left out of the reduction. :meth:`forward` writes the per-sample squared TD error
+    ``"shifted_valid"``) are left out of the reduction, their inputs set to zero first
+    (:meth:`without_masked_rows`: a NaN in a collector's padding reaches neither the loss nor a gradient). :meth:`forward` writes the per-sample squared TD error
     (max over members) to ``tensor_keys.priority``, which ``update_tensordict_priority`` reads.
 
     The actor may be a :class:`~tensordict.nn.TensorDictSequential` whose last module is the
@@ -338,6 +339,40 @@ class SORLLoss(LossModule):
         present = [key for key in keys if key in flat.keys(True)]
         return flat.select(*present) if present else None
 
+    def without_masked_rows(self, flat: TensorDictBase) -> TensorDictBase:
+        """``flat`` (a flat batch) with every floating entry of the rows ``loss_mask_key`` marks invalid set to 0.
+
+        A collector's padding may hold NaN or inf, and ``0 x NaN`` is NaN: leaving such a row out of the
+        reduction alone keeps the loss finite but not its gradients. ``torch.where`` on the inputs, before any
+        network or arithmetic reads them, keeps the batch's shape (one compiled graph); the masks themselves
+        stay. Returns ``flat`` itself when it holds no mask.
+
+        Examples:
+            >>> from torchrl_sorl import ShortcutActor, ShortcutNet, make_sorl_critic
+            >>> loss = SORLLoss(ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(8,))), make_sorl_critic(3, 2, hidden_sizes=(8,)))
+            >>> flat = TensorDict({"observation": torch.tensor([[1.0], [float("nan")]]),
+            ...                    "shifted_valid": torch.tensor([[True], [False]])}, batch_size=[2])
+            >>> loss.without_masked_rows(flat)["observation"]
+            tensor([[1.],
+                    [0.]])
+        """
+        valid = None
+        n = flat.batch_size[0]
+        for key in self._loss_mask_keys():
+            mask = flat.get(key, None)
+            if mask is not None:
+                mask = mask.reshape(n, -1).all(-1)
+                valid = mask if valid is None else valid & mask
+        if valid is None:
+            return flat
+
+        def zero_masked_rows(value: torch.Tensor) -> torch.Tensor:
+            if not value.is_floating_point():
+                return value
+            return torch.where(valid.reshape(n, *([1] * (value.dim() - 1))), value, value.new_zeros(()))
+
+        return flat.apply(zero_masked_rows)
+
     def _actor_observation(self, tensordict: TensorDictBase, prefix: tuple = ()) -> torch.Tensor:
         """The shortcut actor's observation from ``tensordict[prefix]``, through the actor's encoder if any.
 
@@ -498,7 +533,7 @@ class SORLLoss(LossModule):
         """TD loss of the step-conditioned Q ensemble; returns ``(loss, metadata)``."""
         require_keys(tensordict, self.in_keys, caller="SORLLoss.qvalue_loss")
         k = self._resolve_num_steps(num_steps)
-        flat = tensordict.reshape(-1)
+        flat = self.without_masked_rows(tensordict.reshape(-1))
         grad = torch.no_grad() if self.detach_next_action else contextlib.nullcontext()
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             with grad:
@@ -515,7 +550,7 @@ class SORLLoss(LossModule):
     ) -> dict[str, torch.Tensor]:
         require_keys(tensordict, [self.tensor_keys.action, *self._state_keys], caller="SORLLoss.actor_loss")
         k = self._resolve_num_steps(num_steps)
-        flat = tensordict.reshape(-1)
+        flat = self.without_masked_rows(tensordict.reshape(-1))
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
             observation = self._actor_observation(flat)
             if self._actor_encoder is None:
