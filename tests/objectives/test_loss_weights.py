@@ -21,6 +21,7 @@ from torchrl.objectives.value import TD0Estimator
 from tests.helpers import ACTION_DIM, OBS_DIM, AffineVelocity, make_batch
 from tests.objectives.test_loss_values import _loss, _q0, _q1
 from torchrl_sorl import ShortcutActor, ShortcutNet, SORLLoss, make_sorl_critic
+from torchrl_sorl.modules import ConcatCritic
 
 WEIGHTS = torch.tensor([0.5, 1.0, 2.0, 0.25, 3.0])
 TERMS = ["loss_qvalue", "loss_flow", "loss_consistency", "loss_q"]
@@ -258,3 +259,78 @@ def test_a_non_finite_masked_row_is_left_out_of_the_loss_and_every_gradient(key,
     for name, grad in grads.items():
         assert torch.isfinite(grad).all(), name
         torch.testing.assert_close(grad, expected_grads[name], rtol=1e-5, atol=1e-5, msg=name)
+
+
+class UnvmappableCritic(nn.Module):
+    """A Q network ``torch.vmap`` refuses: data-dependent Python control flow on a tensor."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(OBS_DIM + ACTION_DIM + 1, 8), nn.Tanh(), nn.Linear(8, 1))
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor, num_steps: torch.Tensor) -> torch.Tensor:
+        value = self.mlp(torch.cat([observation, action, num_steps], -1))
+        if bool(value.abs().amax() > 1e6):
+            raise ValueError("Q out of range")
+        return value
+
+
+def _critic_loss(critic: nn.Module, **kwargs) -> SORLLoss:
+    torch.manual_seed(0)
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    q = TensorDictModule(critic, in_keys=["observation", "action", "num_steps"], out_keys=["state_action_value"])
+    loss = SORLLoss(actor, q, num_qvalue_nets=3, **kwargs)
+    loss.make_value_estimator(gamma=0.9)
+    SoftUpdate(loss, tau=0.01)
+    return loss
+
+
+@pytest.mark.parametrize("method", ["qvalue_loss", "actor_loss"])
+def test_deactivate_vmap_calls_the_members_in_a_loop_with_the_vmapped_values_and_gradients(method):
+    """TorchRL's ``deactivate_vmap`` (IQL, CQL, TD3): the ensemble called member by member, as vmap computes it."""
+    torch.manual_seed(0)
+    critic = ConcatCritic(OBS_DIM + ACTION_DIM + 1, hidden_sizes=(8,))
+    results = []
+    for deactivate_vmap in (False, True):
+        loss = _critic_loss(critic, deactivate_vmap=deactivate_vmap)
+        assert loss.deactivate_vmap is deactivate_vmap
+        torch.manual_seed(1)
+        value, _ = getattr(loss, method)(make_batch(n=6), num_steps=4)
+        value.backward()
+        results.append((value.detach(), {n: p.grad for n, p in loss.named_parameters() if p.grad is not None}))
+    (vmapped, vmapped_grads), (looped, looped_grads) = results
+    torch.testing.assert_close(looped, vmapped, rtol=1e-6, atol=1e-6)
+    assert looped_grads.keys() == vmapped_grads.keys() and looped_grads
+    for name, grad in looped_grads.items():  # to 1e-6 of the gradient's scale (fp32 sums in another order)
+        scale = max(1.0, float(vmapped_grads[name].abs().max()))
+        assert float((grad - vmapped_grads[name]).abs().max()) <= 1e-6 * scale, name
+
+
+def test_deactivate_vmap_runs_a_q_network_that_vmap_refuses():
+    with pytest.raises(RuntimeError, match="data-dependent control flow"):
+        _critic_loss(UnvmappableCritic()).qvalue_loss(make_batch(n=6), num_steps=2)
+    loss = _critic_loss(UnvmappableCritic(), deactivate_vmap=True)
+    out = loss(make_batch(n=6))
+    assert all(torch.isfinite(out[key]) for key in TERMS)
+    loss.set_vmap_randomness("same")
+    with pytest.raises(ValueError, match="deactivate_vmap"):
+        loss.qvalue_loss(make_batch(n=6), num_steps=2)
+
+
+def test_best_of_n_from_a_loss_with_deactivate_vmap_scores_in_a_loop():
+    from torchrl_sorl.modules import BestOfNActor
+
+    states = TensorDict(observation=torch.randn(4, OBS_DIM, generator=torch.Generator().manual_seed(0)),
+                        batch_size=[4])
+    loss = _critic_loss(UnvmappableCritic(), deactivate_vmap=True)
+    policy = BestOfNActor.from_loss(loss, num_samples=4, return_all_values=True)
+    assert policy.deactivate_vmap
+    torch.manual_seed(2)
+    looped = policy(states.clone())["action_value"]
+    torch.manual_seed(2)
+    vmapped = BestOfNActor.from_loss(loss, num_samples=4, return_all_values=True, deactivate_vmap=False)
+    with pytest.raises(RuntimeError, match="data-dependent control flow"):
+        vmapped(states.clone())
+    loss.qvalue_network.module.forward = lambda *inputs: loss.qvalue_network.module.mlp(torch.cat(inputs, -1))
+    torch.manual_seed(2)
+    torch.testing.assert_close(looped, vmapped(states.clone())["action_value"], rtol=1e-6, atol=1e-6)

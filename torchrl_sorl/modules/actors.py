@@ -293,6 +293,8 @@ class BestOfNActor(TensorDictModuleBase):
             (``"argmax"``, ``"lcb:<beta>"``, ``"margin:<fraction>"``); default ``"argmax"``, the authors' rule:
             the candidate with the highest aggregated Q.
         num_steps: Euler steps per candidate; ``None`` follows ``actor.num_steps``.
+        deactivate_vmap: score with the ensemble's members in a loop instead of one ``torch.vmap`` (default
+            False; :meth:`from_loss` takes the loss's), for a Q network ``torch.vmap`` cannot run.
 
     Examples:
         >>> import torch
@@ -321,6 +323,7 @@ class BestOfNActor(TensorDictModuleBase):
         chosen_action_value_key: NestedKey = "chosen_action_value",
         action_value_key: NestedKey = "action_value",
         return_all_values: bool = False,
+        deactivate_vmap: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(actor, ShortcutActor):
@@ -338,6 +341,7 @@ class BestOfNActor(TensorDictModuleBase):
         self.chosen_action_value_key = chosen_action_value_key
         self.action_value_key = action_value_key
         self.return_all_values = return_all_values
+        self.deactivate_vmap = deactivate_vmap
         self._check_qvalue_keys()
         self.num_samples = num_samples
         self.verifier = _verifier(verifier, q_agg)
@@ -355,6 +359,7 @@ class BestOfNActor(TensorDictModuleBase):
         """
         kwargs.setdefault("num_steps_key", loss.tensor_keys.num_steps)
         kwargs.setdefault("state_action_value_key", loss.tensor_keys.state_action_value)
+        kwargs.setdefault("deactivate_vmap", getattr(loss, "deactivate_vmap", False))
         if not isinstance(kwargs.get("verifier"), Verifier):  # a text rule ranks with the loss's aggregation
             kwargs.setdefault("q_agg", loss.q_agg)
         return cls(loss.actor_network, loss.qvalue_network, qvalue_params=loss.qvalue_network_params, **kwargs)
@@ -408,6 +413,7 @@ class BestOfNActor(TensorDictModuleBase):
         return step_conditioned_values(
             self.qvalue_network, self.qvalue_params, states, candidates, num_steps,
             action_key=self.action_key, num_steps_key=self.num_steps_key, value_key=self.state_action_value_key,
+            deactivate_vmap=self.deactivate_vmap,
         )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -47,13 +47,16 @@ def ensemble_values(
     tensordict: TensorDictBase,
     value_key,
     randomness: Literal["error", "same", "different"] = "different",
+    deactivate_vmap: bool = False,
 ) -> torch.Tensor:
     """Q values of every ensemble member, shape ``[E, *B, 1]``.
 
     ``params`` holds the members' parameters stacked along a leading dimension ``E`` (as
     ``LossModule.convert_to_functional(..., expand_dim=E)`` builds them); ``None`` calls the network with its
     own parameters (``E = 1``). ``randomness`` is ``torch.vmap``'s: what random ops (dropout) do across members
-    (``SORLLoss`` passes its ``vmap_randomness``).
+    (``SORLLoss`` passes its ``vmap_randomness``). ``deactivate_vmap=True`` calls the members one after the
+    other and stacks their values (TorchRL's ``deactivate_vmap``, for a Q network ``torch.vmap`` cannot run);
+    each member then draws its own random numbers, so ``randomness="same"`` is refused.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -64,6 +67,9 @@ def ensemble_values(
         ...                 num_steps=torch.ones(4, 1), batch_size=[4])
         >>> ensemble_values(critics[0], params, td, "state_action_value").shape
         torch.Size([2, 4, 1])
+        >>> looped = ensemble_values(critics[0], params, td, "state_action_value", deactivate_vmap=True)
+        >>> torch.allclose(looped, ensemble_values(critics[0], params, td, "state_action_value"))
+        True
     """
     if params is None:
         return qvalue_network(tensordict.copy()).get(value_key).unsqueeze(0)
@@ -72,6 +78,11 @@ def ensemble_values(
         with member_params.to_module(qvalue_network, preserve_module_state=False):
             return qvalue_network(td.copy()).get(value_key)
 
+    if deactivate_vmap:
+        if randomness == "same":
+            raise ValueError("deactivate_vmap=True calls the ensemble's members one by one, each drawing its own "
+                             "random numbers: vmap randomness 'same' is not possible (use 'different' or 'error').")
+        return torch.stack([member(member_params, tensordict) for member_params in params.unbind(0)])
     return torch.vmap(member, in_dims=(0, None), randomness=randomness)(params, tensordict)
 
 
@@ -96,11 +107,13 @@ def step_conditioned_values(
     num_steps_key: NestedKey,
     value_key: NestedKey,
     randomness: Literal["error", "same", "different"] = "different",
+    deactivate_vmap: bool = False,
 ) -> torch.Tensor:
     """Q of every member at ``(states, action)``, ``[E, *B]``; the step count goes in if the network reads it.
 
     ``num_steps`` (the Euler steps that produced ``action``) is written as a float under ``num_steps_key`` only
     when that key is among the network's ``in_keys``, so plain ``(observation, action)`` critics work too.
+    ``randomness`` and ``deactivate_vmap`` are :func:`ensemble_values`'.
 
     Examples:
         >>> from torchrl_sorl.modules import make_sorl_critic
@@ -115,7 +128,7 @@ def step_conditioned_values(
     if num_steps_key not in qvalue_network.in_keys:
         del inputs[num_steps_key]
     q_input = TensorDict(inputs, batch_size=action.shape[:-1])
-    return ensemble_values(qvalue_network, params, q_input, value_key, randomness).squeeze(-1)
+    return ensemble_values(qvalue_network, params, q_input, value_key, randomness, deactivate_vmap).squeeze(-1)
 
 
 def validate_q_agg(q_agg: str) -> str:

@@ -90,6 +90,9 @@ class SORLLoss(LossModule):
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-sample terms of the batch's shape).
         use_prioritized_weights: ``"auto"``/``True`` (default ``"auto"``): weight by ``priority_weight`` when the
             input holds it; ``False``: ignore it.
+        deactivate_vmap: call the Q ensemble's members in a Python loop instead of one ``torch.vmap`` (default
+            False), as TorchRL's IQL, CQL and TD3 losses do, for a Q network that ``torch.vmap`` cannot run
+            (same values and gradients; ``E`` calls instead of one; vmap randomness ``"same"`` is refused).
 
     Examples:
         >>> import torch
@@ -177,6 +180,7 @@ class SORLLoss(LossModule):
         detach_next_action: bool = True,
         reduction: str | None = None,
         use_prioritized_weights: str | bool = "auto",
+        deactivate_vmap: bool = False,
     ) -> None:
         super().__init__()
         shortcut_actor, actor_encoder = _split_actor(actor_network)
@@ -220,6 +224,7 @@ class SORLLoss(LossModule):
         self.action_clip_eps = action_clip_eps
         self.detach_next_action = detach_next_action
         self.reduction = reduction
+        self.deactivate_vmap = deactivate_vmap
 
     # -- keys ---------------------------------------------------------------------------------------------
     @property
@@ -292,7 +297,7 @@ class SORLLoss(LossModule):
         return self
 
     def _make_vmap(self) -> None:
-        """Nothing to cache: every ensemble call passes :attr:`vmap_randomness` to ``torch.vmap`` itself."""
+        """Nothing to cache: every ensemble call passes :attr:`vmap_randomness` and :attr:`deactivate_vmap` itself."""
 
     # -- helpers ------------------------------------------------------------------------------------------
     @property
@@ -390,7 +395,7 @@ class SORLLoss(LossModule):
             return step_conditioned_values(
                 self.qvalue_network, params, states, action, num_steps, action_key=self.tensor_keys.action,
                 num_steps_key=self.tensor_keys.num_steps, value_key=self.tensor_keys.state_action_value,
-                randomness=self.vmap_randomness,
+                randomness=self.vmap_randomness, deactivate_vmap=self.deactivate_vmap,
             )
 
         return q
