@@ -171,6 +171,20 @@ def test_bad_inputs_are_refused_with_the_problem_named(exported, fmt):
     assert load_exported(exported[(fmt, "M2xN4")], check_observations=False)(torch.full((1, OBS), float("nan"))).isnan().any()
 
 
+@pytest.mark.parametrize("fmt", ["program", "onnx"])
+def test_non_finite_noise_is_refused_like_a_non_finite_observation(exported, fmt):
+    """NaN or inf noise would make the action NaN (or the bound) without a word: refused as an observation is."""
+    policy = load_exported(exported[(fmt, "M2xN4")])
+    obs = torch.zeros(3, OBS)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        noise = torch.zeros(4, 3, ACT)
+        noise[1, 2, 0] = bad
+        for given in (noise, noise.numpy()):
+            with pytest.raises(ValueError, match=r"noise holds 1 NaN/inf value\(s\) of 24: the policy would return"):
+                policy(obs, given)
+    assert load_exported(exported[(fmt, "M2xN4")], check_observations=False)(obs, noise).shape == (3, ACT)
+
+
 def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(policies, exported, tmp_path):
     path = exported[("program", "M1")]
     with pytest.raises(CheckpointMismatchError, match=r"records no task \(exported without one\), expected 'cube"):

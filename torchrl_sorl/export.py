@@ -31,7 +31,12 @@ from torchrl.data import Bounded, Composite
 from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError
 from torchrl_sorl.modules import BestOfNActor, FastPolicy, ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.actors import draw_initial_noise
-from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
+from torchrl_sorl.modules.inputs import (
+    check_finite_input,
+    check_finite_observation,
+    check_last_dim,
+    require_keys,
+)
 from torchrl_sorl.modules.verifier import Verifier
 
 __all__ = ["FORMATS", "METADATA_KEY", "ExportablePolicy", "ExportedActor", "ExportedPolicy", "export_policy",
@@ -300,9 +305,10 @@ class ExportedPolicy:
     """A loaded artifact: ``policy(observation, noise=None) -> action``, every input checked first.
 
     ``observation``: a float32 ``torch.Tensor`` or NumPy array ``[B, obs_dim]`` on the CPU, finite; ``noise`` (when
-    the artifact takes it) of :attr:`noise_shape`; drawn from torch's generator when absent. The action comes back
-    as the observation's type. A wrong type, dtype, rank, width or device, a NaN/inf observation or a noise of the
-    wrong shape raise ``TypeError`` / ``ValueError`` naming the problem. :attr:`metadata` is what
+    the artifact takes it) of :attr:`noise_shape`, finite; drawn from torch's generator when absent. The action comes
+    back as the observation's type. A wrong type, dtype, rank, width or device, a NaN/inf observation or noise, or a
+    noise of the wrong shape raise ``TypeError`` / ``ValueError`` naming the problem (``check_observations=False``
+    skips the NaN/inf checks). :attr:`metadata` is what
     :func:`export_policy` recorded. Made by :func:`load_exported`.
     """
 
@@ -353,6 +359,9 @@ class ExportedPolicy:
             if tuple(noise.shape) != expected:
                 raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {expected} "
                                  f"({'[N, batch, A]' if self.num_samples > 1 else '[batch, A]'} for this policy).")
+            if self.check_observations:
+                check_finite_input(noise, "noise", "Pass finite noise (standard normal draws) or none (the policy "
+                                   "draws it), or pass check_observations=False to skip this check.")
         inputs = (observation,) if noise is None else (observation, noise)
         action = self._run(inputs)
         return action.numpy() if as_numpy else action
@@ -377,7 +386,8 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     exported from a checkpoint records its task; one without a recorded task is refused when ``task`` is given.
     A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`, a file that is not an exported
     policy :class:`~torchrl_sorl.checkpoint.CheckpointError`. Needs torch (and onnxruntime for ONNX), not the
-    trainer. ``check_observations=False`` skips the NaN/inf check (one pass over the observation per call).
+    trainer. ``check_observations=False`` skips the NaN/inf checks (one pass over the observation and one over
+    the given noise per call).
     ``threads``: onnxruntime's intra-op threads for an ONNX file (default: onnxruntime's choice); a ``pt2``
     package's are fixed at export (``export_policy(threads=)``), a program runs with torch's.
 

@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["MissingKeyError", "check_finite_observation", "check_last_dim", "require_keys"]
+__all__ = ["MissingKeyError", "check_finite_input", "check_finite_observation", "check_last_dim", "require_keys"]
 
 
 class MissingKeyError(KeyError):
@@ -53,16 +53,28 @@ def check_last_dim(name: str, tensor: torch.Tensor, expected: int) -> None:
         raise ValueError(f"{name} has last dimension {got} (shape {tuple(tensor.shape)}), expected {expected}.")
 
 
+def check_finite_input(value: torch.Tensor, name: str, fix: str) -> None:
+    """Raise ``ValueError`` naming ``name`` if a policy input holds NaN or inf (every action would be NaN); ``fix``
+    says what to do. Skipped while ``torch.compile`` traces (one graph).
+
+    Examples:
+        >>> check_finite_input(torch.tensor([0.0, float("inf")]), "noise", "Pass finite noise.")
+        Traceback (most recent call last):
+        ...
+        ValueError: noise holds 1 NaN/inf value(s) of 2: the policy would return NaN actions. Pass finite noise.
+    """
+    if torch.compiler.is_compiling() or bool(value.isfinite().all()):
+        return
+    bad = int((~value.isfinite()).sum())
+    raise ValueError(f"{name} holds {bad} NaN/inf value(s) of {value.numel()}: the policy would return NaN actions. "
+                     f"{fix}")
+
+
 def check_finite_observation(observation: torch.Tensor, key: NestedKey) -> None:
     """Raise ``ValueError`` if ``observation`` holds NaN or inf, which would make every sampled action NaN.
 
     Examples:
         >>> check_finite_observation(torch.zeros(2, 3), "observation")
     """
-    if torch.compiler.is_compiling() or bool(observation.isfinite().all()):
-        return
-    bad = int((~observation.isfinite()).sum())
-    raise ValueError(
-        f"observation {key!r} holds {bad} NaN/inf value(s) of {observation.numel()}: the policy would return NaN "
-        "actions. Fix the environment or its transforms, or pass check_observations=False to skip this check."
-    )
+    check_finite_input(observation, f"observation {key!r}",
+                       "Fix the environment or its transforms, or pass check_observations=False to skip this check.")
