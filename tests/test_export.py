@@ -134,6 +134,11 @@ def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_p
         torch.testing.assert_close(package(obs, noise), want, atol=1e-5, rtol=0)
     (fresh,) = _fresh_process_actions([path], obs, noise)  # the package reloads without the trainer too
     torch.testing.assert_close(fresh, want, atol=1e-5, rtol=0)
+    data = path.read_bytes()
+    for fraction in (0.1, 0.5, 0.9):  # a truncated package (a copy cut short) is refused, naming the file
+        truncated = tmp_path / f"truncated-{fraction}.pt2"
+        truncated.write_bytes(data[: int(len(data) * fraction)])
+        _assert_refused_as_damaged(truncated)
 
 
 @pytest.mark.filterwarnings(TORCH_PYTREE)
@@ -200,7 +205,8 @@ def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(polic
     (tmp_path / "noise.bin").write_bytes(b"\x00not a model")
     with zipfile.ZipFile(tmp_path / "other.pt2", "w") as archive:
         archive.writestr("other/data.txt", "hello")
-    for name, message in (("noise.bin", "is not an exported policy"), ("other.pt2", "neither an AOTInductor package"),
+    for name, message in (("noise.bin", "is damaged or not an exported policy"),
+                          ("other.pt2", "neither an AOTInductor package"),
                           ("missing.pt2", "not a file")):
         with pytest.raises(CheckpointError, match=message):
             load_exported(tmp_path / name)
@@ -212,6 +218,33 @@ def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(polic
         export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=3, format="program")
     with pytest.raises(ValueError, match="threads=1: allowed only with format='pt2'"):
         export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=1, format="program", threads=1)
+
+
+def _assert_refused_as_damaged(path: Path) -> None:
+    with pytest.raises(CheckpointError, match="damaged or not an exported policy") as refused:
+        load_exported(path)
+    assert str(path) in str(refused.value)
+
+
+def test_damaged_or_foreign_files_are_refused_naming_the_file(exported, tmp_path):
+    """Truncated artifacts of each format, random bytes under each suffix, and zip archives that only look like
+    one: one error type and one wording, never a loader's own exception."""
+    random = np.random.default_rng(0).bytes(4096)
+    files = {"random.onnx": random, "random.pt2": random, "protobuf-like.onnx": b"\x08" + random,
+             "zip-like.pt2": b"PK\x03\x04" + random}
+    for fmt in ("program", "onnx"):
+        data = exported[(fmt, "M1")].read_bytes()
+        for fraction in (0.1, 0.5, 0.9):
+            files[f"truncated-{fraction}-{fmt}{suffix(fmt)}"] = data[: int(len(data) * fraction)]
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    for name, member in (("no-library.pt2", "model/data/aotinductor/model/model.so"),
+                         ("no-program.pt2", "model/extra/torchrl_sorl.json")):
+        with zipfile.ZipFile(tmp_path / name, "w") as archive:
+            archive.writestr(member, random)
+        files[name] = b""
+    for name in files:
+        _assert_refused_as_damaged(tmp_path / name)
 
 
 def _fresh_process_actions(paths: list[Path], obs: torch.Tensor, noise: torch.Tensor) -> list[torch.Tensor]:

@@ -266,24 +266,43 @@ def _require_onnx() -> None:
         raise ImportError(f"ONNX export needs {', '.join(missing)}: pip install 'torchrl-sorl[export]'.")
 
 
+def _damaged(path: Path, why: str) -> CheckpointError:
+    """The one refusal of a file that cannot be read as an artifact of :func:`export_policy`, naming it."""
+    return CheckpointError(f"{path} is damaged or not an exported policy: {why}.")
+
+
 def _detect_format(path: Path) -> str:
     if zipfile.is_zipfile(path):
-        names = zipfile.ZipFile(path).namelist()
+        try:
+            names = zipfile.ZipFile(path).namelist()
+        except (zipfile.BadZipFile, OSError) as error:
+            raise _damaged(path, f"its zip archive cannot be read ({error})") from error
         if any("/data/aotinductor/" in name for name in names):
             return "pt2"
         if any(name.endswith(f"/extra/{_PROGRAM_FILE}") for name in names):
             return "program"
-        raise CheckpointError(f"{path} is a zip archive but neither an AOTInductor package nor a torch.export "
-                              f"program written by export_policy (no {_PROGRAM_FILE}).")
+        raise _damaged(path, "a zip archive but neither an AOTInductor package nor a torch.export program written "
+                             f"by export_policy (no {_PROGRAM_FILE})")
     with open(path, "rb") as f:
         head = f.read(2)
     if head[:1] == b"\x08":  # an ONNX ModelProto starts with its ir_version field (tag 1, varint)
         return "onnx"
-    raise CheckpointError(f"{path} is not an exported policy (an AOTInductor .pt2, a torch.export program or ONNX).")
+    raise _damaged(path, "neither an AOTInductor .pt2, a torch.export program nor ONNX (a zip archive cut short, "
+                         "e.g. by an interrupted copy, is no longer a zip archive)")
 
 
 def _read(path: Path, format: str, threads: int | None = None) -> tuple[Any, str]:  # noqa: A002
-    """The runnable artifact and its metadata text."""
+    """The runnable artifact and its metadata text; a file its loader cannot read is refused as damaged."""
+    if format == "onnx":
+        _require_onnx()  # a missing package is not a damaged file
+    try:
+        return _load_runner(path, format, threads)
+    except Exception as error:  # noqa: BLE001  (each loader raises its own types: protobuf, zip, unpickling, C++)
+        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        raise _damaged(path, f"the {format} loader failed ({type(error).__name__}: {first[:300]})") from error
+
+
+def _load_runner(path: Path, format: str, threads: int | None) -> tuple[Any, str]:  # noqa: A002
     if format == "program":
         extra = {_PROGRAM_FILE: ""}
         program = torch.export.load(path, extra_files=extra)
@@ -291,7 +310,6 @@ def _read(path: Path, format: str, threads: int | None = None) -> tuple[Any, str
     if format == "pt2":
         package = torch._inductor.aoti_load_package(str(path))
         return package, package.get_metadata().get(METADATA_KEY, "")
-    _require_onnx()
     import onnxruntime  # noqa: PLC0415
 
     options = onnxruntime.SessionOptions()
@@ -384,8 +402,9 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
 
     With ``task`` (or ``observation_dim``) the artifact must have been exported for that task (that width): one
     exported from a checkpoint records its task; one without a recorded task is refused when ``task`` is given.
-    A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`, a file that is not an exported
-    policy :class:`~torchrl_sorl.checkpoint.CheckpointError`. Needs torch (and onnxruntime for ONNX), not the
+    A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`; a file that is not an exported
+    policy, or one its format's loader cannot read (truncated, random bytes), :class:`~torchrl_sorl.checkpoint.
+    CheckpointError` ("<path> is damaged or not an exported policy: ..."). Needs torch (and onnxruntime for ONNX), not the
     trainer. ``check_observations=False`` skips the NaN/inf checks (one pass over the observation and one over
     the given noise per call).
     ``threads``: onnxruntime's intra-op threads for an ONNX file (default: onnxruntime's choice); a ``pt2``
@@ -405,8 +424,8 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     except json.JSONDecodeError:
         metadata = None
     if not isinstance(metadata, dict) or metadata.get("schema") != _SCHEMA or metadata.get("format") != format:
-        raise CheckpointError(f"{path} is a {format} artifact without torchrl_sorl's metadata (schema {_SCHEMA}): "
-                              "not written by export_policy.")
+        raise _damaged(path, f"a {format} artifact without torchrl_sorl's metadata (schema {_SCHEMA}), not written "
+                             "by export_policy")
     problems = []
     if task is not None and metadata.get("task") != task:
         found = metadata.get("task")
