@@ -247,6 +247,33 @@ def test_damaged_or_foreign_files_are_refused_naming_the_file(exported, tmp_path
         _assert_refused_as_damaged(tmp_path / name)
 
 
+@pytest.mark.filterwarnings(TORCH_PYTREE)
+def test_an_m_past_the_trained_ladder_is_said_once_at_export_and_at_load(policies, tmp_path, caplog, monkeypatch):
+    """SORL trains M in {1, 2, ..., max_k_backprop}; a file at a larger M acts by extrapolation: said, not refused."""
+    import torchrl_sorl.compiling
+
+    def said() -> list[str]:
+        return [r.getMessage() for r in caplog.records if "past the trained ladder" in r.getMessage()]
+
+    monkeypatch.setattr(torchrl_sorl.compiling, "_SAID", set())
+    trained = {"loss_settings": {"max_k_backprop": 2, "q_loss_coef": 100.0}}
+    with caplog.at_level("WARNING", logger="torchrl_sorl.export"):
+        export_policy(policies["M4"], tmp_path / "within.pt2", num_steps=2, format="program", source=trained)
+        export_policy(policies["M4"], tmp_path / "untagged.pt2", num_steps=4, format="program")
+        load_exported(tmp_path / "within.pt2")
+        assert said() == []
+        export_policy(policies["M4"], tmp_path / "past.pt2", num_steps=4, format="program", source=trained)
+        (message,) = said()  # once: not again when export_policy reads the written file back
+        assert "M=4" in message and "max_k_backprop=2" in message and "past.pt2" in message
+        load_exported(tmp_path / "past.pt2")
+        assert len(said()) == 1
+        monkeypatch.setattr(torchrl_sorl.compiling, "_SAID", set())  # a fresh process that evaluates the file
+        policy = load_exported(tmp_path / "past.pt2")
+        assert len(said()) == 2 and "max_k_backprop=2" in said()[1]
+        policy(torch.zeros(2, OBS))
+        assert len(said()) == 2
+
+
 def _fresh_process_actions(paths: list[Path], obs: torch.Tensor, noise: torch.Tensor) -> list[torch.Tensor]:
     """Each artifact's actions, loaded and run in a new interpreter that must not import the trainer or Hydra."""
     script = (

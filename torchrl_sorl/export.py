@@ -29,6 +29,7 @@ from torch import nn
 from torchrl.data import Bounded, Composite
 
 from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError
+from torchrl_sorl.compiling import say_once
 from torchrl_sorl.modules import BestOfNActor, FastPolicy, ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.actors import draw_initial_noise
 from torchrl_sorl.modules.inputs import (
@@ -146,6 +147,21 @@ class ExportablePolicy(nn.Module):
         }
 
 
+def _say_if_past_the_ladder(metadata: Mapping[str, Any], path: Path) -> None:
+    """Warn once per process and (M, ladder) when the artifact acts at an M above the step counts its loss trained
+    (``loss_settings.max_k_backprop``, recorded when exported from a checkpoint): its actions there are
+    extrapolation (which a scaling study may want), not what the loss fitted."""
+    settings = metadata.get("loss_settings")
+    top = settings.get("max_k_backprop") if isinstance(settings, Mapping) else None
+    num_steps = int(metadata["num_steps"])
+    if not isinstance(top, int) or isinstance(top, bool) or top < 1 or num_steps <= top:
+        return
+    ladder = ", ".join(str(2**i) for i in range(top.bit_length()))
+    say_once(_log, ("exported M past the trained ladder", num_steps, top),
+             "%s acts at M=%d, past the trained ladder: its loss trained M in {%s} (max_k_backprop=%d), so its "
+             "actions at M > %d are extrapolation", path, num_steps, ladder, top, top)
+
+
 def _key_text(key: Any) -> str:
     if not isinstance(key, str):
         raise TypeError(f"export supports plain string keys, got the nested key {key!r}.")
@@ -175,7 +191,9 @@ def export_policy(
     ``threads`` (``"pt2"`` only) fixes how many threads the compiled kernels use (inductor's ``cpp.threads``;
     default: torch's thread count at export); 1 was 1.5-2x faster at batch 1 on the busy 2-core CPU
     (``benchmarks/RESULTS.md``). The metadata (M, N, bounds, keys, widths, torch version, and ``source``: e.g. the
-    task, checkpoint and its digest) is stored inside the file (``METADATA_KEY``, ``"torchrl_sorl"``). The
+    task, checkpoint and its digest) is stored inside the file (``METADATA_KEY``, ``"torchrl_sorl"``); with
+    ``source["loss_settings"]["max_k_backprop"]`` below M, exporting (and later loading) warns once that M is past
+    the trained ladder. The
     written file is loaded back and checked against the eager policy on the example batch before it replaces
     ``path``; CPU only.
 
@@ -213,6 +231,7 @@ def export_policy(
     metadata = {**module.metadata(), "format": format, "noise_input": bool(noise_input), "threads": threads,
                 **dict(source or {})}
     text = json.dumps(metadata, sort_keys=True)
+    _say_if_past_the_ladder(metadata, path)
 
     observation = torch.randn(example_batch, module.observation_dim)
     noise = torch.randn(module.noise_shape(example_batch))
@@ -404,7 +423,8 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     exported from a checkpoint records its task; one without a recorded task is refused when ``task`` is given.
     A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`; a file that is not an exported
     policy, or one its format's loader cannot read (truncated, random bytes), :class:`~torchrl_sorl.checkpoint.
-    CheckpointError` ("<path> is damaged or not an exported policy: ..."). Needs torch (and onnxruntime for ONNX), not the
+    CheckpointError` ("<path> is damaged or not an exported policy: ..."). A file at an M above its recorded
+    ``loss_settings.max_k_backprop`` loads with one warning (once per process) that M is past the trained ladder. Needs torch (and onnxruntime for ONNX), not the
     trainer. ``check_observations=False`` skips the NaN/inf checks (one pass over the observation and one over
     the given noise per call).
     ``threads``: onnxruntime's intra-op threads for an ONNX file (default: onnxruntime's choice); a ``pt2``
@@ -435,6 +455,7 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
         problems.append(f"it takes observations of width {metadata['observation_dim']}, expected {observation_dim}")
     if problems:
         raise CheckpointMismatchError(f"refusing {path}: " + "; ".join(problems) + ".")
+    _say_if_past_the_ladder(metadata, path)
     return ExportedPolicy(runner, metadata, path, check_observations=check_observations)
 
 
