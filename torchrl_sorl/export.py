@@ -422,11 +422,12 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     With ``task`` (or ``observation_dim``) the artifact must have been exported for that task (that width): one
     exported from a checkpoint records its task; one without a recorded task is refused when ``task`` is given.
     A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`; a file that is not an exported
-    policy, or one its format's loader cannot read (truncated, random bytes), :class:`~torchrl_sorl.checkpoint.
-    CheckpointError` ("<path> is damaged or not an exported policy: ..."). A file at an M above its recorded
-    ``loss_settings.max_k_backprop`` loads with one warning (once per process) that M is past the trained ladder. Needs torch (and onnxruntime for ONNX), not the
-    trainer. ``check_observations=False`` skips the NaN/inf checks (one pass over the observation and one over
-    the given noise per call).
+    policy, or one its format's loader cannot read (truncated, random bytes),
+    :class:`~torchrl_sorl.checkpoint.CheckpointError` ("<path> is damaged or not an exported policy: ...").
+    A file at an M above its recorded ``loss_settings.max_k_backprop`` loads with one warning (once per process)
+    that M is past the trained ladder. Needs torch (and onnxruntime for ONNX), not the trainer.
+    ``check_observations=False`` skips the NaN/inf checks (one pass over the observation and one over the given
+    noise per call).
     ``threads``: onnxruntime's intra-op threads for an ONNX file (default: onnxruntime's choice); a ``pt2``
     package's are fixed at export (``export_policy(threads=)``), a program runs with torch's.
 
