@@ -134,6 +134,11 @@ def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_p
         torch.testing.assert_close(package(obs, noise), want, atol=1e-5, rtol=0)
     (fresh,) = _fresh_process_actions([path], obs, noise)  # the package reloads without the trainer too
     torch.testing.assert_close(fresh, want, atol=1e-5, rtol=0)
+    data = path.read_bytes()
+    for fraction in (0.1, 0.5, 0.9):  # a truncated package (a copy cut short) is refused, naming the file
+        truncated = tmp_path / f"truncated-{fraction}.pt2"
+        truncated.write_bytes(data[: int(len(data) * fraction)])
+        _assert_refused_as_damaged(truncated)
 
 
 @pytest.mark.filterwarnings(TORCH_PYTREE)
@@ -171,6 +176,20 @@ def test_bad_inputs_are_refused_with_the_problem_named(exported, fmt):
     assert load_exported(exported[(fmt, "M2xN4")], check_observations=False)(torch.full((1, OBS), float("nan"))).isnan().any()
 
 
+@pytest.mark.parametrize("fmt", ["program", "onnx"])
+def test_non_finite_noise_is_refused_like_a_non_finite_observation(exported, fmt):
+    """NaN or inf noise would make the action NaN (or the bound) without a word: refused as an observation is."""
+    policy = load_exported(exported[(fmt, "M2xN4")])
+    obs = torch.zeros(3, OBS)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        noise = torch.zeros(4, 3, ACT)
+        noise[1, 2, 0] = bad
+        for given in (noise, noise.numpy()):
+            with pytest.raises(ValueError, match=r"noise holds 1 NaN/inf value\(s\) of 24: the policy would return"):
+                policy(obs, given)
+    assert load_exported(exported[(fmt, "M2xN4")], check_observations=False)(obs, noise).shape == (3, ACT)
+
+
 def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(policies, exported, tmp_path):
     path = exported[("program", "M1")]
     with pytest.raises(CheckpointMismatchError, match=r"records no task \(exported without one\), expected 'cube"):
@@ -186,7 +205,8 @@ def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(polic
     (tmp_path / "noise.bin").write_bytes(b"\x00not a model")
     with zipfile.ZipFile(tmp_path / "other.pt2", "w") as archive:
         archive.writestr("other/data.txt", "hello")
-    for name, message in (("noise.bin", "is not an exported policy"), ("other.pt2", "neither an AOTInductor package"),
+    for name, message in (("noise.bin", "is damaged or not an exported policy"),
+                          ("other.pt2", "neither an AOTInductor package"),
                           ("missing.pt2", "not a file")):
         with pytest.raises(CheckpointError, match=message):
             load_exported(tmp_path / name)
@@ -198,6 +218,60 @@ def test_artifacts_for_another_task_or_width_and_foreign_files_are_refused(polic
         export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=3, format="program")
     with pytest.raises(ValueError, match="threads=1: allowed only with format='pt2'"):
         export_policy(policies["M1"], tmp_path / "policy.pt2", num_steps=1, format="program", threads=1)
+
+
+def _assert_refused_as_damaged(path: Path) -> None:
+    with pytest.raises(CheckpointError, match="damaged or not an exported policy") as refused:
+        load_exported(path)
+    assert str(path) in str(refused.value)
+
+
+def test_damaged_or_foreign_files_are_refused_naming_the_file(exported, tmp_path):
+    """Truncated artifacts of each format, random bytes under each suffix, and zip archives that only look like
+    one: one error type and one wording, never a loader's own exception."""
+    random = np.random.default_rng(0).bytes(4096)
+    files = {"random.onnx": random, "random.pt2": random, "protobuf-like.onnx": b"\x08" + random,
+             "zip-like.pt2": b"PK\x03\x04" + random}
+    for fmt in ("program", "onnx"):
+        data = exported[(fmt, "M1")].read_bytes()
+        for fraction in (0.1, 0.5, 0.9):
+            files[f"truncated-{fraction}-{fmt}{suffix(fmt)}"] = data[: int(len(data) * fraction)]
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    for name, member in (("no-library.pt2", "model/data/aotinductor/model/model.so"),
+                         ("no-program.pt2", "model/extra/torchrl_sorl.json")):
+        with zipfile.ZipFile(tmp_path / name, "w") as archive:
+            archive.writestr(member, random)
+        files[name] = b""
+    for name in files:
+        _assert_refused_as_damaged(tmp_path / name)
+
+
+@pytest.mark.filterwarnings(TORCH_PYTREE)
+def test_an_m_past_the_trained_ladder_is_said_once_at_export_and_at_load(policies, tmp_path, caplog, monkeypatch):
+    """SORL trains M in {1, 2, ..., max_k_backprop}; a file at a larger M acts by extrapolation: said, not refused."""
+    import torchrl_sorl.compiling
+
+    def said() -> list[str]:
+        return [r.getMessage() for r in caplog.records if "past the trained ladder" in r.getMessage()]
+
+    monkeypatch.setattr(torchrl_sorl.compiling, "_SAID", set())
+    trained = {"loss_settings": {"max_k_backprop": 2, "q_loss_coef": 100.0}}
+    with caplog.at_level("WARNING", logger="torchrl_sorl.export"):
+        export_policy(policies["M4"], tmp_path / "within.pt2", num_steps=2, format="program", source=trained)
+        export_policy(policies["M4"], tmp_path / "untagged.pt2", num_steps=4, format="program")
+        load_exported(tmp_path / "within.pt2")
+        assert said() == []
+        export_policy(policies["M4"], tmp_path / "past.pt2", num_steps=4, format="program", source=trained)
+        (message,) = said()  # once: not again when export_policy reads the written file back
+        assert "M=4" in message and "max_k_backprop=2" in message and "past.pt2" in message
+        load_exported(tmp_path / "past.pt2")
+        assert len(said()) == 1
+        monkeypatch.setattr(torchrl_sorl.compiling, "_SAID", set())  # a fresh process that evaluates the file
+        policy = load_exported(tmp_path / "past.pt2")
+        assert len(said()) == 2 and "max_k_backprop=2" in said()[1]
+        policy(torch.zeros(2, OBS))
+        assert len(said()) == 2
 
 
 def _fresh_process_actions(paths: list[Path], obs: torch.Tensor, noise: torch.Tensor) -> list[torch.Tensor]:

@@ -29,9 +29,15 @@ from torch import nn
 from torchrl.data import Bounded, Composite
 
 from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError
+from torchrl_sorl.compiling import say_once
 from torchrl_sorl.modules import BestOfNActor, FastPolicy, ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.actors import draw_initial_noise
-from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
+from torchrl_sorl.modules.inputs import (
+    check_finite_input,
+    check_finite_observation,
+    check_last_dim,
+    require_keys,
+)
 from torchrl_sorl.modules.verifier import Verifier
 
 __all__ = ["FORMATS", "METADATA_KEY", "ExportablePolicy", "ExportedActor", "ExportedPolicy", "export_policy",
@@ -141,6 +147,21 @@ class ExportablePolicy(nn.Module):
         }
 
 
+def _say_if_past_the_ladder(metadata: Mapping[str, Any], path: Path) -> None:
+    """Warn once per process and (M, ladder) when the artifact acts at an M above the step counts its loss trained
+    (``loss_settings.max_k_backprop``, recorded when exported from a checkpoint): its actions there are
+    extrapolation (which a scaling study may want), not what the loss fitted."""
+    settings = metadata.get("loss_settings")
+    top = settings.get("max_k_backprop") if isinstance(settings, Mapping) else None
+    num_steps = int(metadata["num_steps"])
+    if not isinstance(top, int) or isinstance(top, bool) or top < 1 or num_steps <= top:
+        return
+    ladder = ", ".join(str(2**i) for i in range(top.bit_length()))
+    say_once(_log, ("exported M past the trained ladder", num_steps, top),
+             "%s acts at M=%d, past the trained ladder: its loss trained M in {%s} (max_k_backprop=%d), so its "
+             "actions at M > %d are extrapolation", path, num_steps, ladder, top, top)
+
+
 def _key_text(key: Any) -> str:
     if not isinstance(key, str):
         raise TypeError(f"export supports plain string keys, got the nested key {key!r}.")
@@ -170,7 +191,9 @@ def export_policy(
     ``threads`` (``"pt2"`` only) fixes how many threads the compiled kernels use (inductor's ``cpp.threads``;
     default: torch's thread count at export); 1 was 1.5-2x faster at batch 1 on the busy 2-core CPU
     (``benchmarks/RESULTS.md``). The metadata (M, N, bounds, keys, widths, torch version, and ``source``: e.g. the
-    task, checkpoint and its digest) is stored inside the file (``METADATA_KEY``, ``"torchrl_sorl"``). The
+    task, checkpoint and its digest) is stored inside the file (``METADATA_KEY``, ``"torchrl_sorl"``); with
+    ``source["loss_settings"]["max_k_backprop"]`` below M, exporting (and later loading) warns once that M is past
+    the trained ladder. The
     written file is loaded back and checked against the eager policy on the example batch before it replaces
     ``path``; CPU only.
 
@@ -208,6 +231,7 @@ def export_policy(
     metadata = {**module.metadata(), "format": format, "noise_input": bool(noise_input), "threads": threads,
                 **dict(source or {})}
     text = json.dumps(metadata, sort_keys=True)
+    _say_if_past_the_ladder(metadata, path)
 
     observation = torch.randn(example_batch, module.observation_dim)
     noise = torch.randn(module.noise_shape(example_batch))
@@ -261,24 +285,43 @@ def _require_onnx() -> None:
         raise ImportError(f"ONNX export needs {', '.join(missing)}: pip install 'torchrl-sorl[export]'.")
 
 
+def _damaged(path: Path, why: str) -> CheckpointError:
+    """The one refusal of a file that cannot be read as an artifact of :func:`export_policy`, naming it."""
+    return CheckpointError(f"{path} is damaged or not an exported policy: {why}.")
+
+
 def _detect_format(path: Path) -> str:
     if zipfile.is_zipfile(path):
-        names = zipfile.ZipFile(path).namelist()
+        try:
+            names = zipfile.ZipFile(path).namelist()
+        except (zipfile.BadZipFile, OSError) as error:
+            raise _damaged(path, f"its zip archive cannot be read ({error})") from error
         if any("/data/aotinductor/" in name for name in names):
             return "pt2"
         if any(name.endswith(f"/extra/{_PROGRAM_FILE}") for name in names):
             return "program"
-        raise CheckpointError(f"{path} is a zip archive but neither an AOTInductor package nor a torch.export "
-                              f"program written by export_policy (no {_PROGRAM_FILE}).")
+        raise _damaged(path, "a zip archive but neither an AOTInductor package nor a torch.export program written "
+                             f"by export_policy (no {_PROGRAM_FILE})")
     with open(path, "rb") as f:
         head = f.read(2)
     if head[:1] == b"\x08":  # an ONNX ModelProto starts with its ir_version field (tag 1, varint)
         return "onnx"
-    raise CheckpointError(f"{path} is not an exported policy (an AOTInductor .pt2, a torch.export program or ONNX).")
+    raise _damaged(path, "neither an AOTInductor .pt2, a torch.export program nor ONNX (a zip archive cut short, "
+                         "e.g. by an interrupted copy, is no longer a zip archive)")
 
 
 def _read(path: Path, format: str, threads: int | None = None) -> tuple[Any, str]:  # noqa: A002
-    """The runnable artifact and its metadata text."""
+    """The runnable artifact and its metadata text; a file its loader cannot read is refused as damaged."""
+    if format == "onnx":
+        _require_onnx()  # a missing package is not a damaged file
+    try:
+        return _load_runner(path, format, threads)
+    except Exception as error:  # noqa: BLE001  (each loader raises its own types: protobuf, zip, unpickling, C++)
+        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        raise _damaged(path, f"the {format} loader failed ({type(error).__name__}: {first[:300]})") from error
+
+
+def _load_runner(path: Path, format: str, threads: int | None) -> tuple[Any, str]:  # noqa: A002
     if format == "program":
         extra = {_PROGRAM_FILE: ""}
         program = torch.export.load(path, extra_files=extra)
@@ -286,7 +329,6 @@ def _read(path: Path, format: str, threads: int | None = None) -> tuple[Any, str
     if format == "pt2":
         package = torch._inductor.aoti_load_package(str(path))
         return package, package.get_metadata().get(METADATA_KEY, "")
-    _require_onnx()
     import onnxruntime  # noqa: PLC0415
 
     options = onnxruntime.SessionOptions()
@@ -300,9 +342,10 @@ class ExportedPolicy:
     """A loaded artifact: ``policy(observation, noise=None) -> action``, every input checked first.
 
     ``observation``: a float32 ``torch.Tensor`` or NumPy array ``[B, obs_dim]`` on the CPU, finite; ``noise`` (when
-    the artifact takes it) of :attr:`noise_shape`; drawn from torch's generator when absent. The action comes back
-    as the observation's type. A wrong type, dtype, rank, width or device, a NaN/inf observation or a noise of the
-    wrong shape raise ``TypeError`` / ``ValueError`` naming the problem. :attr:`metadata` is what
+    the artifact takes it) of :attr:`noise_shape`, finite; drawn from torch's generator when absent. The action comes
+    back as the observation's type. A wrong type, dtype, rank, width or device, a NaN/inf observation or noise, or a
+    noise of the wrong shape raise ``TypeError`` / ``ValueError`` naming the problem (``check_observations=False``
+    skips the NaN/inf checks). :attr:`metadata` is what
     :func:`export_policy` recorded. Made by :func:`load_exported`.
     """
 
@@ -353,6 +396,9 @@ class ExportedPolicy:
             if tuple(noise.shape) != expected:
                 raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {expected} "
                                  f"({'[N, batch, A]' if self.num_samples > 1 else '[batch, A]'} for this policy).")
+            if self.check_observations:
+                check_finite_input(noise, "noise", "Pass finite noise (standard normal draws) or none (the policy "
+                                   "draws it), or pass check_observations=False to skip this check.")
         inputs = (observation,) if noise is None else (observation, noise)
         action = self._run(inputs)
         return action.numpy() if as_numpy else action
@@ -375,9 +421,13 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
 
     With ``task`` (or ``observation_dim``) the artifact must have been exported for that task (that width): one
     exported from a checkpoint records its task; one without a recorded task is refused when ``task`` is given.
-    A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`, a file that is not an exported
-    policy :class:`~torchrl_sorl.checkpoint.CheckpointError`. Needs torch (and onnxruntime for ONNX), not the
-    trainer. ``check_observations=False`` skips the NaN/inf check (one pass over the observation per call).
+    A mismatch raises :class:`~torchrl_sorl.checkpoint.CheckpointMismatchError`; a file that is not an exported
+    policy, or one its format's loader cannot read (truncated, random bytes),
+    :class:`~torchrl_sorl.checkpoint.CheckpointError` ("<path> is damaged or not an exported policy: ...").
+    A file at an M above its recorded ``loss_settings.max_k_backprop`` loads with one warning (once per process)
+    that M is past the trained ladder. Needs torch (and onnxruntime for ONNX), not the trainer.
+    ``check_observations=False`` skips the NaN/inf checks (one pass over the observation and one over the given
+    noise per call).
     ``threads``: onnxruntime's intra-op threads for an ONNX file (default: onnxruntime's choice); a ``pt2``
     package's are fixed at export (``export_policy(threads=)``), a program runs with torch's.
 
@@ -395,8 +445,8 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
     except json.JSONDecodeError:
         metadata = None
     if not isinstance(metadata, dict) or metadata.get("schema") != _SCHEMA or metadata.get("format") != format:
-        raise CheckpointError(f"{path} is a {format} artifact without torchrl_sorl's metadata (schema {_SCHEMA}): "
-                              "not written by export_policy.")
+        raise _damaged(path, f"a {format} artifact without torchrl_sorl's metadata (schema {_SCHEMA}), not written "
+                             "by export_policy")
     problems = []
     if task is not None and metadata.get("task") != task:
         found = metadata.get("task")
@@ -406,6 +456,7 @@ def load_exported(path: str | os.PathLike, *, task: str | None = None, observati
         problems.append(f"it takes observations of width {metadata['observation_dim']}, expected {observation_dim}")
     if problems:
         raise CheckpointMismatchError(f"refusing {path}: " + "; ".join(problems) + ".")
+    _say_if_past_the_ladder(metadata, path)
     return ExportedPolicy(runner, metadata, path, check_observations=check_observations)
 
 
