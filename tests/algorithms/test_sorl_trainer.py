@@ -418,3 +418,29 @@ def test_non_finite_loss_stops_before_a_checkpoint_is_written(tmp_path):
     with pytest.raises(NonFiniteLossError, match=r"non-finite batch at step 1: key \('next', 'reward'\) row 0 holds nan"):
         trainer.train()
     assert not list((tmp_path / "ckpt").glob("checkpoint-*")) and hook.last == {}
+
+
+def test_both_doors_build_the_embedded_default_s_loss_with_the_same_code(tmp_path):
+    """examples/sorl/train.py's loss and loss=sorl's (the TorchRL-native config) for the embedded default: the same
+    builder, so the same actor M (max_k_backprop, not a fixed 8), the environment's action bounds, the same settings
+    and, for the same seed, the same initial weights."""
+    from tests.trainer.configs import compose_cfg
+    from torchrl_sorl.envs import make_ogbench_env
+    from torchrl_sorl.methods import SORL
+
+    main = compose_cfg(["output_dir=/x", "loss.max_k_backprop=4"])
+    native = _compose(["loss.max_k_backprop=4"])
+    env = make_ogbench_env(main["task"]["name"])
+    obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
+    spec = env.action_spec_unbatched
+    torch.manual_seed(0)
+    ours = SORL.build_loss(obs_dim, spec, main["network"], main["loss"])
+    torch.manual_seed(0)
+    theirs = hydra.utils.instantiate(native.loss)(obs_dim=obs_dim, action_dim=spec.shape[-1], action_spec=spec)
+    env.close()
+    assert ours.actor_network.num_steps == theirs.actor_network.num_steps == 4
+    assert theirs.shortcut_actor.spec == ours.shortcut_actor.spec
+    assert (theirs.q_loss_coef, theirs.max_k_backprop, theirs.value_estimator.gamma) == (
+        ours.q_loss_coef, ours.max_k_backprop, ours.value_estimator.gamma)
+    mine, other = ours.state_dict(), theirs.state_dict()
+    assert mine.keys() == other.keys() and all(torch.equal(mine[k], other[k]) for k in mine)

@@ -43,6 +43,7 @@ from torchrl_sorl.algorithms.hooks import (
 from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
 from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flow
 from torchrl_sorl.envs import make_ogbench_env
+from torchrl_sorl.methods import SORL
 from torchrl_sorl.modules import ShortcutActor, ShortcutNet, make_sorl_critic
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import load_task_dataset, load_validation_dataset
@@ -92,7 +93,7 @@ class ShortcutActorConfig(_Config):
     action_dim: int | None = None
     hidden_sizes: list[int] = field(default_factory=lambda: default_of(ShortcutNet, "hidden_sizes"))
     layer_norm: bool = default_of(ShortcutNet, "layer_norm")
-    num_steps: int = 8
+    num_steps: int | None = None  # the loss's max_k_backprop, as examples/sorl/train.py's actor
     deterministic: str = default_of(ShortcutActor, "deterministic")
     _target_: str = "torchrl_sorl.trainer.torchrl_configs.make_shortcut_actor"
     _partial_: bool = True
@@ -216,10 +217,12 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
 
 def make_shortcut_actor(
     *, obs_dim: int | None, action_dim: int | None, hidden_sizes: list[int],
-    layer_norm: bool = ShortcutActorConfig.layer_norm, num_steps: int = ShortcutActorConfig.num_steps,
-    deterministic: str = ShortcutActorConfig.deterministic,
+    layer_norm: bool = ShortcutActorConfig.layer_norm, num_steps: int | None = ShortcutActorConfig.num_steps,
+    deterministic: str = ShortcutActorConfig.deterministic, action_spec: Any = None,
 ) -> ShortcutActor:
-    """A shortcut actor with actions in OGBench's [-1, 1].
+    """A shortcut actor alone (``model=sorl_actor`` used outside ``loss=sorl``), actions in ``action_spec`` (default
+    OGBench's [-1, 1]) at ``num_steps`` (default 8). Inside ``loss=sorl`` the loss builds its actor from the same
+    settings (:func:`make_sorl_loss`).
 
     >>> make_shortcut_actor(obs_dim=3, action_dim=2, hidden_sizes=[8]).num_steps
     8
@@ -229,10 +232,9 @@ def make_shortcut_actor(
             f"the SORL actor needs obs_dim and action_dim, got obs_dim={obs_dim}, action_dim={action_dim}: set "
             "them in the model config or let make_sorl_trainer read them from the replay buffer."
         )
-    return ShortcutActor(
-        ShortcutNet(obs_dim, action_dim, hidden_sizes=tuple(hidden_sizes), layer_norm=layer_norm),
-        spec=Bounded(-1.0, 1.0, shape=(action_dim,)), num_steps=num_steps, deterministic=deterministic,
-    )
+    spec = Bounded(-1.0, 1.0, shape=(action_dim,)) if action_spec is None else action_spec
+    return ShortcutActor(ShortcutNet(obs_dim, action_dim, hidden_sizes=tuple(hidden_sizes), layer_norm=layer_norm),
+                         spec=spec, num_steps=8 if num_steps is None else num_steps, deterministic=deterministic)
 
 
 def _sized(network: Any, obs_dim: int | None, action_dim: int | None, **extra: Any) -> Any:
@@ -244,24 +246,48 @@ def _sized(network: Any, obs_dim: int | None, action_dim: int | None, **extra: A
     return network(**{k: v for k, v in dims.items() if keywords.get(k) is None}, **extra)
 
 
+def _ours(network: Any, factory: Any) -> dict[str, Any] | None:
+    """The keywords of a partial of ``factory`` (one of this module's model configs), else ``None``."""
+    return dict(network.keywords) if isinstance(network, functools.partial) and network.func is factory else None
+
+
 def make_sorl_loss(
     *, actor_network: Any, qvalue_network: Any, obs_dim: int | None = None, action_dim: int | None = None,
-    **settings: Any,
+    action_spec: Any = None, **settings: Any,
 ) -> SORLLoss:
-    """Build :class:`~torchrl_sorl.SORLLoss` (networks sized by ``obs_dim``/``action_dim`` where unset) from
-    :class:`~torchrl_sorl.trainer.config_schema.SORLLossSettings` (checked, every problem at once; unset: their
-    defaults), with a TD(0) value estimator at ``discount``.
+    """Build :class:`~torchrl_sorl.SORLLoss` from :class:`~torchrl_sorl.trainer.config_schema.SORLLossSettings`
+    (checked, every problem at once; unset: their defaults), with a TD(0) value estimator at ``discount``.
+
+    With this module's ``model=sorl_actor`` / ``model=sorl_critic`` (the default) the loss is built by the same
+    code as ``examples/sorl/train.py``'s (:data:`torchrl_sorl.methods.SORL`'s ``build_loss``): the actor acts at
+    ``max_k_backprop`` steps unless its ``num_steps`` is set, in ``action_spec`` (the environment's, which
+    :func:`make_sorl_trainer` passes; OGBench's [-1, 1] without one), the networks sized by ``obs_dim`` /
+    ``action_dim`` where unset. Other (built, or foreign) networks are used as given.
 
     >>> loss = make_sorl_loss(actor_network=functools.partial(make_shortcut_actor, hidden_sizes=[8]),
     ...                       qvalue_network=functools.partial(make_sorl_critic, hidden_sizes=[8]), obs_dim=3, action_dim=2)
-    >>> loss.k_values, loss.num_qvalue_nets
-    ([1, 2, 4, 8], 2)
+    >>> loss.k_values, loss.num_qvalue_nets, loss.actor_network.num_steps
+    ([1, 2, 4, 8], 2, 8)
     """
     settings = {**asdict(SORLLossSettings()), **settings}
     check_settings(SORLLossSettings, settings, "loss.")
-    critic = _sized(qvalue_network, obs_dim, action_dim, num_qvalue_nets=settings["num_qvalue_nets"])
+    actor, critic = _ours(actor_network, make_shortcut_actor), _ours(qvalue_network, make_sorl_critic)
+    if actor is not None and critic is not None:
+        obs_dim, action_dim = actor.get("obs_dim") or obs_dim, actor.get("action_dim") or action_dim
+        if obs_dim is None or action_dim is None:
+            raise ValueError(f"the SORL loss needs obs_dim and action_dim, got obs_dim={obs_dim}, "
+                             f"action_dim={action_dim}: set them or let make_sorl_trainer read them from the data.")
+        network = {"actor_hidden": actor["hidden_sizes"], "actor_layer_norm": actor.get("layer_norm", False),
+                   "critic_hidden": critic["hidden_sizes"], "critic_layer_norm": critic.get("layer_norm", True)}
+        spec = Bounded(-1.0, 1.0, shape=(action_dim,)) if action_spec is None else action_spec
+        loss = SORL.build_loss(obs_dim, spec, network, settings)
+        if actor.get("num_steps") is not None:
+            loss.actor_network.num_steps = int(actor["num_steps"])
+        loss.actor_network.deterministic = actor.get("deterministic", ShortcutActorConfig.deterministic)
+        return loss
+    critic_net = _sized(qvalue_network, obs_dim, action_dim, num_qvalue_nets=settings["num_qvalue_nets"])
     discount = settings.pop("discount")
-    return SORLLoss(_sized(actor_network, obs_dim, action_dim), critic, **settings).make_value_estimator(gamma=discount)
+    return SORLLoss(_sized(actor_network, obs_dim, action_dim), critic_net, **settings).make_value_estimator(gamma=discount)
 
 
 def make_ogbench_dataset(
@@ -346,7 +372,10 @@ def make_sorl_trainer(
         torch.manual_seed(seed)
     if not isinstance(loss_module, LossModule):
         probe = replay_buffer[0]
-        loss_module = loss_module(obs_dim=probe["observation"].shape[-1], action_dim=probe["action"].shape[-1])
+        sized = {"obs_dim": probe["observation"].shape[-1], "action_dim": probe["action"].shape[-1]}
+        if eval_env is not None and getattr(loss_module, "func", None) is make_sorl_loss:  # the env's action bounds
+            sized["action_spec"] = eval_env.action_spec_unbatched
+        loss_module = loss_module(**sized)
     batch_size = batch_size or getattr(replay_buffer, "batch_size", None) or 256
     if total_frames > 0:
         replay_buffer = online_replay_buffer(
