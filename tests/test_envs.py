@@ -88,7 +88,7 @@ def test_vector_env_gives_serial_envs_episodes_to_the_bit(name):
         torch.manual_seed(0)
         limit = episode_limit(name)
         metrics = evaluate_policy(policy, env, num_episodes=3, seed=3)  # copy 0 runs two episodes: one reset
-        seen.append((metrics.pop("latency_ms_per_state"), metrics, policy.seen))
+        seen.append(((metrics.pop("latency_ms_per_state"), metrics.pop("latency_ms_per_call")), metrics, policy.seen))
     (_, serial_metrics, serial_seen), (_, vector_metrics, vector_seen) = seen
     assert vector_metrics == serial_metrics
     assert len(vector_seen) == len(serial_seen) >= 2 * min(limit, 200)

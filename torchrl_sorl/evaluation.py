@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import statistics
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -18,6 +19,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_sorl.modules.adaptive import NUM_EVALUATIONS_KEY, NUM_STEPS_USED_KEY
 
 __all__ = ["evaluate_policy", "record_video"]
 
@@ -60,9 +63,13 @@ def _quotas(num_episodes: int, num_envs: int) -> torch.Tensor:
     return torch.tensor([base + (i < extra) for i in range(num_envs)])
 
 
+#: What a policy may report per state (``AdaptiveActor``'s out-keys), averaged over the states it acted on.
+_COMPUTE_KEYS = {NUM_STEPS_USED_KEY: "steps_per_state_mean", NUM_EVALUATIONS_KEY: "evaluations_per_state_mean"}
+
+
 def _run_episodes(
     policy: Policy, env: EnvBase, num_episodes: int
-) -> tuple[list[float], list[float], list[int], float, int]:
+) -> tuple[list[float], list[float], list[int], list[float], int, dict[str, float]]:
     num_envs = max(env.batch_size.numel(), 1)
     quota = _quotas(num_episodes, num_envs)
     completed = torch.zeros(num_envs, dtype=torch.long)
@@ -71,8 +78,9 @@ def _run_episodes(
     successes: list[float] = []
     returns: list[float] = []
     lengths: list[int] = []
-    policy_seconds = 0.0
+    call_seconds: list[float] = []
     states = 0
+    compute: dict[str, float] = {}
     tensordict = env.reset()
     if "success" not in tensordict.keys():
         raise KeyError("the env must write a 'success' entry, as make_ogbench_env's envs do")
@@ -81,8 +89,11 @@ def _run_episodes(
         start = time.perf_counter()
         tensordict = policy(tensordict)
         _sync()
-        policy_seconds += time.perf_counter() - start
+        call_seconds.append(time.perf_counter() - start)
         states += num_envs
+        for key in _COMPUTE_KEYS:
+            if key in tensordict.keys():
+                compute[key] = compute.get(key, 0.0) + float(tensordict.get(key).sum())
         tensordict, next_root = env.step_and_maybe_reset(tensordict)
         step = tensordict.get("next")
         running_return += step.get("reward").reshape(num_envs).to("cpu", torch.float64)
@@ -98,7 +109,8 @@ def _run_episodes(
             running_return[i] = 0.0
             running_length[i] = 0
         tensordict = next_root
-    return successes, returns, lengths, policy_seconds, states
+    reported = {name: compute[key] / states for key, name in _COMPUTE_KEYS.items() if key in compute}
+    return successes, returns, lengths, call_seconds, states, reported
 
 
 def evaluate_policy(
@@ -114,7 +126,10 @@ def evaluate_policy(
     ``policy`` is any TorchRL policy reading the env's observation keys and writing ``"action"``. With a batched
     env each copy contributes a fixed share of the episodes (its first ones, so short successful episodes are not
     over-counted). Success is ``"success"`` at an episode's last step. ``latency_ms_per_state`` is the wall time of
-    the policy calls divided by the number of states they acted on. With ``seed`` the env is reseeded and the
+    the policy calls divided by the number of states they acted on; ``latency_ms_per_call`` the median wall time of
+    one policy call (each on the env's whole batch: ``num_envs`` states; robust to a slow first call). A policy that
+    writes ``num_steps_used`` / ``num_evaluations`` per state (:class:`~torchrl_sorl.modules.adaptive.AdaptiveActor`)
+    adds their means over the states it acted on, ``steps_per_state_mean`` / ``evaluations_per_state_mean``. With ``seed`` the env is reseeded and the
     policy's torch RNG is forked, so the evaluation is reproducible and leaves the caller's torch RNG untouched.
 
     >>> from torchrl.envs.utils import RandomPolicy
@@ -128,7 +143,7 @@ def evaluate_policy(
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     with _acting(env, seed, exploration_type):
         results = _run_episodes(policy, env, num_episodes)
-    successes, returns, lengths, policy_seconds, states = results
+    successes, returns, lengths, call_seconds, states, reported = results
     n = len(returns)
     return_mean = sum(returns) / n
     return_var = sum((r - return_mean) ** 2 for r in returns) / n
@@ -138,7 +153,9 @@ def evaluate_policy(
         "return_std": math.sqrt(return_var),
         "episode_length_mean": sum(lengths) / n,
         "num_episodes": n,
-        "latency_ms_per_state": 1000.0 * policy_seconds / max(states, 1),
+        "latency_ms_per_state": 1000.0 * sum(call_seconds) / max(states, 1),
+        "latency_ms_per_call": 1000.0 * statistics.median(call_seconds),
+        **reported,
     }
     logger.info("evaluation over %d episodes: %s", n, metrics)
     return metrics
