@@ -28,12 +28,14 @@ from torchrl.objectives.common import LossModule
 from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, fql_policy, make_fql_loss
 from torchrl_sorl.compiling import say_once
 from torchrl_sorl.modules import (
+    AdaptiveActor,
     BestOfNActor,
     FastPolicy,
     ShortcutActor,
     ShortcutNet,
     make_sorl_critic,
 )
+from torchrl_sorl.modules.adaptive import AdaptiveSteps, is_adaptive, step_entry
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.update import SORLUpdater, Updater
 
@@ -88,6 +90,10 @@ class Method:
         values = value if isinstance(value, (list, tuple)) else [value]
         if self.step_counts is None or all(v in self.step_counts for v in values):
             return None
+        adaptive = [v for v in values if is_adaptive(v)]
+        if adaptive:
+            return (f"{key}={value!r}: {', '.join(map(repr, adaptive))} choose M per state on a shortcut model's "
+                    f"step ladder, and loss={self.name} {self.acts}; allowed: {list(self.step_counts)}")
         return f"{key}={value!r}: loss={self.name} {self.acts}; allowed: {list(self.step_counts)}"
 
     def sweep_problems(self, sweep: Mapping[str, Any], prefix: str) -> list[str]:
@@ -97,6 +103,10 @@ class Method:
         ["sweep.verifier='lcb:1': loss=fql's best-of-N ranks by its critic's argmax; allowed: 'argmax'"]
         """
         problems = [p for p in [self.step_problem(f"{prefix}num_steps", sweep["num_steps"])] if p]
+        adaptive = [v for v in sweep["num_steps"] if is_adaptive(v)] if isinstance(sweep["num_steps"], list) else []
+        if adaptive and 1 not in sweep.get("num_samples", [1]) and not problems:
+            problems.append(f"{prefix}num_steps={sweep['num_steps']!r}: adaptive entries act at N = 1 only, and "
+                            f"{prefix}num_samples={sweep['num_samples']!r} lacks 1; allowed: add 1 to num_samples")
         if self.verifiers is not None and sweep["verifier"] not in self.verifiers:
             allowed = " / ".join(repr(v) for v in self.verifiers)
             problems.append(f"{prefix}verifier={sweep['verifier']!r}: loss={self.name}'s best-of-N ranks by its "
@@ -180,10 +190,19 @@ def _fql_updater(loss: FQLLoss, optim: Mapping[str, Any], compile_cfg: Mapping[s
     return FQLUpdater(loss, **_optim_options(optim))
 
 
-def _sorl_policy(loss: SORLLoss, num_steps: int, num_samples: int, verifier: str) -> TensorDictModuleBase:
+def _sorl_policy(loss: SORLLoss, num_steps: int | str | AdaptiveSteps, num_samples: int,
+                 verifier: str) -> TensorDictModuleBase:
     """The shortcut actor at M steps, best-of-N when N > 1 (ranked by ``verifier``), through
     :class:`~torchrl_sorl.modules.FastPolicy` where the networks have a plain-tensor form (else the modules, said
-    once in the log). Sets ``loss.actor_network.num_steps`` (``Method.training_steps`` restores it)."""
+    once in the log). Sets ``loss.actor_network.num_steps`` (``Method.training_steps`` restores it). An adaptive
+    ``num_steps`` (``"adaptive:<rule>:<tol>"``) gives :class:`~torchrl_sorl.modules.AdaptiveActor` up to the loss's
+    ``max_k_backprop``, at N = 1 only."""
+    entry = step_entry(num_steps)
+    if isinstance(entry, AdaptiveSteps):
+        if num_samples != 1:
+            raise ValueError(f"num_steps={entry.name!r} acts at N = 1 only (it picks M per state), got num_samples="
+                             f"{num_samples}; use a fixed M for best-of-N.")
+        return AdaptiveActor.from_loss(loss, entry)
     actor = loss.actor_network
     actor.num_steps = num_steps
     policy = actor if num_samples == 1 else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps,

@@ -39,6 +39,7 @@ from torchrl_sorl.data.ogbench import ogbench_env_id
 from torchrl_sorl.export import FORMATS
 from torchrl_sorl.methods import METHODS, method_name, method_named
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
+from torchrl_sorl.modules.adaptive import ADAPTIVE_FORMS, step_entry
 from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
@@ -61,6 +62,7 @@ class Rule:
     allowed: str
     test: Callable[[Any], bool]
     optional: bool = False
+    explain: Callable[[Any], str | None] | None = None  # what exactly is wrong with a refused value
 
 
 def _is_int(value: Any) -> bool:
@@ -139,6 +141,27 @@ STRING = Rule("a non-empty string", lambda v: isinstance(v, str) and bool(v))
 POSITIVE = integer(1)
 STEP_COUNTS = list_of(power_of_two())
 VERIFIER = Rule(FORMS, _is_verifier)
+
+
+def _step_entry_problem(value: Any) -> str | None:
+    try:
+        step_entry(value)
+    except (TypeError, ValueError) as error:
+        return str(error)
+    return None
+
+
+def _step_entries_problem(value: Any) -> str | None:
+    if not isinstance(value, list):
+        return None
+    return next((f"entry {entry!r}: {p}" for entry in value for p in [_step_entry_problem(entry)] if p), None)
+
+
+#: ``sweep.num_steps``: fixed M's and adaptive rules (:func:`~torchrl_sorl.modules.adaptive.step_entry`, the one
+#: parser of an entry; a malformed one is named with what is wrong with it).
+STEP_ENTRIES = Rule(f"a non-empty list, each element {power_of_two().allowed} or {ADAPTIVE_FORMS}",
+                    lambda v: isinstance(v, list) and bool(v) and not any(map(_step_entry_problem, v)),
+                    explain=_step_entries_problem)
 STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
                             lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
 
@@ -234,7 +257,7 @@ class SweepSettings:
     """``eval.sweep`` (and ``conf/evaluate.yaml``'s ``sweep``): the test-time scaling grid."""
 
     enabled: bool = setting(True, BOOLEAN, "run the M x best-of-N sweep after training")
-    num_steps: list[int] = setting([1, 2, 4, 8, 16], STEP_COUNTS, "the Euler step counts M")
+    num_steps: list[Any] = setting([1, 2, 4, 8, 16], STEP_ENTRIES, "the Euler step counts M, and adaptive rules adaptive:<rule>:<tol> (torchrl_sorl.modules.adaptive; evaluated at N = 1 only)")
     num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE), "the best-of-N sample counts N")
     num_episodes: int = setting(50, POSITIVE, "episodes per cell")
     verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction>, consensus:<weight> or improve:<beta> (torchrl_sorl.modules.verifier)")
@@ -443,7 +466,8 @@ def _schema_problems(flat: Mapping[str, Any], schema: Mapping[str, Rule]) -> lis
             if not rule.optional:
                 problems.append(f"{key}: missing (allowed: {rule.allowed})")
         elif not rule.test(flat[key]):
-            problems.append(f"{key}={flat[key]!r}: allowed: {rule.allowed}")
+            reason = rule.explain(flat[key]) if rule.explain else None
+            problems.append(f"{key}={flat[key]!r}: allowed: {rule.allowed}" + (f" ({reason})" if reason else ""))
     return problems
 
 

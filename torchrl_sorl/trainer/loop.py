@@ -180,15 +180,23 @@ def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> P
     return written
 
 
+def _num_critics(loss: LossModule) -> int | None:
+    """The Q ensemble's members (its stacked parameters' leading size; both methods' losses hold them)."""
+    params = getattr(loss, "qvalue_network_params", None)
+    return None if params is None else int(params.batch_size[0])
+
+
 def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, out_dir: Path,
                   task: str) -> tuple[list[dict], dict[str, Path]]:
-    """Steps x best-of-N sweep of the trained policy on ``task``; CSV, markdown table and plots in ``out_dir``."""
+    """Steps x best-of-N sweep of the trained policy on ``task``; CSV, markdown table and plots in ``out_dir``.
+    ``sweep.num_steps`` may hold adaptive rules (``adaptive:<rule>:<tol>``, evaluated at N = 1)."""
     with policy_maker(loss, sweep["verifier"]) as make:  # a SORL actor's training step count is restored after
         rows = run_scaling_sweep(
             make, env,
-            num_steps=[int(m) for m in sweep["num_steps"]], num_samples=[int(n) for n in sweep["num_samples"]],
+            num_steps=list(sweep["num_steps"]), num_samples=[int(n) for n in sweep["num_samples"]],
             num_episodes=int(sweep["num_episodes"]), seed=seed,
             extra={**method_of(loss).settings(loss), "verifier": sweep["verifier"]},
+            num_critics=_num_critics(loss),
         )
     report = write_scaling_report(rows, out_dir, title=f"{method_of(loss).name.upper()} on {task}")
     return rows, report
