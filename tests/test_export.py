@@ -311,6 +311,8 @@ def test_a_trained_checkpoint_exports_and_evaluates_as_the_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match=r"format=pt2 \(an AOTInductor package\) needs a name ending in .pt2"):
         validate_export_config({**cfg, "num_steps": 1})
 
+    _budget_path_exports_the_best_cell_within_the_budget(run, tmp_path, meta["loss_settings"])
+
     fql = tmp_path / "fql"  # FQL's checkpoints are refused (export covers SORL's shortcut policies)
     train(_compose(["loss=fql", *_tiny_train_overrides(tmp_path / "data", fql), "eval.num_steps=[1]",
                     "eval.sweep.num_steps=[1]"]))
@@ -325,3 +327,52 @@ def test_the_deploy_page_s_example_runs(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     exec(compile(block, "docs/export.md", "exec"), {})
     assert capsys.readouterr().out.split()[:2] == ["4", "8"] and (tmp_path / "policy.pt2").is_file()
+
+
+def _budget_path_exports_the_best_cell_within_the_budget(run: Path, tmp_path: Path, settings: dict) -> None:
+    """``examples/sorl/export.py budget_ms=<ms> report=<scaling.csv>``: the report's best fixed cell within the
+    budget is exported (an adaptive rule is never chosen: a file is fixed at one M); an impossible budget is refused
+    with the fastest cell's latency, and so is a report of other loss settings or an adaptive num_steps."""
+    from torchrl_sorl.scaling import write_scaling_report
+    from torchrl_sorl.trainer.config_schema import ConfigError
+    from torchrl_sorl.trainer.export import export_checkpoint
+
+    rows = [{**settings, "num_steps": m, "num_samples": n, "success_rate": s, "latency_ms_per_state": t,
+             "latency_ms_per_call": t}
+            for m, n, s, t in [(1, 1, 0.1, 0.2), (2, 1, 0.5, 0.4), (2, 2, 0.7, 0.9), (4, 1, 0.8, 1.5),
+                               ("adaptive:agree:0.05", 1, 0.9, 0.5)]]
+    report = write_scaling_report(rows, tmp_path / "report")["csv"]
+    out = tmp_path / "budget.pt2"
+
+    def export(*overrides: str) -> dict:
+        return export_checkpoint(_compose([f"checkpoint={run / 'checkpoints'}", "format=program", f"output={out}",
+                                           f"report={report}", *overrides], "export"))[1]
+
+    meta = export("budget_ms=1.0")
+    assert (meta["num_steps"], meta["num_samples"]) == (2, 2)
+    assert meta["chosen_cell"] == {"budget_ms": 1.0, "report": str(report), "latency_key": "latency_ms_per_call",
+                                   "num_steps": 2, "num_samples": 2, "success_rate": 0.7, "latency_ms": 0.9}
+    assert load_exported(out).num_steps == 2
+    with pytest.raises(ConfigError, match=r"budget_ms=0.1 is below every cell's latency_ms_per_call: the fastest is "
+                                          r"M=1, N=1 at 0.2 ms"):
+        export("budget_ms=0.1")
+    with pytest.raises(ConfigError, match=r"budget_ms=None, report=.*allowed: both"):
+        export()
+    other = write_scaling_report([{**r, "max_k_backprop": 64} for r in rows], tmp_path / "other")["csv"]
+    with pytest.raises(ConfigError, match=r"its rows record max_k_backprop=\[64\]"):
+        export("budget_ms=1.0", f"report={other}")
+    with pytest.raises(ConfigError, match=r"num_steps='adaptive:agree:0.05': an adaptive-steps policy .* Export a "
+                                          r"fixed M \(num_steps=M\) or best-of-N"):
+        export_checkpoint(_compose([f"checkpoint={run / 'checkpoints'}", "num_steps=adaptive:agree:0.05",
+                                    f"output={out}"], "export"))
+
+
+def test_an_adaptive_policy_is_refused_with_the_alternative_named(policies, tmp_path):
+    from torchrl_sorl.export import ADAPTIVE_NOT_EXPORTED
+    from torchrl_sorl.modules.adaptive import AdaptiveActor
+
+    adaptive = AdaptiveActor(policies["M1"], "adaptive:agree:0.05", max_steps=4)
+    with pytest.raises(TypeError, match="Export a fixed M") as error:
+        export_policy(adaptive, tmp_path / "a.pt2", num_steps=4)
+    assert str(error.value) == ADAPTIVE_NOT_EXPORTED
+    assert not (tmp_path / "a.pt2").exists()

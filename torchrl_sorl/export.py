@@ -31,10 +31,11 @@ from torchrl.data import Bounded, Composite
 from torchrl_sorl.checkpoint import CheckpointError, CheckpointMismatchError
 from torchrl_sorl.modules import BestOfNActor, FastPolicy, ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.actors import draw_initial_noise
+from torchrl_sorl.modules.adaptive import AdaptiveActor
 from torchrl_sorl.modules.inputs import check_finite_observation, check_last_dim, require_keys
 from torchrl_sorl.modules.verifier import Verifier
 
-__all__ = ["FORMATS", "METADATA_KEY", "ExportablePolicy", "ExportedActor", "ExportedPolicy", "export_policy",
+__all__ = ["ADAPTIVE_NOT_EXPORTED", "FORMATS", "METADATA_KEY", "ExportablePolicy", "ExportedActor", "ExportedPolicy", "export_policy",
            "load_exported"]
 
 _log = logging.getLogger(__name__)
@@ -48,6 +49,11 @@ _PROGRAM_FILE = f"{METADATA_KEY}.json"
 _SCHEMA = 1
 _INPUTS, _OUTPUT = ("observation", "noise"), "action"
 #: What :func:`export_policy` writes itself; ``source`` may add anything else (task, checkpoint, ...).
+#: Why an adaptive-steps policy is refused, and what to export instead.
+ADAPTIVE_NOT_EXPORTED = ("an adaptive-steps policy (AdaptiveActor, num_steps=adaptive:...) is not exported: it picks M "
+                         "per state at run time, and a file is fixed at one (M, N). Export a fixed M (num_steps=M) "
+                         "or best-of-N (num_samples=N), e.g. the best cell within a latency budget (examples/sorl/"
+                         "export.py budget_ms=<ms> report=<scaling.csv>).")
 _OWN_KEYS = {"schema", "format", "policy", "num_steps", "num_samples", "q_agg", "verifier", "observation_key", "observation_dim",
              "action_key", "action_dim", "action_low", "action_high", "dtype", "noise_input", "noise_shape",
              "deterministic", "threads", "torch_version", "torchrl_sorl_version"}
@@ -82,6 +88,8 @@ class ExportablePolicy(nn.Module):
                  num_samples: int = 1) -> None:
         super().__init__()
         base = policy.policy if isinstance(policy, FastPolicy) else policy
+        if isinstance(base, AdaptiveActor):
+            raise TypeError(ADAPTIVE_NOT_EXPORTED)
         if not isinstance(base, (ShortcutActor, BestOfNActor)):
             raise TypeError(f"export takes a ShortcutActor, a BestOfNActor or a FastPolicy, got {type(policy).__name__}.")
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:

@@ -3,6 +3,10 @@
     python examples/sorl/export.py checkpoint=outputs/<task>/seed0/checkpoints num_steps=8 output=policy.pt2
     python examples/sorl/export.py checkpoint=... num_steps=8 num_samples=32 format=onnx output=policy.onnx
     python examples/sorl/evaluate.py checkpoint=policy.pt2      # the file's own (M, N) cell of the success table
+    python examples/sorl/export.py checkpoint=... budget_ms=2 report=outputs/<task>/seed0/scaling/scaling.csv \
+        output=policy.pt2   # the report's best fixed cell whose latency_ms_per_call fits 2 ms (anytime inference)
+
+An adaptive-steps policy (num_steps=adaptive:...) picks M per state and is refused: export a fixed M or best-of-N.
 
 docs/export.md; Espinosa-Dice et al., arXiv 2505.22866.
 """

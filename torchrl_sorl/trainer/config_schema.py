@@ -36,12 +36,13 @@ from omegaconf.errors import OmegaConfBaseException
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.data.ogbench import ogbench_env_id
-from torchrl_sorl.export import FORMATS
+from torchrl_sorl.export import ADAPTIVE_NOT_EXPORTED, FORMATS
 from torchrl_sorl.methods import METHODS, method_name, method_named
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
-from torchrl_sorl.modules.adaptive import ADAPTIVE_FORMS, step_entry
+from torchrl_sorl.modules.adaptive import ADAPTIVE_FORMS, is_adaptive, step_entry
 from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.scaling import CALL_LATENCY_KEY, LATENCY_KEY
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
@@ -397,6 +398,9 @@ class ExportSettings:
     output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
     noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")
     threads: int | None = setting(None, nullable(POSITIVE), "format=pt2: threads of its compiled kernels (null: torch's count; 1: fastest at batch 1 on a busy 2-core CPU)")
+    budget_ms: float | None = setting(None, optional(nullable(number(0, low_open=True))), "pick (M, N) from report=: the fixed cell with the highest success whose latency fits (num_steps / num_samples then unused); null: num_steps / num_samples")
+    report: str | None = setting(None, optional(nullable(STRING)), "with budget_ms: a scaling report's CSV (scaling.csv of train.py or evaluate.py) of this checkpoint")
+    budget_latency: str = setting(CALL_LATENCY_KEY, optional(choice(CALL_LATENCY_KEY, LATENCY_KEY)), "the report's latency column the budget reads: per call (median, on the sweep env's batch) or per state")
 
 
 def rules(cls: type, prefix: str = "") -> dict[str, Rule]:
@@ -611,8 +615,16 @@ def validate_export_config(cfg: Mapping[str, Any]) -> None:
     torchrl_sorl.trainer.config_schema.ConfigError: invalid export config (...
     """
     problems = _schema_problems(flatten(cfg), EXPORT)
+    if is_adaptive(cfg.get("num_steps")):
+        problems = [f"num_steps={cfg['num_steps']!r}: {ADAPTIVE_NOT_EXPORTED}" if p.startswith("num_steps=") else p
+                    for p in problems]
     if problems:
         _raise(problems, "export")
+    if (cfg.get("budget_ms") is None) != (cfg.get("report") is None):
+        problems.append(f"budget_ms={cfg.get('budget_ms')!r}, report={cfg.get('report')!r}: allowed: both (the "
+                        "budget picks a cell of the report) or neither")
+    elif cfg.get("report") is not None and not Path(cfg["report"]).expanduser().is_file():
+        problems.append(f"report={cfg['report']!r}: allowed: an existing scaling report CSV (scaling.csv)")
     if not Path(cfg["checkpoint"]).expanduser().is_dir():
         problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint (a checkpoint-<step> "
                         "directory) or a run's checkpoints directory")

@@ -8,6 +8,8 @@ file's metadata.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -19,14 +21,48 @@ from torchrl_sorl.checkpoint import DIGEST_KEY, read_checkpoint, resolve_checkpo
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import export_policy
 from torchrl_sorl.methods import method_of
+from torchrl_sorl.scaling import CALL_LATENCY_KEY, Cell, choose_cell, read_scaling_rows
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
 from torchrl_sorl.trainer.evaluate import load_trained_loss, rebuild_loss, task_of
 
-__all__ = ["export_checkpoint"]
+__all__ = ["budget_cell", "export_checkpoint"]
+
+_log = logging.getLogger(__name__)
+
+
+def budget_cell(cfg: Mapping[str, Any]) -> Cell:
+    """The fixed (M, N) cell of ``cfg.report`` (a scaling CSV) with the highest success whose ``cfg.budget_latency``
+    fits ``cfg.budget_ms`` (:func:`~torchrl_sorl.scaling.choose_cell`; adaptive rules are left out: a file is fixed
+    at one M); an impossible budget or a report without the column is a :class:`ConfigError`."""
+    try:
+        cell = choose_cell(read_scaling_rows(Path(cfg["report"]).expanduser()), float(cfg["budget_ms"]),
+                           latency_key=cfg.get("budget_latency", CALL_LATENCY_KEY), fixed_only=True)
+    except (KeyError, ValueError) as error:
+        message = error.args[0] if isinstance(error, KeyError) else str(error)
+        raise ConfigError(f"invalid export config (1 problem(s)):\n  budget_ms={cfg['budget_ms']!r}, "
+                          f"report={cfg['report']!r}: {message}") from None
+    _log.info("budget %g ms: M=%s, N=%d, success %.3g at %.4g ms", cfg["budget_ms"],
+              cell.num_steps, cell.num_samples, cell.success_rate, cell.latency_ms)
+    return cell
+
+
+def _check_report_settings(report: str, settings: Mapping[str, Any]) -> None:
+    """Refuse a report whose rows record other loss settings (``max_k_backprop``, ...) than the checkpoint's: its
+    latencies and successes were measured on another policy."""
+    rows = read_scaling_rows(Path(report).expanduser())
+    other = {key: sorted({row[key] for row in rows if key in row and row[key] != value}, key=str)
+             for key, value in settings.items()}
+    other = {key: values for key, values in other.items() if values}
+    if other:
+        found = ", ".join(f"{key}={values} (the checkpoint's: {settings[key]!r})" for key, values in other.items())
+        raise ConfigError(f"invalid export config (1 problem(s)):\n  report={report!r}: its rows record {found}; "
+                          "allowed: a report of this checkpoint")
 
 
 def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
-    """Export ``cfg.checkpoint``'s policy at ``cfg.num_steps`` M and best-of-``cfg.num_samples`` to ``cfg.output``.
+    """Export ``cfg.checkpoint``'s policy at ``cfg.num_steps`` M and best-of-``cfg.num_samples`` to ``cfg.output``,
+    or, with ``cfg.budget_ms`` and ``cfg.report``, at the report's best cell within the budget (:func:`budget_cell`,
+    recorded in the metadata as ``chosen_cell``).
 
     ``cfg`` is validated first (``conf/export.yaml``); the checkpoint is read and checked as for evaluation.
     FQL checkpoints are refused: export covers SORL's shortcut policies (FQL's one-step policy has no plain-tensor
@@ -37,6 +73,7 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
         >>> #                                 "num_samples": 1, "format": "pt2", "output": "policy.pt2", ...})
     """
     validate_export_config(cfg)
+    cell = None if cfg.get("budget_ms") is None else budget_cell(cfg)
     path = resolve_checkpoint(cfg["checkpoint"])
     state = read_checkpoint(path, ["config", "loss_module"])
     task = task_of(state["config"])
@@ -49,10 +86,16 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
         loss = load_trained_loss(path, state, env).cpu()
     finally:
         env.close()
-    num_steps, num_samples = int(cfg["num_steps"]), int(cfg["num_samples"])
     source = {"task": task, "method": method.name, "checkpoint": str(path),
               "checkpoint_digest": Checkpoint.manifest(path).get("metadata", {}).get(DIGEST_KEY),
               "loss_settings": method.settings(loss)}
+    if cell is None:
+        num_steps, num_samples = int(cfg["num_steps"]), int(cfg["num_samples"])
+    else:
+        _check_report_settings(cfg["report"], source["loss_settings"])
+        num_steps, num_samples = cell.num_steps, cell.num_samples
+        source["chosen_cell"] = {"budget_ms": cfg["budget_ms"], "report": str(cfg["report"]),
+                                 "latency_key": cfg.get("budget_latency", CALL_LATENCY_KEY), **dataclasses.asdict(cell)}
     with acting_policy(loss, num_steps, num_samples) as policy:
         metadata = export_policy(policy, cfg["output"], num_steps=num_steps, num_samples=num_samples,
                                  format=cfg["format"], noise_input=bool(cfg["noise_input"]), threads=cfg["threads"],
