@@ -103,6 +103,7 @@ nav:
       - "Sequential scaling on a CPU: the screening": results/sequential_scaling/sequential_scaling.md
       - "Sequential scaling on a CPU: the demo": results/sequential_scaling_demo/demo.md
       - "Sequential scaling on a CPU: the demo's M x N report": results/sequential_scaling_demo/scaling.md
+      - "Adaptive steps per state: the plan": results/adaptive/plan.md
       - Benchmarks: results/benchmarks.md
   - API reference:
       - api/index.md

@@ -110,7 +110,7 @@ class AdaptiveSteps:
 
     @classmethod
     def parse(cls, text: str) -> AdaptiveSteps:
-        """One of :data:`ADAPTIVE_FORMS`; a malformed entry raises ``ValueError`` naming what is wrong."""
+        """One of ``ADAPTIVE_FORMS``; a malformed entry raises ``ValueError`` naming what is wrong."""
         parts = str(text).split(":")
         if parts[0] != _PREFIX or len(parts) not in (3, 4):
             raise ValueError(f"{text!r} is not {ADAPTIVE_FORMS}.")
