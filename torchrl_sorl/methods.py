@@ -53,7 +53,9 @@ class Method:
         loss_type: the loss class it trains (:func:`method_of` finds a loss's method by it).
         build_loss: ``(obs_dim, action_spec, network_cfg, loss_cfg) -> loss``.
         make_updater: ``(loss, optim_cfg, compile_cfg) -> updater`` (:class:`~torchrl_sorl.update.Updater`).
-        policy: ``(loss, num_steps, num_samples, verifier) -> policy`` acting at (M, N).
+        policy: ``(loss, num_steps, num_samples, verifier) -> policy`` acting at (M, N); ``num_steps`` may be an
+            adaptive rule (``"adaptive:<rule>:<tol>"``, :mod:`torchrl_sorl.modules.adaptive`) where the method has
+            a step ladder (SORL; ``step_counts`` refuses it otherwise).
         loss_terms: ``(loss, batch) -> {name: term}``: every loss term and diagnostic without an update.
         settings: ``loss -> {name: value}``: the loss's main coefficients, copied into every report row.
         training_steps: ``loss -> context manager`` after which the actor acts as trained (acting may change it).
