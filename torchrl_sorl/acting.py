@@ -18,11 +18,13 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.evaluation import evaluate_policy
 from torchrl_sorl.methods import method_of
+from torchrl_sorl.modules.adaptive import AdaptiveSteps, step_entry, step_name
 
 __all__ = ["acting_policy", "as_list", "evaluate_steps", "make_policy", "policy_maker"]
 
 
-def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: str = "argmax") -> TensorDictModuleBase:
+def make_policy(loss: LossModule, num_steps: int | AdaptiveSteps, num_samples: int,
+                verifier: str = "argmax") -> TensorDictModuleBase:
     """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1 (ranked
     by ``verifier``, :class:`~torchrl_sorl.modules.verifier.Verifier`'s text form, with the loss's ``q_agg``):
     the loss's method's policy (:class:`~torchrl_sorl.methods.Method`).
@@ -30,7 +32,8 @@ def make_policy(loss: LossModule, num_steps: int, num_samples: int, verifier: st
     SORL: this sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards. The policy
     acts through :class:`~torchrl_sorl.modules.FastPolicy` (plain tensors, eager: the same actions for the same
     noise) where the networks have a plain-tensor form, else through the modules (said once in the log). FQL:
-    its one-step policy (best-of-N over its critic); ``num_steps`` must be 1.
+    its one-step policy (best-of-N over its critic); ``num_steps`` must be 1. An adaptive rule as ``num_steps``
+    (``"adaptive:agree:0.05"``): SORL's :class:`~torchrl_sorl.modules.AdaptiveActor`, at N = 1.
 
     Examples:
         >>> # policy = make_policy(loss, num_steps=8, num_samples=16)
@@ -47,7 +50,8 @@ def policy_maker(loss: LossModule, verifier: str = "argmax") -> Iterator[Callabl
 
 
 @contextlib.contextmanager
-def acting_policy(loss: LossModule, num_steps: int, num_samples: int) -> Iterator[TensorDictModuleBase]:
+def acting_policy(loss: LossModule, num_steps: int | AdaptiveSteps, num_samples: int
+                  ) -> Iterator[TensorDictModuleBase]:
     """:func:`make_policy` for the duration of a ``with`` block; the actor's training step count is restored."""
     with policy_maker(loss) as make:
         yield make(num_steps, num_samples)
@@ -56,15 +60,16 @@ def acting_policy(loss: LossModule, num_steps: int, num_samples: int) -> Iterato
 def evaluate_steps(loss: LossModule, env, cfg_eval: Mapping[str, Any], seed: int) -> dict[str, float]:
     """Evaluate at every step count in ``cfg_eval.num_steps`` (the reference evaluates k = 1, 2, 4, 8).
 
-    ``cfg_eval`` holds ``num_steps`` (an int or a list), ``num_samples`` (best-of-N) and ``num_episodes``;
-    metrics are named ``eval/M<m>/<metric>``, plus ``time/eval_s``.
+    ``cfg_eval`` holds ``num_steps`` (an int or a list; an entry may be an adaptive rule, acting at N = 1),
+    ``num_samples`` (best-of-N) and ``num_episodes``; metrics are named ``eval/M<m>/<metric>`` (``<m>`` an
+    adaptive rule's text form for a rule: ``eval/Madaptive:agree:0.05/success_rate``), plus ``time/eval_s``.
     """
     start = time.perf_counter()
     metrics: dict[str, float] = {}
-    for num_steps in as_list(cfg_eval["num_steps"]):
-        with acting_policy(loss, int(num_steps), int(cfg_eval["num_samples"])) as policy:
+    for num_steps in map(step_entry, as_list(cfg_eval["num_steps"])):
+        with acting_policy(loss, num_steps, int(cfg_eval["num_samples"])) as policy:
             result = evaluate_policy(policy, env, num_episodes=int(cfg_eval["num_episodes"]), seed=seed)
-        metrics.update({f"eval/M{num_steps}/{k}": float(v) for k, v in result.items()})
+        metrics.update({f"eval/M{step_name(num_steps)}/{k}": float(v) for k, v in result.items()})
     metrics["time/eval_s"] = time.perf_counter() - start
     return metrics
 

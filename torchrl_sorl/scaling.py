@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_sorl.evaluation import Policy, evaluate_policy
-from torchrl_sorl.modules.adaptive import AdaptiveSteps, fixed_cell_compute, step_entry
+from torchrl_sorl.modules.adaptive import AdaptiveSteps, fixed_cell_compute, step_entry, step_name
 
 __all__ = ["Cell", "choose_cell", "read_scaling_rows", "run_scaling_sweep", "write_scaling_report"]
 
@@ -91,7 +91,7 @@ def run_scaling_sweep(
                 used, evaluations = fixed_cell_compute(steps, samples, num_critics or 0)
                 compute = {STEPS_USED_KEY: used, **({EVALUATIONS_KEY: evaluations}
                                                     if samples == 1 or num_critics is not None else {})}
-            label = steps.name if adaptive else steps
+            label = step_name(steps)
             row = {**(extra or {}), STEPS_KEY: label, SAMPLES_KEY: samples, **compute, **metrics}
             logger.info("scaling sweep M=%s N=%d: %s", label, samples, metrics)
             rows.append(row)

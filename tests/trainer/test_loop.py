@@ -79,6 +79,23 @@ def test_smoke_run_writes_checkpoints_logs_and_the_scaling_report(data_dir, tmp_
     assert {"critic_loss", "actor_loss_q", "time_updates_per_s"} <= names or any("critic" in n for n in names)
 
 
+def test_adaptive_rules_are_evaluated_during_training_and_in_the_sweep(data_dir, tmp_path):
+    """``eval.num_steps`` and ``eval.sweep.num_steps`` with adaptive entries (``adaptive:<rule>:<tol>``): the hook logs
+    them by their text form, the sweep writes their rows (at N = 1 only) with the compute per state."""
+    overrides = ["eval.num_steps=[1,adaptive:agree:0.05]", "eval.num_samples=1",
+                 "eval.sweep.num_steps=[1,adaptive:q:0.01:fine]", "eval.sweep.num_samples=[1,2]"]
+    summary = train(compose_cfg(tiny_overrides(data_dir, tmp_path, steps=4) + overrides))
+    ev = summary["eval"]
+    assert 0.0 <= ev["eval/Madaptive:agree:0.05/success_rate"] <= 1.0
+    assert 1.0 <= ev["eval/Madaptive:agree:0.05/steps_per_state_mean"] <= 8.0  # the default ladder: up to 8
+    assert [(r["num_steps"], r["num_samples"]) for r in summary["sweep"]] == [
+        (1, 1), ("adaptive:q:0.01:fine", 1), (1, 2)]
+    rule = summary["sweep"][1]
+    assert 2.0 <= rule["steps_per_state_mean"] <= 8.0 and rule["evaluations_per_state_mean"] >= 3 + 2 * 2
+    logged = {p.parent.name for p in (tmp_path / "logs").rglob("success_rate.csv")}
+    assert "Madaptive:agree:0.05" in logged, logged
+
+
 def _params(directory: Path) -> dict[str, torch.Tensor]:
     return read_checkpoint(directory, ["loss_module"])["loss_module"]
 

@@ -20,6 +20,7 @@ from torchrl.record.loggers import Logger
 from torchrl.trainers.trainers import Trainer, TrainerHookBase
 
 from torchrl_sorl.acting import evaluate_steps
+from torchrl_sorl.modules.adaptive import step_entry
 from torchrl_sorl.validation import validation_losses
 
 __all__ = ["OnlineEpisodeLogger", "SORLEvaluationHook", "SORLValidationHook"]
@@ -59,7 +60,7 @@ class SORLEvaluationHook(TrainerHookBase):
         env: EnvBase,
         *,
         interval: int = 0,
-        num_steps: Sequence[int] = (1, 2, 4, 8),
+        num_steps: Sequence[int | str] = (1, 2, 4, 8),
         num_episodes: int = 50,
         num_samples: int = 1,
         final: bool = True,
@@ -69,7 +70,7 @@ class SORLEvaluationHook(TrainerHookBase):
             raise ValueError(f"interval must be >= 0 (0: only at the end), got {interval}.")
         self.env = env
         self.interval = interval
-        self.num_steps = [int(m) for m in num_steps]
+        self.num_steps = [step_entry(m) for m in num_steps]  # an M, or an adaptive rule (acting at N = 1)
         self.num_episodes = num_episodes
         self.num_samples = num_samples
         self.final = final

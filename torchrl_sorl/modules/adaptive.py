@@ -49,7 +49,7 @@ from torchrl_sorl.modules.ensemble import (
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 
 __all__ = ["ADAPTIVE_FORMS", "NUM_EVALUATIONS_KEY", "NUM_STEPS_USED_KEY", "AdaptiveActor", "AdaptiveSteps",
-           "fixed_cell_compute", "is_adaptive", "network_evaluations", "step_entry"]
+           "fixed_cell_compute", "is_adaptive", "network_evaluations", "step_entry", "step_name"]
 
 RULES = ("agree", "q")
 ACT_WITH = ("coarse", "fine")
@@ -153,6 +153,15 @@ def step_entry(value: Any) -> int | AdaptiveSteps:
     if isinstance(value, str):
         raise ValueError(f"step count {value!r}: allowed: a power of two or {ADAPTIVE_FORMS}.")
     return validate_num_steps(value)
+
+
+def step_name(entry: int | AdaptiveSteps) -> int | str:
+    """How a report or a metric names a step entry: the M itself, or the rule's text form.
+
+    >>> step_name(4), step_name(AdaptiveSteps("agree", 0.05))
+    (4, 'adaptive:agree:0.05')
+    """
+    return entry.name if isinstance(entry, AdaptiveSteps) else entry
 
 
 class AdaptiveActor(TensorDictModuleBase):

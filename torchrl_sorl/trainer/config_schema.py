@@ -33,6 +33,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from torchrl_sorl.acting import as_list
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.data.ogbench import ogbench_env_id
@@ -163,6 +164,9 @@ def _step_entries_problem(value: Any) -> str | None:
 STEP_ENTRIES = Rule(f"a non-empty list, each element {power_of_two().allowed} or {ADAPTIVE_FORMS}",
                     lambda v: isinstance(v, list) and bool(v) and not any(map(_step_entry_problem, v)),
                     explain=_step_entries_problem)
+STEP_ENTRY_OR_ENTRIES = Rule(f"{power_of_two().allowed}, an adaptive rule, or {STEP_ENTRIES.allowed}",
+                             lambda v: _step_entry_problem(v) is None or STEP_ENTRIES.test(v),
+                             explain=lambda v: _step_entries_problem(v) if isinstance(v, list) else _step_entry_problem(v))
 STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
                             lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
 
@@ -272,7 +276,7 @@ class EvalSettings:
     final: bool = setting(True, BOOLEAN, "evaluate after the last update")
     num_episodes: int = setting(50, POSITIVE, "episodes per evaluation")
     num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
-    num_steps: list[int] = setting([1, 2, 4, 8], STEP_COUNT_OR_COUNTS, "Euler steps M, each evaluated")
+    num_steps: list[Any] = setting([1, 2, 4, 8], STEP_ENTRY_OR_ENTRIES, "Euler steps M, each evaluated; an entry may be an adaptive rule adaptive:<rule>:<tol> (torchrl_sorl.modules.adaptive; needs num_samples=1)")
     num_samples: int = setting(1, POSITIVE, "best-of-N")
     video: bool = setting(False, BOOLEAN, "one final episode as a GIF in <output_dir>/videos")
     video_max_steps: int = setting(300, POSITIVE, "the video's episode length limit")
@@ -562,6 +566,10 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
         _raise(problems, "training")
     method = method_named(name)
     problems = [p for p in [method.step_problem("eval.num_steps", cfg["eval"]["num_steps"])] if p]
+    adaptive = [m for m in as_list(cfg["eval"]["num_steps"]) if is_adaptive(m)]
+    if adaptive and cfg["eval"]["num_samples"] != 1 and not problems:
+        problems.append(f"eval.num_steps={cfg['eval']['num_steps']!r}: adaptive entries act at N = 1 only, and "
+                        f"eval.num_samples={cfg['eval']['num_samples']!r}; allowed: eval.num_samples=1")
     problems += method.sweep_problems(cfg["eval"]["sweep"], "eval.sweep.")
     problems += method.update_problems(cfg["compile"])
     problems += [p for p in [_device_problem(cfg["device"])] if p]
@@ -663,7 +671,7 @@ NATIVE = {
         "seed": nullable(TRAIN["seed"]), "batch_size": nullable(TRAIN["optim.batch_size"]),
         "compile": TRAIN["compile.enabled"], "fused": TRAIN["compile.fused"], "precision": TRAIN["compile.precision"],
         "eval_interval": TRAIN["eval.interval"], "eval_num_episodes": TRAIN["eval.num_episodes"],
-        "eval_num_steps": TRAIN["eval.num_steps"], "eval_num_samples": TRAIN["eval.num_samples"],
+        "eval_num_steps": STEP_COUNT_OR_COUNTS, "eval_num_samples": TRAIN["eval.num_samples"],  # M's only here
         "log_interval": TRAIN["logger.log_interval"], "validation_interval": TRAIN["logger.validation_interval"],
         "total_frames": integer(0), "offline_fraction": nullable(number(0, 1)),
         "optim_steps_per_batch": POSITIVE, "save_trainer_interval": POSITIVE,

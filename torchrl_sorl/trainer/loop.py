@@ -35,6 +35,7 @@ from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.evaluation import record_video
 from torchrl_sorl.interrupts import interrupts_kept, stop_requested_by_signal
 from torchrl_sorl.methods import method_name, method_named, method_of
+from torchrl_sorl.modules.adaptive import step_entry
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
@@ -91,7 +92,7 @@ def _make_logger(cfg: Mapping[str, Any], out_dir: Path) -> Logger | None:
 
 
 def _eval_settings(cfg_eval: Mapping[str, Any]) -> dict[str, Any]:
-    return {"num_steps": [int(m) for m in as_list(cfg_eval["num_steps"])], "num_samples": int(cfg_eval["num_samples"]),
+    return {"num_steps": [step_entry(m) for m in as_list(cfg_eval["num_steps"])], "num_samples": int(cfg_eval["num_samples"]),
             "num_episodes": int(cfg_eval["num_episodes"])}
 
 
@@ -173,7 +174,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
 def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
     """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
     render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
-    num_steps = int(as_list(cfg["eval"]["num_steps"])[-1])
+    num_steps = step_entry(as_list(cfg["eval"]["num_steps"])[-1])
     with acting_policy(loss, num_steps, int(cfg["eval"]["num_samples"])) as policy:
         written = record_video(policy, render_env, path, seed=seed, max_steps=int(cfg["eval"]["video_max_steps"]))
     render_env.close()
