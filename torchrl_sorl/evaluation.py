@@ -129,8 +129,9 @@ def evaluate_policy(
     the policy calls divided by the number of states they acted on; ``latency_ms_per_call`` the median wall time of
     one policy call (each on the env's whole batch: ``num_envs`` states; robust to a slow first call). A policy that
     writes ``num_steps_used`` / ``num_evaluations`` per state (:class:`~torchrl_sorl.modules.adaptive.AdaptiveActor`)
-    adds their means over the states it acted on, ``steps_per_state_mean`` / ``evaluations_per_state_mean``. With ``seed`` the env is reseeded and the
-    policy's torch RNG is forked, so the evaluation is reproducible and leaves the caller's torch RNG untouched.
+    adds their means over the states it acted on, ``steps_per_state_mean`` / ``evaluations_per_state_mean``. With
+    ``seed`` the env is reseeded and the policy's torch RNG is forked, so the evaluation is reproducible and leaves
+    the caller's torch RNG untouched.
 
     >>> from torchrl.envs.utils import RandomPolicy
     >>> from torchrl_sorl.envs import make_ogbench_env

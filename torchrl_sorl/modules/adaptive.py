@@ -222,7 +222,8 @@ class AdaptiveActor(TensorDictModuleBase):
         self._state_keys: list[NestedKey] = []
         if self.steps.rule == "q":
             if qvalue_network is None:
-                raise ValueError(f"rule 'q' ({self.steps.name}) scores each level with the critic: pass qvalue_network=.")
+                raise ValueError(f"rule 'q' ({self.steps.name}) scores each level with the critic: "
+                                 "pass qvalue_network=.")
             check_qvalue_keys(qvalue_network, self.action_key, state_action_value_key)
             self._state_keys = [k for k in qvalue_network.in_keys if k not in (self.action_key, num_steps_key)]
         self.qvalue_network, self.qvalue_params = qvalue_network, qvalue_params
@@ -291,5 +292,6 @@ class AdaptiveActor(TensorDictModuleBase):
         critic_calls = (evaluated + 1).to(dtype) if self.steps.rule == "q" else torch.zeros_like(actor_passes)
         tensordict.set(self.action_key, action)
         tensordict.set(self.out_keys[1], used)
-        tensordict.set(self.out_keys[2], network_evaluations(actor_passes, critic_calls, self.num_critics).unsqueeze(-1))
+        evaluations = network_evaluations(actor_passes, critic_calls, self.num_critics)
+        tensordict.set(self.out_keys[2], evaluations.unsqueeze(-1))
         return tensordict
