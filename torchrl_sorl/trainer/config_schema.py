@@ -33,14 +33,17 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from torchrl_sorl.acting import as_list
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
 from torchrl_sorl.data import OGBenchName
 from torchrl_sorl.data.ogbench import ogbench_env_id
-from torchrl_sorl.export import FORMATS
+from torchrl_sorl.export import ADAPTIVE_NOT_EXPORTED, FORMATS
 from torchrl_sorl.methods import METHODS, method_name, method_named
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
+from torchrl_sorl.modules.adaptive import ADAPTIVE_FORMS, is_adaptive, step_entry
 from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.scaling import CALL_LATENCY_KEY, LATENCY_KEY
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
 from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
 from torchrl_sorl.update import SORLUpdater
@@ -61,6 +64,7 @@ class Rule:
     allowed: str
     test: Callable[[Any], bool]
     optional: bool = False
+    explain: Callable[[Any], str | None] | None = None  # what exactly is wrong with a refused value
 
 
 def _is_int(value: Any) -> bool:
@@ -149,6 +153,31 @@ STRING = Rule("a non-empty string", lambda v: isinstance(v, str) and bool(v))
 POSITIVE = integer(1)
 STEP_COUNTS = list_of(power_of_two(), distinct=True)
 VERIFIER = Rule(FORMS, _is_verifier)
+
+
+def _step_entry_problem(value: Any) -> str | None:
+    try:
+        step_entry(value)
+    except (TypeError, ValueError) as error:
+        return str(error)
+    return None
+
+
+def _step_entries_problem(value: Any) -> str | None:
+    if not isinstance(value, list):
+        return None
+    return next((f"entry {entry!r}: {p}" for entry in value for p in [_step_entry_problem(entry)] if p), None)
+
+
+#: ``sweep.num_steps``: fixed M's and adaptive rules (:func:`~torchrl_sorl.modules.adaptive.step_entry`, the one
+#: parser of an entry; a malformed one is named with what is wrong with it).
+STEP_ENTRIES = Rule(f"a non-empty list of distinct values, each element {power_of_two().allowed} or {ADAPTIVE_FORMS}",
+                    lambda v: (isinstance(v, list) and bool(v) and not any(map(_step_entry_problem, v))
+                               and len(set(map(repr, v))) == len(v)),
+                    explain=_step_entries_problem)
+STEP_ENTRY_OR_ENTRIES = Rule(f"{power_of_two().allowed}, an adaptive rule, or {STEP_ENTRIES.allowed}",
+                             lambda v: _step_entry_problem(v) is None or STEP_ENTRIES.test(v),
+                             explain=lambda v: _step_entries_problem(v) if isinstance(v, list) else _step_entry_problem(v))
 STEP_COUNT_OR_COUNTS = Rule(f"{power_of_two().allowed}, or {STEP_COUNTS.allowed}",
                             lambda v: power_of_two().test(v) or STEP_COUNTS.test(v))
 
@@ -244,7 +273,7 @@ class SweepSettings:
     """``eval.sweep`` (and ``conf/evaluate.yaml``'s ``sweep``): the test-time scaling grid."""
 
     enabled: bool = setting(True, BOOLEAN, "run the M x best-of-N sweep after training")
-    num_steps: list[int] = setting([1, 2, 4, 8, 16], STEP_COUNTS, "the Euler step counts M")
+    num_steps: list[Any] = setting([1, 2, 4, 8, 16], STEP_ENTRIES, "the Euler step counts M, and adaptive rules adaptive:<rule>:<tol> (torchrl_sorl.modules.adaptive; evaluated at N = 1 only)")
     num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE, distinct=True), "the best-of-N sample counts N")
     num_episodes: int = setting(50, POSITIVE, "episodes per cell")
     verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction>, consensus:<weight> or improve:<beta> (torchrl_sorl.modules.verifier)")
@@ -258,7 +287,7 @@ class EvalSettings:
     final: bool = setting(True, BOOLEAN, "evaluate after the last update")
     num_episodes: int = setting(50, POSITIVE, "episodes per evaluation")
     num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
-    num_steps: list[int] = setting([1, 2, 4, 8], STEP_COUNT_OR_COUNTS, "Euler steps M, each evaluated")
+    num_steps: list[Any] = setting([1, 2, 4, 8], STEP_ENTRY_OR_ENTRIES, "Euler steps M, each evaluated; an entry may be an adaptive rule adaptive:<rule>:<tol> (torchrl_sorl.modules.adaptive; needs num_samples=1)")
     num_samples: int = setting(1, POSITIVE, "best-of-N")
     video: bool = setting(False, BOOLEAN, "one final episode as a GIF in <output_dir>/videos")
     video_max_steps: int = setting(300, POSITIVE, "the video's episode length limit")
@@ -386,6 +415,9 @@ class ExportSettings:
     output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
     noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")
     threads: int | None = setting(None, nullable(POSITIVE), "format=pt2: threads of its compiled kernels (null: torch's count; 1: fastest at batch 1 on a busy 2-core CPU)")
+    budget_ms: float | None = setting(None, optional(nullable(number(0, low_open=True))), "pick (M, N) from report=: the fixed cell with the highest success whose latency fits (num_steps / num_samples then unused); null: num_steps / num_samples")
+    report: str | None = setting(None, optional(nullable(STRING)), "with budget_ms: a scaling report's CSV (scaling.csv of train.py or evaluate.py) of this checkpoint")
+    budget_latency: str = setting(CALL_LATENCY_KEY, optional(choice(CALL_LATENCY_KEY, LATENCY_KEY)), "the report's latency column the budget reads: per call (median, on the sweep env's batch) or per state")
 
 
 def rules(cls: type, prefix: str = "") -> dict[str, Rule]:
@@ -455,7 +487,8 @@ def _schema_problems(flat: Mapping[str, Any], schema: Mapping[str, Rule]) -> lis
             if not rule.optional:
                 problems.append(f"{key}: missing (allowed: {rule.allowed})")
         elif not rule.test(flat[key]):
-            problems.append(f"{key}={flat[key]!r}: allowed: {rule.allowed}")
+            reason = rule.explain(flat[key]) if rule.explain else None
+            problems.append(f"{key}={flat[key]!r}: allowed: {rule.allowed}" + (f" ({reason})" if reason else ""))
     return problems
 
 
@@ -546,6 +579,10 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
         _raise(problems, "training")
     method = method_named(name)
     problems = [p for p in [method.step_problem("eval.num_steps", cfg["eval"]["num_steps"])] if p]
+    adaptive = [m for m in as_list(cfg["eval"]["num_steps"]) if is_adaptive(m)]
+    if adaptive and cfg["eval"]["num_samples"] != 1 and not problems:
+        problems.append(f"eval.num_steps={cfg['eval']['num_steps']!r}: adaptive entries act at N = 1 only, and "
+                        f"eval.num_samples={cfg['eval']['num_samples']!r}; allowed: eval.num_samples=1")
     problems += method.sweep_problems(cfg["eval"]["sweep"], "eval.sweep.")
     problems += method.update_problems(cfg["compile"])
     problems += [p for p in [_device_problem(cfg["device"])] if p]
@@ -620,8 +657,16 @@ def validate_export_config(cfg: Mapping[str, Any]) -> None:
     torchrl_sorl.trainer.config_schema.ConfigError: invalid export config (...
     """
     problems = _schema_problems(flatten(cfg), EXPORT)
+    if is_adaptive(cfg.get("num_steps")):
+        problems = [f"num_steps={cfg['num_steps']!r}: {ADAPTIVE_NOT_EXPORTED}" if p.startswith("num_steps=") else p
+                    for p in problems]
     if problems:
         _raise(problems, "export")
+    if (cfg.get("budget_ms") is None) != (cfg.get("report") is None):
+        problems.append(f"budget_ms={cfg.get('budget_ms')!r}, report={cfg.get('report')!r}: allowed: both (the "
+                        "budget picks a cell of the report) or neither")
+    elif cfg.get("report") is not None and not Path(cfg["report"]).expanduser().is_file():
+        problems.append(f"report={cfg['report']!r}: allowed: an existing scaling report CSV (scaling.csv)")
     if not Path(cfg["checkpoint"]).expanduser().is_dir():
         problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint (a checkpoint-<step> "
                         "directory) or a run's checkpoints directory")
@@ -660,7 +705,7 @@ NATIVE = {
         "seed": nullable(TRAIN["seed"]), "batch_size": nullable(TRAIN["optim.batch_size"]),
         "compile": TRAIN["compile.enabled"], "fused": TRAIN["compile.fused"], "precision": TRAIN["compile.precision"],
         "eval_interval": TRAIN["eval.interval"], "eval_num_episodes": TRAIN["eval.num_episodes"],
-        "eval_num_steps": TRAIN["eval.num_steps"], "eval_num_samples": TRAIN["eval.num_samples"],
+        "eval_num_steps": STEP_COUNT_OR_COUNTS, "eval_num_samples": TRAIN["eval.num_samples"],  # M's only here
         "log_interval": TRAIN["logger.log_interval"], "validation_interval": TRAIN["logger.validation_interval"],
         "total_frames": integer(0), "offline_fraction": nullable(number(0, 1)),
         "optim_steps_per_batch": POSITIVE, "save_trainer_interval": POSITIVE,
