@@ -410,7 +410,7 @@ class ExportSettings:
     checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>) or a run's checkpoints directory (its newest)")
     num_steps: int = setting(1, power_of_two(), "the Euler steps M the policy is fixed at")
     num_samples: int = setting(1, POSITIVE, "best-of-N (N > 1: the Q ensemble goes inside the file)")
-    verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule inside the file (N > 1; as sweep.verifier)")
+    verifier: str = setting("argmax", optional(VERIFIER), "best-of-N's ranking rule inside the file (N > 1; as sweep.verifier)")
     format: str = setting("pt2", choice(*FORMATS), "pt2: AOTInductor package; program: torch.export program; onnx: ONNX")
     output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
     noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")
