@@ -259,7 +259,7 @@ def make_sorl_loss(
     (checked, every problem at once; unset: their defaults), with a TD(0) value estimator at ``discount``.
 
     With this module's ``model=sorl_actor`` / ``model=sorl_critic`` (the default) the loss is built by the same
-    code as ``examples/sorl/train.py``'s (:data:`torchrl_sorl.methods.SORL`'s ``build_loss``): the actor acts at
+    code as ``examples/sorl/train.py``'s (``torchrl_sorl.methods.SORL.build_loss``): the actor acts at
     ``max_k_backprop`` steps unless its ``num_steps`` is set, in ``action_spec`` (the environment's, which
     :func:`make_sorl_trainer` passes; OGBench's [-1, 1] without one), the networks sized by ``obs_dim`` /
     ``action_dim`` where unset. Other (built, or foreign) networks are used as given.
