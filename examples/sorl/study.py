@@ -22,6 +22,10 @@
     # 1 and 2 of both codes on each candidate that stays; --settings cube-3x128 ... limits it to some settings
     python examples/sorl/study.py sequential --runs runs/sequential --out docs/results/sequential_scaling \
         --seeds 0 1 2 --python /path/to/jaxvenv/bin/python --reference /path/to/SORL --jobs 2
+    # issue 36's adaptive steps per state (docs/results/adaptive/plan.md): 3 settings x seeds 0-2, each trained
+    # without a sweep, then every fixed M and the plan's 17 adaptive entries at N = 1, 50 episodes; tuned on seed 0,
+    # judged on seeds 1 and 2 (--settings default demo: only those)
+    python examples/sorl/study.py adaptive --runs runs/adaptive --out docs/results/adaptive
     # one long run, the M x N grid on its checkpoints (where does sequential scaling turn?)
     python examples/sorl/study.py checkpoints --run runs/long --steps 5000 15000 50000 150000 \
         --out docs/results/long_run
@@ -140,14 +144,16 @@ def _claim(folder: Path) -> bool:
     return True
 
 
-def _run(command: list[str], log: Path, done: Path | None = None) -> None:
-    """Run one job (its output in ``log``), unless ``done`` exists or another study process has claimed it."""
+def _run(command: list[str], log: Path, done: Path | None = None) -> bool:
+    """Run one job (its output in ``log``), unless ``done`` exists or another study process has claimed it; True
+    when it ran (and succeeded)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     if (done is not None and done.is_file()) or not _claim(log.parent):
-        return
+        return False
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with log.open("w") as file:
         subprocess.run(command, cwd=ROOT, env=env, stdout=file, stderr=subprocess.STDOUT, check=True)
+    return True
 
 
 def _read(path: Path, **extra) -> list[dict]:
@@ -780,6 +786,54 @@ def checkpoints(args: argparse.Namespace) -> None:
     print(paths["markdown"].read_text())
 
 
+ADAPTIVE_SETTINGS = {  # docs/results/adaptive/plan.md's three settings (their training overrides)
+    "default": [],
+    "demo": ["+demo=sequential_scaling"],
+    "cube": [*SEQUENTIAL_TASKS["cube"], "network=small", "optim.gradient_steps=40000"],
+}
+ADAPTIVE_ENTRIES = [*(f"adaptive:agree:{t}" for t in ("0.01", "0.02", "0.05", "0.1", "0.2", "0.5")),
+                    *(f"adaptive:agree:{t}:fine" for t in ("0.01", "0.02", "0.05", "0.1", "0.2", "0.5")),
+                    *(f"adaptive:q:{t}" for t in ("0.001", "0.003", "0.01", "0.03", "0.1"))]
+
+
+def adaptive(args: argparse.Namespace) -> None:
+    """Train each setting's seeds (no sweep), evaluate each checkpoint on the fixed M's and the plan's adaptive
+    entries, then write the page: tuned on seed 0, judged on the others (plan.md)."""
+    from sorl_lab.adaptive_study import plot_setting, read_cells, setting_section  # noqa: PLC0415
+
+    from torchrl_sorl.scaling import read_scaling_rows  # noqa: PLC0415
+
+    grid = f"sweep.num_steps=[{','.join(map(str, args.num_steps))},{','.join(ADAPTIVE_ENTRIES)}]"
+    for name in args.settings:
+        for seed in args.seeds:
+            run = args.runs / name / f"seed{seed}"
+            if not args.report_only:
+                if _run([sys.executable, "examples/sorl/train.py", *ADAPTIVE_SETTINGS[name], f"seed={seed}",
+                         f"hydra.run.dir={run}", "eval.sweep.enabled=false", "eval.final=false", "eval.interval=0"],
+                        run.parent / f"seed{seed}.train.log", run / "train.done"):
+                    (run / "train.done").touch()
+                _run([sys.executable, "examples/sorl/evaluate.py", f"checkpoint={run / 'checkpoints'}", f"seed={seed}",
+                      "num_envs=10", f"output_dir={run / 'eval'}", "sweep.num_samples=[1]", "sweep.num_episodes=50",
+                      grid], run.parent / f"seed{seed}.eval.log", run / "eval" / "scaling.csv")
+    lines = ["# Adaptive steps per state: the results", "",
+             "Declared in [the plan](plan.md) before any run (its rules, tolerances, tuning and judging are applied "
+             f"here as written). Command: `python examples/sorl/study.py adaptive --runs {args.runs} --out {args.out}`.",
+             ""]
+    for name in args.settings:
+        found = {s: read_scaling_rows(p) for s in args.seeds
+                 if (p := args.runs / name / f"seed{s}" / "eval" / "scaling.csv").is_file()}
+        if set(found) != set(args.seeds):
+            lines += [f"## {name}", "", f"Not evaluated yet: seeds {sorted(set(args.seeds) - set(found))}.", ""]
+            continue
+        cells, extra = read_cells(found)
+        section, verdicts, tuned = setting_section(name, cells, extra, args.seeds[0], args.seeds[1:], 50)
+        args.out.mkdir(parents=True, exist_ok=True)
+        plot_setting(name, cells, tuned, args.seeds[1:], 50, args.out / f"{name}.png")
+        lines += [*section[:1], "", f"![{name}]({name}.png)", "", *section[2:]]
+    (args.out / "adaptive.md").write_text("\n".join(lines))
+    print(f"wrote {args.out / 'adaptive.md'}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="study", required=True)
@@ -827,7 +881,12 @@ def main(argv: list[str] | None = None) -> None:
     ck.add_argument("--run", type=Path, required=True)
     ck.add_argument("--steps", type=int, nargs="+", required=True)
     ck.add_argument("--out", type=Path, default=Path("docs/results/long_run"))
-    for p in (fid, ba, ck, au, co, ve, sq):
+    ad = sub.add_parser("adaptive", help="issue 36: adaptive steps per state against every fixed M")
+    ad.add_argument("--runs", type=Path, default=Path("runs/adaptive"))
+    ad.add_argument("--out", type=Path, default=Path("docs/results/adaptive"))
+    ad.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="the first tunes, the others judge")
+    ad.add_argument("--settings", nargs="+", choices=sorted(ADAPTIVE_SETTINGS), default=list(ADAPTIVE_SETTINGS))
+    for p in (fid, ba, ck, au, co, ve, sq, ad):
         p.add_argument("--jobs", type=int, default=1)
         p.add_argument("--num-steps", type=int, nargs="+", default=[1, 2, 4, 8, 16], help="Euler steps M")
         p.add_argument("--num-samples", type=int, nargs="+", default=NUM_SAMPLES, help="best-of-N values")
@@ -837,7 +896,7 @@ def main(argv: list[str] | None = None) -> None:
     sq.set_defaults(num_samples=SEQUENTIAL_NUM_SAMPLES)
     args = parser.parse_args(argv)
     studies = {"fidelity": fidelity, "baselines": baselines, "checkpoints": checkpoints, "authors": authors,
-               "collapse": collapse, "verifier": verifier, "sequential": sequential}
+               "collapse": collapse, "verifier": verifier, "sequential": sequential, "adaptive": adaptive}
     studies[args.study](args)
 
 
