@@ -800,7 +800,6 @@ def adaptive(args: argparse.Namespace) -> None:
     """Train each setting's seeds (no sweep), evaluate each checkpoint on the fixed M's and the plan's adaptive
     entries, then write the page: tuned on seed 0, judged on the others (plan.md)."""
     from sorl_lab.adaptive_study import plot_setting, read_cells, setting_section  # noqa: PLC0415
-
     from torchrl_sorl.scaling import read_scaling_rows  # noqa: PLC0415
 
     grid = f"sweep.num_steps=[{','.join(map(str, args.num_steps))},{','.join(ADAPTIVE_ENTRIES)}]"

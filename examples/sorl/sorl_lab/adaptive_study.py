@@ -205,15 +205,16 @@ def plot_setting(name: str, cells: Cells, tuned: Mapping[str, Any], judge_seeds:
     def bars(entries: list) -> tuple[list, list, list]:
         xs = [judged[e][1] for e in entries]
         ys = [judged[e][0] for e in entries]
-        lows_highs = [wilson_interval(y, n) for y in ys]
-        return xs, ys, [[y - lo for y, (lo, _) in zip(ys, lows_highs)], [hi - y for y, (_, hi) in zip(ys, lows_highs)]]
+        intervals = [wilson_interval(y, n) for y in ys]
+        return xs, ys, [[y - lo for y, (lo, _) in zip(ys, intervals, strict=True)],
+                        [hi - y for y, (_, hi) in zip(ys, intervals, strict=True)]]
 
-    fixed = [m for m in sorted(e for e in judged if family(e) is None)]
+    fixed = sorted(e for e in judged if family(e) is None)
     xs, ys, err = bars(fixed)
     ax.errorbar(xs, ys, yerr=err, fmt="-o", color="black", capsize=3, label="fixed M")
-    for m, x, y in zip(fixed, xs, ys):
+    for m, x, y in zip(fixed, xs, ys, strict=True):
         ax.annotate(f"M={m}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
-    for marker, fam in zip("s^v", FAMILIES):
+    for marker, fam in zip("s^v", FAMILIES, strict=True):
         entries = sorted((e for e in judged if family(e) == fam), key=_order)
         if entries:
             xs, ys, err = bars(entries)
