@@ -1,9 +1,14 @@
 """Train SORL with TorchRL's trainer and configs (``loss=sorl trainer=sorl``); ``resume=<checkpoints dir>`` continues.
 
+    python examples/torchrl_native/train_sorl.py                     # the embedded default, as examples/sorl/train.py
+    python examples/torchrl_native/train_sorl.py task=cube-single-play-singletask-task2 trainer.seed=3
     python examples/torchrl_native/train_sorl.py trainer.gradient_steps=20000 trainer.total_frames=10000
     python examples/torchrl_native/train_sorl.py --config-name fql     # FQL: TorchRL's loss=fql trainer=fql
                                                  # (TorchRL's names: loss.gamma, trainer.offline_steps)
 
+``task=<OGBench task>`` (default: the embedded default) gives the run that task's settings from the one config tree
+``conf/`` (``torchrl_sorl.trainer.native_config.native_command_line``: the same network, loss coefficients, discount,
+lr, budget and evaluation as ``examples/sorl/train.py task=<task>``), before the command line's own overrides.
 Every SORL setting is checked before any data is read (``validate_native_config``); a bad one prints all
 problems by key and exits with status 2, as does a ``run_dir`` that another trainer holds or whose checkpoints
 belong to another run (``resume=`` continues them, ``overwrite=true`` deletes them first). On resume, a changed
@@ -19,8 +24,8 @@ from hydra.types import RunMode
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
-from torchrl_sorl.trainer.config_schema import validate_native_config
 from torchrl_sorl.trainer.loop import USER_ERRORS
+from torchrl_sorl.trainer.native_config import native_command_line, validate_native_config
 from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
 from torchrl_sorl.trainer.run_dir import own_output_dir
 
@@ -45,4 +50,9 @@ def main(cfg) -> None:
 
 
 if __name__ == "__main__":
+    try:  # task=<OGBench task> -> that task's settings from conf/, before the command line's own overrides
+        sys.argv[1:] = native_command_line(sys.argv[1:])
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     main()

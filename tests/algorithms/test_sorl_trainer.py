@@ -147,8 +147,12 @@ def _tiny(data_dir: Path, run_dir: Path, gradient_steps: int) -> list[str]:
 
 
 def _compose(overrides: list[str], config_name: str = "config"):
+    """The native config as its script composes it: the task's settings from conf/ first (native_command_line)."""
+    from torchrl_sorl.trainer.native_config import native_command_line
+
+    line = overrides if config_name == "fql" else native_command_line(overrides)
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name=config_name, overrides=overrides)
+        return compose(config_name=config_name, overrides=line)
 
 
 def test_sorl_configs_compose_with_torchrl_groups(tmp_path):
@@ -211,7 +215,8 @@ BAD_NATIVE = [
 @pytest.mark.parametrize(("overrides", "match"), BAD_NATIVE, ids=[" ".join(o) for o, _ in BAD_NATIVE])
 def test_native_config_is_checked_with_the_declared_rules(overrides, match, tmp_path):
     """The TorchRL-native config against the settings' one declaration, each key by its own name."""
-    from torchrl_sorl.trainer.config_schema import ConfigError, validate_native_config
+    from torchrl_sorl.trainer.config_schema import ConfigError
+    from torchrl_sorl.trainer.native_config import validate_native_config
 
     cfg = _compose([*_tiny(tmp_path / "data", tmp_path / "run", 3), *overrides])
     with pytest.raises(ConfigError, match=match):

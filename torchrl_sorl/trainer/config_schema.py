@@ -18,20 +18,21 @@ what is checked where.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib.util
 import inspect
 import math
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import torch
+from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf import MISSING, OmegaConf
 
 from torchrl_sorl.acting import as_list
 from torchrl_sorl.baselines import FQLUpdater, make_fql_loss
@@ -45,12 +46,12 @@ from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import CALL_LATENCY_KEY, LATENCY_KEY
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
-from torchrl_sorl.trainer.task_override import RENAMED, register_task_options
+from torchrl_sorl.trainer.task_override import RENAMED, expand_task_overrides, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
 __all__ = ["CONF_DIR", "ConfigError", "FQLLossSettings", "SORLLossSettings", "SweepSettings", "TrainSettings", "UpdateSettings",
            "check_settings", "default_of", "flatten", "register_configs", "setting", "validate_evaluate_config",
-           "validate_export_config", "validate_native_config", "validate_train_config", "writable_dir_problem"]
+           "validate_export_config", "validate_train_config", "compose_train_config", "writable_dir_problem"]
 
 
 class ConfigError(ValueError):
@@ -686,119 +687,6 @@ def validate_export_config(cfg: Mapping[str, Any]) -> None:
     _raise(problems, "export")
 
 
-ANY = Rule("anything", lambda v: True, optional=True)
-_NATIVE = "torchrl_sorl.trainer.torchrl_configs."
-_ADAM = {"lr": TRAIN["optim.lr"]}
-
-#: The TorchRL-native groups' keys that a setting above declares, by the ``_target_`` of their group: the same
-#: :class:`Rule` objects as ``examples/sorl/train.py``'s keys (``nullable`` where the native key may be null).
-NATIVE = {
-    _NATIVE + "make_sorl_loss": {
-        **rules(SORLLossSettings),
-        "actor_network.hidden_sizes": TRAIN["network.actor_hidden"],
-        "actor_network.layer_norm": TRAIN["network.actor_layer_norm"],
-        "qvalue_network.hidden_sizes": TRAIN["network.critic_hidden"],
-        "qvalue_network.layer_norm": TRAIN["network.critic_layer_norm"],
-    },
-    _NATIVE + "make_sorl_trainer": {
-        **rules(UpdateSettings),
-        "seed": nullable(TRAIN["seed"]), "batch_size": nullable(TRAIN["optim.batch_size"]),
-        "compile": TRAIN["compile.enabled"], "fused": TRAIN["compile.fused"], "precision": TRAIN["compile.precision"],
-        "eval_interval": TRAIN["eval.interval"], "eval_num_episodes": TRAIN["eval.num_episodes"],
-        "eval_num_steps": STEP_COUNT_OR_COUNTS, "eval_num_samples": TRAIN["eval.num_samples"],  # M's only here
-        "log_interval": TRAIN["logger.log_interval"], "validation_interval": TRAIN["logger.validation_interval"],
-        "total_frames": integer(0), "offline_fraction": nullable(number(0, 1)),
-        "optim_steps_per_batch": POSITIVE, "save_trainer_interval": POSITIVE,
-        "max_norm_growth": nullable(number(1, low_open=True)), "eval_final": BOOLEAN,
-        "stop_on_nonfinite": BOOLEAN, "progress_bar": BOOLEAN,
-    },
-    _NATIVE + "make_ogbench_dataset": {
-        **rules(TaskSettings), "storage": TRAIN["replay_buffer.storage"], "batch_size": TRAIN["optim.batch_size"],
-    },
-    _NATIVE + "make_ogbench_training_env": {"num_envs": TRAIN["eval.num_envs"]},
-    "torch.optim.Adam": _ADAM,
-    "torch.optim.AdamW": _ADAM,
-}
-
-
-def _declared_keys(node: Any) -> set[str] | None:
-    """The fields of a structured config node's dataclass (``None`` for a plain mapping: any key)."""
-    kind = OmegaConf.get_type(node) if OmegaConf.is_dict(node) else None
-    return {f.name for f in fields(kind)} if kind is not None and hasattr(kind, "__dataclass_fields__") else None
-
-
-def _native_group_problems(prefix: str, node: DictConfig, values: Mapping[str, Any],
-                           schema: Mapping[str, Rule]) -> list[str]:
-    """One native group's keys (and those of the sub-groups ``schema`` reaches into) against ``schema``; a key
-    its config dataclass does not declare is unknown. Hydra's ``_target_``, ``_partial_``, ... are not settings."""
-    flat: dict[str, Any] = {}
-    declared = _declared_keys(node)
-    allowed = set(values if declared is None else declared)
-    for key, value in values.items():
-        if isinstance(value, Mapping) and any(k.startswith(f"{key}.") for k in schema):
-            inner = _declared_keys(node[key])
-            flat.update({f"{key}.{k}": v for k, v in value.items()})
-            allowed |= {f"{key}.{k}" for k in (value if inner is None else inner)}
-        else:
-            flat[key] = value
-    checked = {**{prefix + k: ANY for k in allowed if not k.rpartition(".")[2].startswith("_")},
-               **{prefix + k: rule for k, rule in schema.items() if k in flat}}
-    settings = {prefix + k: v for k, v in flat.items() if not k.rpartition(".")[2].startswith("_")}
-    return _schema_problems(settings, checked)
-
-
-def validate_native_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` listing every problem of a composed TorchRL-native config
-    (``examples/torchrl_native/train_sorl.py``), before anything is instantiated or any data read.
-
-    Each group whose ``_target_`` is one of this project's (``NATIVE``: ``loss=sorl``, ``trainer=sorl``,
-    ``replay_buffer=ogbench``, ``env=ogbench``, and TorchRL's Adam's ``lr``) has its keys checked with the rules
-    declared above for ``examples/sorl/train.py``'s names of the same settings (``loss.discount``,
-    ``trainer.tau``, ``dataset.batch_size``, ...); a key that the group's config dataclass does not declare
-    (``+trainer.learning_rate=1``) is named as unknown; the training dataset's task and file are checked as
-    ``task.*`` is for ``examples/sorl/train.py``; ``device`` keys parse and exist. TorchRL's own groups
-    (``loss=fql``, ``trainer=fql``, ``logger``, ...) are TorchRL's to check.
-
-    >>> validate_native_config(OmegaConf.create({"trainer": {"_target_": _NATIVE + "make_sorl_trainer", "tau": 2}}))
-    Traceback (most recent call last):
-    ...
-    torchrl_sorl.trainer.config_schema.ConfigError: invalid TorchRL-native training config (1 problem(s)):
-      trainer.tau=2: allowed: a number in (0, 1]
-    """
-    problems: list[str] = []
-    for name in cfg:
-        node = cfg._get_node(name)  # unresolved: a group's interpolations are resolved below, one group at a time
-        target = node.get("_target_") if OmegaConf.is_dict(node) else None
-        schema = NATIVE.get(target)
-        if schema is None:
-            continue
-        try:
-            values = OmegaConf.to_container(node, resolve=True)
-        except OmegaConfBaseException as err:
-            problems.append(f"{name}: {err}")
-            continue
-        found = _native_group_problems(f"{name}.", node, values, schema)
-        device = values.get("device")
-        if device is not None and not found:
-            found += [f"{name}.{p}" for p in [_device_problem(str(device))] if p]
-        if not found and target == _NATIVE + "make_ogbench_dataset" and values.get("split") == "train":
-            found += _task_problems(values, f"{name}.")
-        if not found and target == _NATIVE + "make_sorl_trainer":
-            found += _learning_rate_problems(name, values)
-        problems += found
-    _raise(problems, "TorchRL-native training")
-
-
-def _learning_rate_problems(name: str, trainer: Mapping[str, Any]) -> list[str]:
-    """With an ``optimizer`` group the learning rate is the optimizer's; a ``trainer.lr`` that says otherwise would
-    be silently ignored, so two different values are refused (the native config derives one from the other)."""
-    optimizer = trainer.get("optimizer")
-    if not isinstance(optimizer, Mapping) or "lr" not in optimizer or float(optimizer["lr"]) == float(trainer["lr"]):
-        return []
-    return [f"{name}.lr={trainer['lr']!r} and optimizer.lr={optimizer['lr']!r}: two learning rates; with an "
-            f"optimizer group the update uses optimizer.lr (set {name}.lr only with optimizer=null)"]
-
-
 #: The trainer's config tree, package data of ``torchrl_sorl`` (``torchrl_sorl/conf/``; the checkout's top-level
 #: ``conf`` is a symlink to it), so that an installed wheel composes it too: the example scripts' ``config_path``,
 #: the tests and :func:`register_configs` (its environments give ``task=`` options) all read this one path.
@@ -828,3 +716,43 @@ def register_configs(conf_dir: Path = CONF_DIR) -> None:
 
 
 register_configs()
+
+
+@contextlib.contextmanager
+def _store_groups_hidden(names: set[str]) -> Iterator[None]:
+    """Hide Hydra ConfigStore groups named like plain config keys or like ``conf/``'s own groups while composing.
+
+    Once ``torchrl_sorl.trainer.torchrl_configs`` is imported, TorchRL's groups (``checkpoint``, ``env``, ``loss``,
+    ...) are in this process's ConfigStore: ``checkpoint=<path>`` (``conf/evaluate.yaml``'s key) would be read as
+    a group choice, and ``conf/loss/sorl.yaml`` would be merged with the stored ``loss/sorl`` dataclass as its
+    schema. The scripts over ``conf/`` never import those configs.
+    """
+    repo = ConfigStore.instance().repo
+    hidden = {name: repo.pop(name) for name in names if name in repo}
+    try:
+        yield
+    finally:
+        repo.update(hidden)
+
+
+@contextlib.contextmanager
+def conf_initialized(overrides: Sequence[str] = ()) -> Iterator[None]:
+    """Hydra initialised on ``conf/`` (:data:`CONF_DIR`), with the ConfigStore groups that would clash hidden, for
+    ``hydra.compose`` in a process that may also hold TorchRL's config groups."""
+    plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
+    groups = {path.name for path in CONF_DIR.iterdir() if path.is_dir() and path.name != "hydra"}  # Hydra's own
+    with _store_groups_hidden(plain_keys | groups), initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        yield
+
+
+def compose_train_config(overrides: Sequence[str] = (), config_name: str = "config") -> dict[str, Any]:
+    """``conf/`` composed with ``overrides`` (``task=<OGBench task>`` expanded as ``examples/sorl/train.py`` does),
+    resolved, as plain containers: what the script passes to its run (``output_dir``, which defaults to Hydra's run
+    directory, must be given).
+
+    >>> compose_train_config(["task=cube-single-play-singletask-task2", "output_dir=out"])["task"]["name"]
+    'cube-single-play-singletask-task2-v0'
+    """
+    overrides = expand_task_overrides(list(overrides))
+    with conf_initialized(overrides):
+        return OmegaConf.to_container(compose(config_name=config_name, overrides=overrides), resolve=True)

@@ -26,31 +26,42 @@ from torchrl_sorl.methods import method_name, method_named, method_of
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
 from torchrl_sorl.trainer.config_schema import ConfigError, SweepSettings, validate_evaluate_config
 from torchrl_sorl.trainer.loop import scaling_sweep
+from torchrl_sorl.trainer.native_config import MOUNTS, main_view
 
 __all__ = ["evaluate_checkpoint", "load_trained_loss", "rebuild_loss", "task_of"]
 
 log = logging.getLogger(__name__)
 
 
+def _native(train_cfg: Mapping[str, Any]) -> bool:
+    """A checkpoint of ``examples/torchrl_native/train_sorl.py`` (TorchRL's config tree), not of ``conf/``'s."""
+    return "trainer" in train_cfg
+
+
 def task_of(train_cfg: Mapping[str, Any]) -> str:
     """The task a checkpoint's config trained on: ``task.name`` (examples/sorl/train.py) or ``env.name``
     (examples/torchrl_native/train_sorl.py, TorchRL's config tree)."""
-    if "trainer" in train_cfg:
+    if _native(train_cfg):
         return str(OmegaConf.create(train_cfg).env.name)
     return train_cfg["task"]["name"]
 
 
 def rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
-    """The loss module (untrained) that the checkpoint's own config describes, sized by ``env``."""
+    """The loss module (untrained) that the checkpoint's own config describes, sized by ``env``: its method's
+    ``build_loss`` over ``conf/``'s settings, a native SORL checkpoint's read in ``conf/``'s names
+    (:func:`~torchrl_sorl.trainer.native_config.main_view`). A native checkpoint of TorchRL's own ``loss=fql`` is
+    rebuilt by TorchRL's config (its networks' ``model=fql_*`` groups)."""
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
-    if "trainer" not in train_cfg:
-        method = method_named(method_name(train_cfg["loss"]))
-        return method.build_loss(obs_dim, env.action_spec_unbatched, train_cfg["network"], train_cfg["loss"])
+    native_sorl = _native(train_cfg) and train_cfg["loss"].get("_target_") in MOUNTS["loss"]
+    if not _native(train_cfg) or native_sorl:
+        main = main_view(train_cfg) if native_sorl else train_cfg
+        method = method_named(method_name(main["loss"]))
+        return method.build_loss(obs_dim, env.action_spec_unbatched, main["network"], main["loss"])
     # imported here, not at the top: it fills TorchRL's ConfigStore groups (one is named "checkpoint"), which
     # examples/sorl/evaluate.py's own config must not see; it registers the ${ogbench_dim:...} resolver
     import torchrl_sorl.trainer.torchrl_configs  # noqa: F401, PLC0415
 
-    loss = hydra.utils.instantiate(OmegaConf.create(train_cfg).loss)  # a partial (loss=sorl) or TorchRL's FQLLoss
+    loss = hydra.utils.instantiate(OmegaConf.create(train_cfg).loss)  # TorchRL's FQLLoss
     return loss if isinstance(loss, LossModule) else loss(obs_dim=obs_dim, action_dim=env.action_spec_unbatched.shape[-1])
 
 

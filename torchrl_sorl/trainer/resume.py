@@ -24,6 +24,7 @@ from torchrl.trainers import Trainer
 from torchrl_sorl.algorithms import SORLTrainer
 from torchrl_sorl.checkpoint import CheckpointError, saved_steps, verify_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
+from torchrl_sorl.trainer.native_config import NATIVE_KEYS
 from torchrl_sorl.trainer.task_override import RENAMED
 
 __all__ = ["FIXED", "NATIVE_FIXED", "ResumeError", "config_changes", "instantiate_sorl_trainer", "resume_run"]
@@ -33,10 +34,10 @@ log = logging.getLogger(__name__)
 #: Settings (a key, or a group ending in ".") that cannot change on resume.
 FIXED = ("seed", "task.name", "network.", "loss.name", "loss.num_qvalue_nets", "loss.denoise_timesteps",
          "optim.optimizer_mode")
-#: :data:`FIXED` under the names of ``examples/torchrl_native``'s config (its networks are the loss's
-#: ``actor_network`` / ``qvalue_network``, its loss is named by ``_target_``).
-NATIVE_FIXED = ("trainer.seed", "task", "loss.actor_network.", "loss.qvalue_network.", "loss._target_",
-                "loss.num_qvalue_nets", "loss.denoise_timesteps", "trainer.optimizer_mode")
+#: :data:`FIXED` under the native door's names (:data:`~torchrl_sorl.trainer.native_config.NATIVE_KEYS`), and its
+#: loss's kind, which it names by ``_target_``.
+NATIVE_FIXED = (*(native for native, key in NATIVE_KEYS.items()
+                  if any(key == f or (f.endswith(".") and key.startswith(f)) for f in FIXED)), "loss._target_")
 #: Where and how a run was started, not what it is.
 IGNORED = ("resume", "overwrite", "output_dir")
 #: Stands for a key that one of the two configs does not have.

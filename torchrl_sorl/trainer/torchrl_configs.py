@@ -40,7 +40,11 @@ from torchrl_sorl.algorithms.hooks import (
     SORLEvaluationHook,
     SORLValidationHook,
 )
-from torchrl_sorl.algorithms.sorl_trainer import SORLTrainer, online_replay_buffer
+from torchrl_sorl.algorithms.sorl_trainer import (
+    SORLTrainer,
+    apply_adam_settings,
+    online_replay_buffer,
+)
 from torchrl_sorl.baselines import make_fql_actor, make_fql_critic, make_fql_flow
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.methods import SORL
@@ -366,8 +370,10 @@ def make_sorl_trainer(
 
     >>> # trainer = make_sorl_trainer(loss_module=cfg_loss_partial, replay_buffer=dataset, gradient_steps=1000)
     """
-    update = {f.name: kwargs.get(f.name, f.default) for f in fields(UpdateSettings) if f.name != "gradient_steps"}
+    update = {f.name: kwargs.pop(f.name, f.default) for f in fields(UpdateSettings) if f.name != "gradient_steps"}
     check_settings(UpdateSettings, {**update, "gradient_steps": gradient_steps}, "trainer.")
+    fast = {"enabled": kwargs.pop("compile", SORLTrainerConfig.compile), "fused": kwargs.pop("fused", SORLTrainerConfig.fused),
+            "precision": kwargs.pop("precision", SORLTrainerConfig.precision)}
     if seed is not None:
         torch.manual_seed(seed)
     if not isinstance(loss_module, LossModule):
@@ -381,8 +387,11 @@ def make_sorl_trainer(
         replay_buffer = online_replay_buffer(
             replay_buffer, online_frames=total_frames, offline_fraction=offline_fraction, batch_size=batch_size
         )
+    updater = SORL.make_updater(loss_module, update, fast)  # examples/sorl/train.py's updater, from the same settings
+    apply_adam_settings(updater, kwargs.pop("optimizer", None))
     trainer = SORLTrainer(
         loss_module=loss_module, replay_buffer=replay_buffer, offline_steps=gradient_steps, total_frames=total_frames,
+        updater=updater,
         seed=seed, batch_size=batch_size, collector=_collector_factory(collector, loss_module.actor_network, total_frames),
         **kwargs,
     )

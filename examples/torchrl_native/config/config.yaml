@@ -1,10 +1,11 @@
 # SORL through TorchRL's own trainer and config groups (examples/torchrl_native/train_sorl.py).
 # The groups marked "torchrl" are TorchRL's; loss=sorl, trainer=sorl, model=sorl_*, replay_buffer=ogbench and
-# env=ogbench are registered by `import torchrl_sorl.trainer.torchrl_configs`. The values below are the embedded
-# default of examples/sorl/train.py (pointmaze-medium task 3, 300 generated episodes, 3 x 128 networks,
-# lr 1e-3, tau 0.02, 15k updates); online fine-tuning is off (trainer.total_frames=0). SORL's settings have the
-# names of examples/sorl/train.py (loss.discount, trainer.optimizer_mode, trainer.gradient_steps, ...), declared
-# once in torchrl_sorl/trainer/config_schema.py; TorchRL's own groups (optimizer, logger, ...) keep TorchRL's.
+# env=ogbench are registered by `import torchrl_sorl.trainer.torchrl_configs`. The task's settings (network, loss,
+# lr, tau, budget, evaluation, dataset) are not written here: train_sorl.py puts those of task=<OGBench task>
+# (default: examples/sorl/train.py's embedded default) from the one config tree torchrl_sorl/conf/ before the
+# command line (torchrl_sorl.trainer.native_config: each native key below is a name of one conf/ setting).
+# Composed without them (a script of your own), the groups give the reference's defaults (4 x 512, lr 1e-4, ...).
+# Online fine-tuning is off (trainer.total_frames=0). TorchRL's own groups (optimizer, logger, ...) keep TorchRL's names.
 defaults:
   - loss@loss: sorl
   - model@loss.actor_network: sorl_actor
@@ -20,22 +21,16 @@ defaults:
   - checkpoint_rotation@checkpoint_rotation: base     # torchrl.checkpoint
   - _self_
 
-task: pointmaze-medium-navigate-singletask-task3-v0
+task_name: pointmaze-medium-navigate-singletask-task3-v0   # the OGBench task (task=<task> on the command line sets it, with its settings)
 resume: null        # a checkpoint or the checkpoints directory of an earlier run: continue it exactly
 overwrite: false     # true: delete the checkpoints an earlier run left in run_dir and start over
-run_dir: outputs/torchrl_native/${task}/seed${trainer.seed}
+run_dir: outputs/torchrl_native/${task_name}/seed${trainer.seed}
 
-dataset:
-  name: ${task}
-  dataset_dir: ${oc.env:TORCHRL_SORL_DATA_DIR,data_cache/generated}
-  generate:                   # made once with OGBench's oracle, shared with examples/sorl/train.py (task.generate)
-    enabled: true
-    num_episodes: 300
-    num_workers: 2
-  batch_size: 256
+dataset:                      # task.* of conf/ (generated once with OGBench's oracle, shared with examples/sorl/train.py)
+  name: ${task_name}
 
 validation_dataset:           # the same file settings as dataset (they locate a generated file), its -val split
-  name: ${task}
+  name: ${task_name}
   split: val                  # generated (a tenth as many episodes) with the training file; null if absent
   dataset_dir: ${dataset.dataset_dir}
   generate:                   # what locates the generated file (a structured group takes no whole-node interpolation)
@@ -47,16 +42,9 @@ validation_dataset:           # the same file settings as dataset (they locate a
   batch_size: ${dataset.batch_size}
 
 env:
-  name: ${task}
-
-loss:                         # SORLLossSettings: the same names and defaults as examples/sorl/train.py's loss
-  actor_network:
-    hidden_sizes: [128, 128, 128]
-  qvalue_network:
-    hidden_sizes: [128, 128, 128]
+  name: ${task_name}
 
 optimizer:
-  lr: 1.0e-3
   eps: 1.0e-8                 # the reference's Adam (TorchRL's AdamConfig defaults to 1e-4)
 
 logger:
@@ -70,29 +58,19 @@ collector:
 
 checkpoint_rotation:
   directory: ${run_dir}/checkpoints
-  keep_last: 3
 
 trainer:
   loss_module: ${loss}
   replay_buffer: ${dataset}
   optimizer: ${optimizer}
   lr: ${optimizer.lr}         # one learning rate: the optimizer's (a different trainer.lr is refused)
-  optimizer_mode: separate    # or reference: the authors' joint Adam (with loss.detach_next_action=false)
-  tau: 0.02
-  gradient_steps: 15000       # offline updates (optim.gradient_steps of examples/sorl/train.py)
   total_frames: 0             # > 0: online fine-tuning for that many env steps after the offline phase
   collector: ${collector}
   eval_env: ${env}
-  eval_interval: 5000
-  eval_num_episodes: 10
   validation_dataset: ${validation_dataset}
-  validation_interval: 5000   # the reference: 25k (validation_log_interval)
   logger: ${logger}
-  log_interval: 500
   checkpoint: ${checkpoint}
   checkpoint_rotation: ${checkpoint_rotation}
-  save_trainer_interval: 5000
-  seed: 0
   progress_bar: true
 
 hydra:

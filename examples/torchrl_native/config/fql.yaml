@@ -21,16 +21,16 @@ defaults:
   - checkpoint_rotation@checkpoint_rotation: base     # torchrl.checkpoint
   - _self_
 
-task: pointmaze-medium-navigate-singletask-task3-v0
+task_name: pointmaze-medium-navigate-singletask-task3-v0
 resume: null        # a checkpoint or the checkpoints directory of an earlier run: continue it exactly
 overwrite: false     # true: delete the checkpoints an earlier run left in run_dir and start over
-run_dir: outputs/torchrl_native/fql/${task}/seed${trainer.seed}
-obs_dim: ${ogbench_dim:${task},observation}
-action_dim: ${ogbench_dim:${task},action}
+run_dir: outputs/torchrl_native/fql/${task_name}/seed${trainer.seed}
+obs_dim: ${ogbench_dim:${task_name},observation}
+action_dim: ${ogbench_dim:${task_name},action}
 hidden_sizes: [128, 128, 128]
 
 dataset:
-  name: ${task}
+  name: ${task_name}
   dataset_dir: ${oc.env:TORCHRL_SORL_DATA_DIR,data_cache/generated}
   generate:                   # made once with OGBench's oracle, shared with examples/sorl/train.py (task.generate)
     enabled: true
@@ -39,7 +39,7 @@ dataset:
   batch_size: 256
 
 env:
-  name: ${task}
+  name: ${task_name}
 
 loss:
   alpha: 10.0                 # the FQL authors' value for mazes
