@@ -32,6 +32,7 @@ from typing import Any
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.core.global_hydra import GlobalHydra
 from omegaconf import MISSING, OmegaConf
 
 from torchrl_sorl.acting import as_list
@@ -741,8 +742,16 @@ def conf_initialized(overrides: Sequence[str] = ()) -> Iterator[None]:
     ``hydra.compose`` in a process that may also hold TorchRL's config groups."""
     plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
     groups = {path.name for path in CONF_DIR.iterdir() if path.is_dir() and path.name != "hydra"}  # Hydra's own
-    with _store_groups_hidden(plain_keys | groups), initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        yield
+    outer = GlobalHydra.instance()
+    held = outer.hydra if outer.is_initialized() else None  # inside another Hydra context (the native door's)
+    outer.clear()
+    try:
+        with _store_groups_hidden(plain_keys | groups), initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            yield
+    finally:
+        if held is not None:
+            GlobalHydra.instance().clear()
+            GlobalHydra.instance().initialize(held)
 
 
 def compose_train_config(overrides: Sequence[str] = (), config_name: str = "config") -> dict[str, Any]:
