@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,13 +20,13 @@ from torchrl._utils import (
     seed_generator,  # EnvBase.set_seed's chain (TorchRL exports it nowhere public)
 )
 from torchrl.data import Categorical, Composite
-from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, ParallelEnv, TransformedEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.record import PixelRenderTransform
 
 from torchrl_sorl.data.ogbench import ogbench_env_id
 
-__all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "episode_limit", "make_ogbench_env"]
+__all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "episode_limit", "make_minari_env", "make_ogbench_env"]
 
 # OGBench's manipulation envs build a new float32 ``Box`` from float64 bounds on every ``action_space`` access
 # (inside ``reset`` too, never inside ``step``); gymnasium warns about the cast each time. The warning is
@@ -217,6 +218,45 @@ def make_ogbench_env(
         env = ParallelEnv(num_envs, functools.partial(_make_single_env, env_id, device, False), device=device)
     else:
         env = OGBenchVectorEnv(env_id, num_envs, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _recovered_env(dataset: Any, device: torch.device | str | None) -> EnvBase:
+    import gymnasium  # noqa: PLC0415
+
+    gym_env = dataset.recover_environment(eval_env=True)
+    if not isinstance(gym_env.observation_space, gymnasium.spaces.Box):
+        raise ValueError(f"{dataset.spec.dataset_id}: its environment's observations are "
+                         f"{type(gym_env.observation_space).__name__}; the shortcut policy takes a Box (a flat vector)")
+    env = GymWrapper(gym_env, device=device)
+    env.set_info_dict_reader(OGBenchSuccessReader())  # info["success"] where the env has it, else False
+    return TransformedEnv(env, DoubleToFloat())
+
+
+def make_minari_env(
+    dataset: str | Any, *, num_envs: int = 1, seed: int | None = None, device: torch.device | str | None = None,
+    download: bool = False,
+) -> EnvBase:
+    """The environment a Minari dataset recovers (its recorded ``eval_env``, else its ``env``) as a TorchRL env:
+    float32 ``"observation"``, ``"success"`` from ``info["success"]`` (False where the env reports none, so such
+    tasks are judged by their returns), ``num_envs`` copies in a :class:`~torchrl.envs.SerialEnv`.
+
+    ``dataset`` is a local Minari dataset directory, a dataset id (``MINARI_DATASETS_PATH``; ``download=True``
+    fetches it) or an open ``MinariDataset``.
+
+    >>> env = make_minari_env("/path/to/minari/dataset")  # doctest: +SKIP
+    """
+    from torchrl_sorl.data.minari import open_minari  # noqa: PLC0415  (minari is imported only where used)
+
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    data = open_minari(dataset, download=download) if isinstance(dataset, (str, Path)) else dataset
+    if num_envs == 1:
+        env = _recovered_env(data, device)
+    else:
+        env = SerialEnv(num_envs, functools.partial(_recovered_env, data, device), device=device)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -14,6 +14,7 @@ defaults:
   - loss: sorl       # SORL; loss=fql trains FQL instead (conf/loss/fql.yaml); before ogbench, so that an
                      # environment's settings (discount, q_agg, ...) override the loss's defaults
   - ogbench: default
+  - dataset: ogbench   # dataset=minari task.name=<Minari dataset id or directory>: a Minari dataset instead
   - optional loss_env@_global_: ${loss}/${ogbench}   # an environment's settings for one loss (conf/loss_env/)
   - task: null       # task=<OGBench task name>: the same as ogbench=<environment> task_id=<N> (hydra.compose too)
 

@@ -1,4 +1,4 @@
-"""Find or make a task's dataset from its config (the loss is its method's, :mod:`torchrl_sorl.methods`)."""
+"""Find or make a task's dataset, and its environment, from its config (the loss is its method's, :mod:`torchrl_sorl.methods`)."""
 
 from __future__ import annotations
 
@@ -11,16 +11,42 @@ from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
-from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_ogbench
+from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_minari, load_ogbench
 from torchrl_sorl.data.ogbench import dataset_file
 from torchrl_sorl.data.validation import check_widths
+from torchrl_sorl.envs import make_minari_env, make_ogbench_env
 
-__all__ = ["check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset"]
+__all__ = ["check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset", "make_task_env",
+           "task_source"]
 
 log = logging.getLogger(__name__)
 
 # OGBench datasets whose generators ship inside the ``ogbench`` package (ant/humanoid need downloaded experts)
 GENERATABLE_PREFIXES = ("cube-", "scene-", "puzzle-", "pointmaze-")
+
+
+def task_source(task: Mapping[str, Any]) -> str:
+    """Where a task's data comes from: ``"ogbench"`` (an OGBench single task, its file official or generated) or
+    ``"minari"`` (a Minari dataset, evaluated in the environment it recovers): ``task.source``.
+
+    >>> task_source({"name": "cube-single-play-singletask-task2-v0"})
+    'ogbench'
+    """
+    return task.get("source") or "ogbench"
+
+
+def make_task_env(task: Mapping[str, Any], *, num_envs: int = 1, seed: int | None = None,
+                  render: bool = False) -> EnvBase:
+    """The environment a task is evaluated in: its OGBench simulator, or the one its Minari dataset recovers.
+
+    >>> make_task_env({"name": "pointmaze-medium-navigate-singletask-task1-v0"}).batch_size
+    torch.Size([])
+    """
+    if task_source(task) == "minari":
+        if render:
+            raise ValueError("videos are recorded in OGBench's simulators only (task.source=minari)")
+        return make_minari_env(task["name"], num_envs=num_envs, seed=seed, download=bool(task.get("download", False)))
+    return make_ogbench_env(task["name"], num_envs=num_envs, seed=seed, render=render)
 
 
 def dataset_path(task: Mapping[str, Any]) -> Path:
@@ -49,6 +75,9 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
     ``task.generate`` (``num_episodes``, ``max_episode_steps``, ``seed``, ``num_workers``, ``noise``) makes the dataset with
     OGBench's own oracles when the file is absent; ``task.download=true`` fetches the official file instead.
     """
+    if task_source(task) == "minari":
+        return load_minari(task["name"], storage=storage, device=device, batch_size=batch_size,
+                           download=bool(task.get("download", False)))
     path = dataset_path(task)
     dataset = OGBenchName.parse(task["name"]).dataset
     generate = task.get("generate") or {}
@@ -86,6 +115,9 @@ def load_validation_dataset(
         ...                         batch_size=256, storage="memory") is None
         True
     """
+    if task_source(task) == "minari":
+        log.info("a Minari dataset has no validation split: validation losses are not computed")
+        return None
     train_path = dataset_path(task)
     path = dataset_file(task["name"], dataset_path=train_path, split="val")
     if not path.is_file():
@@ -105,5 +137,5 @@ def check_dataset_matches_env(data: TensorDictBase, env: EnvBase, task: Mapping[
     found = {key: data.get(key).shape[-1] for key in ("observation", "action")}
     expected = {"observation": env.observation_spec_unbatched["observation"].shape[-1],
                 "action": env.action_spec_unbatched.shape[-1]}
-    check_widths(found, expected, source=str(dataset_path(task)),
+    check_widths(found, expected, source=task["name"] if task_source(task) == "minari" else str(dataset_path(task)),
                  env=f"the environment of task.name={task['name']!r}")

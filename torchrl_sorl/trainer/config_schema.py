@@ -46,7 +46,7 @@ from torchrl_sorl.modules.adaptive import ADAPTIVE_FORMS, is_adaptive, step_entr
 from torchrl_sorl.modules.verifier import FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import CALL_LATENCY_KEY, LATENCY_KEY
-from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path
+from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path, task_source
 from torchrl_sorl.trainer.task_override import RENAMED, expand_task_overrides, register_task_options
 from torchrl_sorl.update import SORLUpdater
 
@@ -366,7 +366,8 @@ class GenerateSettings:
 class TaskSettings:
     """``task``: the OGBench task and its dataset (``conf/ogbench/<environment>.yaml`` sets them)."""
 
-    name: str = setting(MISSING, STRING, "the OGBench single-task name")
+    source: str = setting("ogbench", optional(choice("ogbench", "minari")), "where the data comes from: ogbench (an OGBench single task, official or generated file), minari (task.name: a Minari dataset id or directory, evaluated in the environment it recovers; dataset=minari)")
+    name: str = setting(MISSING, STRING, "the OGBench single-task name, or with source=minari the Minari dataset id or directory")
     dataset_dir: str = setting("~/.ogbench/data", STRING, "the directory of the dataset files")
     download: bool = setting(False, BOOLEAN, "fetch a missing official file")
     generate: GenerateSettings = group(GenerateSettings)
@@ -539,6 +540,8 @@ def _task_problems(task: Mapping[str, Any], prefix: str = "task.") -> list[str]:
     """The task name, its dataset path and how the file will come (there, generated or downloaded); the
     problems name the keys under ``prefix`` (``task.``; the TorchRL-native path's ``dataset.``)."""
     keys = {key: prefix + key for key in ("name", "dataset_dir", "download")} | {"generate": f"{prefix}generate.enabled"}
+    if task_source(task) == "minari":
+        return _minari_problems(task, keys)
     try:
         dataset = OGBenchName.parse(task["name"]).dataset
         ogbench_env_id(task["name"])
@@ -560,6 +563,23 @@ def _task_problems(task: Mapping[str, Any], prefix: str = "task.") -> list[str]:
                 f"{keys['generate']}=true"]
     problem = writable_dir_problem(path.parent)
     return [f"{where}: {problem}"] if problem else []
+
+
+def _minari_problems(task: Mapping[str, Any], keys: Mapping[str, str]) -> list[str]:
+    """A Minari task: its dataset there (a directory, or an id under ``MINARI_DATASETS_PATH``) or to download; no
+    generation (OGBench's oracles make OGBench data only)."""
+    problems = []
+    if (task.get("generate") or {}).get("enabled", False):
+        problems.append(f"{keys['generate']}=True: generation makes OGBench data; allowed with a Minari task: false")
+    name = str(task["name"])
+    root = Path(os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")).expanduser()
+    candidates = [Path(name).expanduser(), root / name]
+    if not task["download"] and not any((c / "metadata.json").is_file() or (c / "data" / "metadata.json").is_file()
+                                        for c in candidates):
+        problems.append(f"{keys['name']}={name!r}: no Minari dataset there or under MINARI_DATASETS_PATH ({root}); "
+                        f"allowed: a dataset directory (with metadata.json), a local dataset id, or "
+                        f"{keys['download']}=true (online)")
+    return problems
 
 
 def _raise(problems: list[str], what: str) -> None:
@@ -594,6 +614,8 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
     module = LOGGER_MODULES.get(backend or "")
     if module and importlib.util.find_spec(module) is None:
         problems.append(f"logger.backend={backend!r}: needs the {module!r} package, which is not installed")
+    if cfg["eval"]["video"] and task_source(cfg["task"]) == "minari":
+        problems.append("eval.video=True: videos are recorded in OGBench's simulators; allowed with task.source=minari: false")
     if cfg["eval"]["video"] and importlib.util.find_spec("PIL") is None:
         problems.append("eval.video=True: needs Pillow (pip install pillow), which is not installed")
     subdirs = ["checkpoints", "scaling"] + (["logs"] if backend else []) + (["videos"] if cfg["eval"]["video"] else [])

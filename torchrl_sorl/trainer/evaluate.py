@@ -19,11 +19,11 @@ from torchrl_sorl.checkpoint import (
     resolve_checkpoint,
     verify_network_shapes,
 )
-from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import load_exported
 from torchrl_sorl.interrupts import interrupts_kept
 from torchrl_sorl.methods import method_name, method_named, method_of
 from torchrl_sorl.scaling import run_scaling_sweep, write_scaling_report
+from torchrl_sorl.trainer.builders import make_task_env, task_source
 from torchrl_sorl.trainer.config_schema import ConfigError, SweepSettings, validate_evaluate_config
 from torchrl_sorl.trainer.loop import scaling_sweep
 from torchrl_sorl.trainer.native_config import MOUNTS, main_view
@@ -38,12 +38,13 @@ def _native(train_cfg: Mapping[str, Any]) -> bool:
     return "trainer" in train_cfg
 
 
-def task_of(train_cfg: Mapping[str, Any]) -> str:
-    """The task a checkpoint's config trained on: ``task.name`` (examples/sorl/train.py) or ``env.name``
-    (examples/torchrl_native/train_sorl.py, TorchRL's config tree)."""
+def task_of(train_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The task a checkpoint's config trained on (``name`` and ``source``): ``task`` (examples/sorl/train.py) or
+    ``env.name`` (examples/torchrl_native/train_sorl.py, TorchRL's config tree: OGBench)."""
     if _native(train_cfg):
-        return str(OmegaConf.create(train_cfg).env.name)
-    return train_cfg["task"]["name"]
+        return {"name": str(OmegaConf.create(train_cfg).env.name), "source": "ogbench"}
+    return {"name": train_cfg["task"]["name"], "source": task_source(train_cfg["task"]),
+            "download": train_cfg["task"].get("download", False)}
 
 
 def rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
@@ -93,7 +94,7 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     path = resolve_checkpoint(cfg["checkpoint"])
     state = read_checkpoint(path, ["config", "loss_module"])
     task = task_of(state["config"])
-    env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
+    env = make_task_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
     loss = rebuild_loss(state["config"], env)
     method = method_of(loss)
     problems = method.sweep_problems(cfg["sweep"], "sweep.")
@@ -103,7 +104,7 @@ def evaluate_checkpoint(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, P
     loss = load_trained_loss(path, state, env)
     loss.to(cfg["device"])
     with interrupts_kept():
-        rows, report = scaling_sweep(loss, env, cfg["sweep"], int(cfg["seed"]), Path(cfg["output_dir"]), task)
+        rows, report = scaling_sweep(loss, env, cfg["sweep"], int(cfg["seed"]), Path(cfg["output_dir"]), task["name"])
     env.close()
     return rows, report
 
@@ -142,7 +143,8 @@ def evaluate_exported(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Pat
     if not task:
         raise CheckpointMismatchError(f"refusing {path}: it records no task (exported without a checkpoint), so "
                                       "the environment to evaluate it in is unknown.")
-    env = make_ogbench_env(task, num_envs=int(cfg["num_envs"]), seed=int(cfg["seed"]))
+    env = make_task_env({"name": task, "source": meta.get("task_source", "ogbench")}, num_envs=int(cfg["num_envs"]),
+                        seed=int(cfg["seed"]))
     spec = env.action_spec_unbatched
     found = {"observation_dim": env.observation_spec_unbatched[meta["observation_key"]].shape[-1],
              "action_low": spec.space.low.tolist(), "action_high": spec.space.high.tolist()}

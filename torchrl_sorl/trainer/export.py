@@ -18,10 +18,10 @@ from torchrl.checkpoint import Checkpoint
 
 from torchrl_sorl.acting import policy_maker
 from torchrl_sorl.checkpoint import DIGEST_KEY, read_checkpoint, resolve_checkpoint
-from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.export import export_policy
 from torchrl_sorl.methods import method_of
 from torchrl_sorl.scaling import CALL_LATENCY_KEY, Cell, choose_cell, read_scaling_rows
+from torchrl_sorl.trainer.builders import make_task_env
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
 from torchrl_sorl.trainer.evaluate import load_trained_loss, rebuild_loss, task_of
 
@@ -77,7 +77,7 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
     path = resolve_checkpoint(cfg["checkpoint"])
     state = read_checkpoint(path, ["config", "loss_module"])
     task = task_of(state["config"])
-    env = make_ogbench_env(task)
+    env = make_task_env(task)
     try:
         method = method_of(rebuild_loss(state["config"], env))
         if not method.exportable:
@@ -86,7 +86,7 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
         loss = load_trained_loss(path, state, env).cpu()
     finally:
         env.close()
-    source = {"task": task, "method": method.name, "checkpoint": str(path),
+    source = {"task": task["name"], "task_source": task["source"], "method": method.name, "checkpoint": str(path),
               "checkpoint_digest": Checkpoint.manifest(path).get("metadata", {}).get(DIGEST_KEY),
               "loss_settings": method.settings(loss)}
     if cell is None:

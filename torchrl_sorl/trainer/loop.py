@@ -31,7 +31,6 @@ from torchrl_sorl.checkpoint import (
     CheckpointMismatchError,
     dataset_fingerprint,
 )
-from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.evaluation import record_video
 from torchrl_sorl.interrupts import interrupts_kept, stop_requested_by_signal
 from torchrl_sorl.methods import method_name, method_named, method_of
@@ -41,6 +40,7 @@ from torchrl_sorl.trainer.builders import (
     check_dataset_matches_env,
     load_task_dataset,
     load_validation_dataset,
+    make_task_env,
 )
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 from torchrl_sorl.trainer.resume import resume_run
@@ -123,7 +123,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
     val_buffer = None if val_every == 0 else load_validation_dataset(cfg["task"], **buffer_options)
     data = buffer[:]
     fingerprint = dataset_fingerprint(data, sample_rows=cfg["checkpoint"].get("fingerprint_rows"))
-    env = make_ogbench_env(cfg["task"]["name"], num_envs=int(cfg["eval"]["num_envs"]), seed=seed)
+    env = make_task_env(cfg["task"], num_envs=int(cfg["eval"]["num_envs"]), seed=seed)
     check_dataset_matches_env(data, env, cfg["task"])
     if int(optim["batch_size"]) > len(buffer):
         log.warning("optim.batch_size=%d exceeds the dataset's %d transitions: batches repeat transitions",
@@ -173,7 +173,7 @@ def _train(cfg: Mapping[str, Any], out_dir: Path, ckpt_dir: Path) -> dict[str, A
 
 def _video(loss: LossModule, cfg: Mapping[str, Any], path: Path, seed: int) -> Path:
     """One evaluation episode of the configured policy as a GIF (needs ``MUJOCO_GL=egl`` without a display)."""
-    render_env = make_ogbench_env(cfg["task"]["name"], render=True, seed=seed)
+    render_env = make_task_env(cfg["task"], render=True, seed=seed)
     num_steps = step_entry(as_list(cfg["eval"]["num_steps"])[-1])
     with acting_policy(loss, num_steps, int(cfg["eval"]["num_samples"])) as policy:
         written = record_video(policy, render_env, path, seed=seed, max_steps=int(cfg["eval"]["video_max_steps"]))
