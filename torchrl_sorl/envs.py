@@ -26,7 +26,7 @@ from torchrl.record import PixelRenderTransform
 
 from torchrl_sorl.data.ogbench import ogbench_env_id
 
-__all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "episode_limit", "make_minari_env", "make_ogbench_env"]
+__all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "episode_limit", "make_gym_env", "make_minari_env", "make_ogbench_env"]
 
 # OGBench's manipulation envs build a new float32 ``Box`` from float64 bounds on every ``action_space`` access
 # (inside ``reset`` too, never inside ``step``); gymnasium warns about the cast each time. The warning is
@@ -223,16 +223,42 @@ def make_ogbench_env(
     return env
 
 
-def _recovered_env(dataset: Any, device: torch.device | str | None) -> EnvBase:
+def _gym_env(gym_env: Any, name: str, device: torch.device | str | None) -> EnvBase:
+    """A gymnasium env with Box observations as a TorchRL env writing ``success`` (``info["success"]``, else False)."""
     import gymnasium  # noqa: PLC0415
 
-    gym_env = dataset.recover_environment(eval_env=True)
     if not isinstance(gym_env.observation_space, gymnasium.spaces.Box):
-        raise ValueError(f"{dataset.spec.dataset_id}: its environment's observations are "
-                         f"{type(gym_env.observation_space).__name__}; the shortcut policy takes a Box (a flat vector)")
+        raise ValueError(f"{name}: its environment's observations are {type(gym_env.observation_space).__name__}; "
+                         "the shortcut policy takes a Box (a flat vector)")
     env = GymWrapper(gym_env, device=device)
     env.set_info_dict_reader(OGBenchSuccessReader())  # info["success"] where the env has it, else False
     return TransformedEnv(env, DoubleToFloat())
+
+
+def _recovered_env(dataset: Any, device: torch.device | str | None) -> EnvBase:
+    return _gym_env(dataset.recover_environment(eval_env=True), dataset.spec.dataset_id, device)
+
+
+def make_gym_env(env_id: str, *, num_envs: int = 1, seed: int | None = None,
+                 device: torch.device | str | None = None) -> EnvBase:
+    """A registered gymnasium environment (``gymnasium.make(env_id)``) as :func:`make_minari_env` wraps a
+    recovered one: float32 ``"observation"``, ``"success"`` from ``info``, ``num_envs`` copies in a ``SerialEnv``.
+
+    >>> make_gym_env("MountainCarContinuous-v0", num_envs=2).batch_size
+    torch.Size([2])
+    """
+    import gymnasium  # noqa: PLC0415
+
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+
+    def single() -> EnvBase:
+        return _gym_env(gymnasium.make(env_id), env_id, device)
+
+    env = single() if num_envs == 1 else SerialEnv(num_envs, single, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
 
 
 def make_minari_env(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from torchrl_sorl.data.arrays import (
     buffer_from_tensordict,
+    load_arrays,
     replay_buffer_from_arrays,
     transitions_to_tensordict,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "OGBenchName",
     "buffer_from_tensordict",
     "generate_ogbench_dataset",
+    "load_arrays",
     "load_minari",
     "load_ogbench",
     "make_minari_dataset",

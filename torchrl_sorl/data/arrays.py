@@ -249,3 +249,33 @@ def replay_buffer_from_arrays(
     return buffer_from_tensordict(
         td, storage=storage, device=device, batch_size=batch_size, memmap_dir=memmap_dir
     )
+
+
+#: The arrays a transitions file (``.npz``) holds: required, then optional.
+FILE_KEYS = ("observations", "actions", "rewards", "next_observations", "terminated")
+OPTIONAL_FILE_KEYS = ("truncated", "episode")
+
+
+def load_arrays(path: str | Path, *, storage: StorageKind = "memory", device: torch.device | str | None = None,
+                batch_size: int = 256) -> TensorDictReplayBuffer:
+    """A ``.npz`` of transition arrays (:data:`FILE_KEYS`, plus :data:`OPTIONAL_FILE_KEYS`) as a replay buffer,
+    validated as :func:`replay_buffer_from_arrays` validates arrays.
+
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "t.npz"
+    >>> np.savez(path, observations=np.zeros((4, 3)), actions=np.zeros((4, 2)), rewards=np.zeros(4),
+    ...          next_observations=np.zeros((4, 3)), terminated=np.zeros(4))
+    >>> len(load_arrays(path))
+    4
+    """
+    with np.load(Path(path).expanduser()) as file:
+        missing = [key for key in FILE_KEYS if key not in file.files]
+        if missing:
+            raise ValueError(f"{path}: no {missing} array(s) (it holds {sorted(file.files)}); a transitions file "
+                             f"holds {', '.join(FILE_KEYS)} and optionally {', '.join(OPTIONAL_FILE_KEYS)}")
+        arrays = {key: file[key] for key in (*FILE_KEYS, *OPTIONAL_FILE_KEYS) if key in file.files}
+    return replay_buffer_from_arrays(
+        arrays["observations"], arrays["actions"], arrays["rewards"], arrays["next_observations"],
+        arrays["terminated"], truncated=arrays.get("truncated"), episode=arrays.get("episode"), storage=storage,
+        device=device, batch_size=batch_size,
+    )

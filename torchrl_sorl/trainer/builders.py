@@ -11,10 +11,16 @@ from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
-from torchrl_sorl.data import OGBenchName, generate_ogbench_dataset, load_minari, load_ogbench
+from torchrl_sorl.data import (
+    OGBenchName,
+    generate_ogbench_dataset,
+    load_arrays,
+    load_minari,
+    load_ogbench,
+)
 from torchrl_sorl.data.ogbench import dataset_file
 from torchrl_sorl.data.validation import check_widths
-from torchrl_sorl.envs import make_minari_env, make_ogbench_env
+from torchrl_sorl.envs import make_gym_env, make_minari_env, make_ogbench_env
 
 __all__ = ["check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset", "make_task_env",
            "task_source"]
@@ -26,8 +32,9 @@ GENERATABLE_PREFIXES = ("cube-", "scene-", "puzzle-", "pointmaze-")
 
 
 def task_source(task: Mapping[str, Any]) -> str:
-    """Where a task's data comes from: ``"ogbench"`` (an OGBench single task, its file official or generated) or
-    ``"minari"`` (a Minari dataset, evaluated in the environment it recovers): ``task.source``.
+    """Where a task's data comes from (``task.source``): ``"ogbench"`` (an OGBench single task, its file official or
+    generated), ``"minari"`` (a Minari dataset, evaluated in the environment it recovers) or ``"arrays"`` (a
+    ``.npz`` of transition arrays, ``torchrl_sorl.data.load_arrays``, evaluated in the gymnasium env ``task.env``).
 
     >>> task_source({"name": "cube-single-play-singletask-task2-v0"})
     'ogbench'
@@ -37,15 +44,19 @@ def task_source(task: Mapping[str, Any]) -> str:
 
 def make_task_env(task: Mapping[str, Any], *, num_envs: int = 1, seed: int | None = None,
                   render: bool = False) -> EnvBase:
-    """The environment a task is evaluated in: its OGBench simulator, or the one its Minari dataset recovers.
+    """The environment a task is evaluated in: its OGBench simulator, the one its Minari dataset recovers, or the
+    registered gymnasium env ``task.env`` of a transition-arrays file.
 
     >>> make_task_env({"name": "pointmaze-medium-navigate-singletask-task1-v0"}).batch_size
     torch.Size([])
     """
-    if task_source(task) == "minari":
-        if render:
-            raise ValueError("videos are recorded in OGBench's simulators only (task.source=minari)")
+    source = task_source(task)
+    if source != "ogbench" and render:
+        raise ValueError(f"videos are recorded in OGBench's simulators only (task.source={source})")
+    if source == "minari":
         return make_minari_env(task["name"], num_envs=num_envs, seed=seed, download=bool(task.get("download", False)))
+    if source == "arrays":
+        return make_gym_env(task["env"], num_envs=num_envs, seed=seed)
     return make_ogbench_env(task["name"], num_envs=num_envs, seed=seed, render=render)
 
 
@@ -78,6 +89,8 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
     if task_source(task) == "minari":
         return load_minari(task["name"], storage=storage, device=device, batch_size=batch_size,
                            download=bool(task.get("download", False)))
+    if task_source(task) == "arrays":
+        return load_arrays(task["name"], storage=storage, device=device, batch_size=batch_size)
     path = dataset_path(task)
     dataset = OGBenchName.parse(task["name"]).dataset
     generate = task.get("generate") or {}
@@ -115,8 +128,8 @@ def load_validation_dataset(
         ...                         batch_size=256, storage="memory") is None
         True
     """
-    if task_source(task) == "minari":
-        log.info("a Minari dataset has no validation split: validation losses are not computed")
+    if task_source(task) != "ogbench":
+        log.info("a %s dataset has no validation split: validation losses are not computed", task_source(task))
         return None
     train_path = dataset_path(task)
     path = dataset_file(task["name"], dataset_path=train_path, split="val")
@@ -137,5 +150,5 @@ def check_dataset_matches_env(data: TensorDictBase, env: EnvBase, task: Mapping[
     found = {key: data.get(key).shape[-1] for key in ("observation", "action")}
     expected = {"observation": env.observation_spec_unbatched["observation"].shape[-1],
                 "action": env.action_spec_unbatched.shape[-1]}
-    check_widths(found, expected, source=task["name"] if task_source(task) == "minari" else str(dataset_path(task)),
+    check_widths(found, expected, source=task["name"] if task_source(task) != "ogbench" else str(dataset_path(task)),
                  env=f"the environment of task.name={task['name']!r}")

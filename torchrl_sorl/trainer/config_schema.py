@@ -366,8 +366,9 @@ class GenerateSettings:
 class TaskSettings:
     """``task``: the OGBench task and its dataset (``conf/ogbench/<environment>.yaml`` sets them)."""
 
-    source: str = setting("ogbench", optional(choice("ogbench", "minari")), "where the data comes from: ogbench (an OGBench single task, official or generated file), minari (task.name: a Minari dataset id or directory, evaluated in the environment it recovers; dataset=minari)")
-    name: str = setting(MISSING, STRING, "the OGBench single-task name, or with source=minari the Minari dataset id or directory")
+    source: str = setting("ogbench", optional(choice("ogbench", "minari", "arrays")), "where the data comes from: ogbench (an OGBench single task, official or generated file), minari (task.name: a Minari dataset id or directory, evaluated in the environment it recovers; dataset=minari), arrays (task.name: a .npz of transition arrays, evaluated in the gymnasium env task.env; dataset=arrays)")
+    name: str = setting(MISSING, STRING, "the OGBench single-task name; source=minari: the Minari dataset id or directory; source=arrays: the .npz file")
+    env: str | None = setting(None, optional(nullable(STRING)), "source=arrays: the registered gymnasium env id to evaluate in")
     dataset_dir: str = setting("~/.ogbench/data", STRING, "the directory of the dataset files")
     download: bool = setting(False, BOOLEAN, "fetch a missing official file")
     generate: GenerateSettings = group(GenerateSettings)
@@ -540,8 +541,13 @@ def _task_problems(task: Mapping[str, Any], prefix: str = "task.") -> list[str]:
     """The task name, its dataset path and how the file will come (there, generated or downloaded); the
     problems name the keys under ``prefix`` (``task.``; the TorchRL-native path's ``dataset.``)."""
     keys = {key: prefix + key for key in ("name", "dataset_dir", "download")} | {"generate": f"{prefix}generate.enabled"}
+    if task.get("env") is not None and task_source(task) != "arrays":
+        return [f"{prefix}env={task['env']!r}: allowed only with task.source=arrays (an OGBench or Minari task "
+                "brings its own environment)"]
     if task_source(task) == "minari":
         return _minari_problems(task, keys)
+    if task_source(task) == "arrays":
+        return _arrays_problems(task, keys, prefix)
     try:
         dataset = OGBenchName.parse(task["name"]).dataset
         ogbench_env_id(task["name"])
@@ -582,6 +588,22 @@ def _minari_problems(task: Mapping[str, Any], keys: Mapping[str, str]) -> list[s
     return problems
 
 
+def _arrays_problems(task: Mapping[str, Any], keys: Mapping[str, str], prefix: str) -> list[str]:
+    """A transition-arrays task: its ``.npz`` file there, a registered gymnasium env to evaluate in, no generation."""
+    import gymnasium  # noqa: PLC0415
+
+    problems = []
+    if (task.get("generate") or {}).get("enabled", False):
+        problems.append(f"{keys['generate']}=True: generation makes OGBench data; allowed with task.source=arrays: false")
+    if not Path(str(task["name"])).expanduser().is_file():
+        problems.append(f"{keys['name']}={task['name']!r}: no such file; allowed: a .npz of transition arrays "
+                        "(observations, actions, rewards, next_observations, terminated)")
+    env = task.get("env")
+    if env is None or env not in gymnasium.registry:
+        problems.append(f"{prefix}env={env!r}: allowed with task.source=arrays: a registered gymnasium env id")
+    return problems
+
+
 def _raise(problems: list[str], what: str) -> None:
     if problems:
         raise ConfigError(f"invalid {what} config ({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
@@ -614,8 +636,9 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
     module = LOGGER_MODULES.get(backend or "")
     if module and importlib.util.find_spec(module) is None:
         problems.append(f"logger.backend={backend!r}: needs the {module!r} package, which is not installed")
-    if cfg["eval"]["video"] and task_source(cfg["task"]) == "minari":
-        problems.append("eval.video=True: videos are recorded in OGBench's simulators; allowed with task.source=minari: false")
+    if cfg["eval"]["video"] and task_source(cfg["task"]) != "ogbench":
+        problems.append(f"eval.video=True: videos are recorded in OGBench's simulators; allowed with "
+                        f"task.source={task_source(cfg['task'])}: false")
     if cfg["eval"]["video"] and importlib.util.find_spec("PIL") is None:
         problems.append("eval.video=True: needs Pillow (pip install pillow), which is not installed")
     subdirs = ["checkpoints", "scaling"] + (["logs"] if backend else []) + (["videos"] if cfg["eval"]["video"] else [])

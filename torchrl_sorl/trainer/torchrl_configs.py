@@ -297,6 +297,7 @@ def make_sorl_loss(
 def make_ogbench_dataset(
     *, name: str, dataset_dir: str, split: str = "train", download: bool = False, storage: str = "memory",
     device: str | None = None, batch_size: int = 256, generate: dict[str, Any] | None = None, source: str = "ogbench",
+    env: str | None = None,
 ) -> ReplayBuffer | None:
     """The task's dataset as a replay buffer, generated once into ``dataset_dir`` when ``generate["enabled"]`` and
     missing; ``split="val"``: its ``-val`` split, ``None`` when that file does not exist.
@@ -305,9 +306,10 @@ def make_ogbench_dataset(
     ...                      generate={"enabled": True, "num_episodes": 300})  # doctest: +SKIP
     """
     task = {"name": name, "dataset_dir": dataset_dir, "download": download, "generate": generate or {}}
-    if source != "ogbench":
-        raise ValueError(f"replay_buffer=ogbench: source={source!r}; this group loads OGBench tasks (a Minari "
-                         "dataset: examples/sorl/train.py dataset=minari, or torchrl_sorl.data.load_minari)")
+    if source != "ogbench" or env is not None:
+        raise ValueError(f"replay_buffer=ogbench: source={source!r}, env={env!r}; this group loads OGBench tasks (a "
+                         "Minari dataset or a transitions file: examples/sorl/train.py dataset=minari / dataset=arrays, "
+                         "or torchrl_sorl.data.load_minari / load_arrays)")
     if split not in ("train", "val"):
         raise ValueError(f"replay_buffer.split must be 'train' or 'val', got {split!r}.")
     options = {"batch_size": batch_size, "storage": storage, "device": device if storage == "device" else None}

@@ -1,4 +1,4 @@
-"""A Minari dataset through the Hydra harness (``dataset=minari``): a real Minari file, made here with Minari's own
+"""A Minari dataset and a transitions file through the Hydra harness (``dataset=minari``, ``dataset=arrays``): a real Minari file, made here with Minari's own
 writer, trains a tiny run through ``examples/sorl/train.py``'s ``train`` and is evaluated in the environment the
 dataset recovers, during training, in the sweep and by ``evaluate.py`` from the checkpoint."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.trainer.configs import compose_cfg, tiny_overrides
-from torchrl_sorl.data import make_minari_dataset
+from torchrl_sorl.data import load_minari, make_minari_dataset
 from torchrl_sorl.envs import make_minari_env
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
 from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
@@ -62,3 +62,20 @@ def test_a_missing_minari_dataset_or_generation_is_refused_by_key(tmp_path, mina
         validate_train_config(cfg)
     assert "task.name='" in str(err.value) and "no Minari dataset there" in str(err.value)
     assert "task.generate.enabled=True: generation makes OGBench data" in str(err.value)
+
+
+def test_a_tiny_job_trains_on_a_transitions_file_and_is_evaluated_in_its_gym_env(minari_dataset, tmp_path):
+    """dataset=arrays: the same Minari episodes written as plain arrays (.npz), evaluated in gymnasium's env."""
+    data = load_minari(minari_dataset, use_cache=False).storage[:]
+    path = tmp_path / "transitions.npz"
+    np.savez(path, observations=data["observation"].numpy(), actions=data["action"].numpy(),
+             rewards=data["next", "reward"].numpy()[:, 0], next_observations=data["next", "observation"].numpy(),
+             terminated=data["next", "terminated"].numpy()[:, 0], truncated=data["next", "truncated"].numpy()[:, 0])
+    overrides = [*tiny_overrides(tmp_path / "unused", tmp_path / "run"), "dataset=arrays", f"task.name={path}",
+                 "task.env=MountainCarContinuous-v0", "eval.interval=0", "eval.num_steps=[1]"]
+    summary = train(compose_cfg(overrides))
+    assert summary["step"] == 12 and summary["eval"]["eval/M1/episode_length_mean"] == 999  # gymnasium's limit
+    with pytest.raises(ConfigError) as err:
+        validate_train_config(compose_cfg([*overrides[:-3], "dataset=arrays", "task.name=/no/file.npz",
+                                           "task.env=NoSuchEnv-v9"]))
+    assert "task.name='/no/file.npz': no such file" in str(err.value) and "task.env='NoSuchEnv-v9'" in str(err.value)
