@@ -1,5 +1,6 @@
-"""What our fast paths share: room for one compiled graph per step count, candidate count and shape, and a
-word when ``precision="bf16"`` will be slower than fp32 on this CPU.
+"""What our fast paths share: room for one compiled graph per step count, candidate count and shape, a word when
+``precision="bf16"`` will be slower than fp32 on this CPU, what ``compile="auto"`` and ``precision="auto"`` decide,
+and where torch.compile's caches live.
 
 A compiled function keeps at most ``torch._dynamo.config.recompile_limit`` graphs (8 by default); past that,
 torch runs it eagerly with one warning. Our compiled samplers and updates legitimately need one graph per
@@ -10,11 +11,21 @@ they raise the limit when they compile.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Hashable
+from pathlib import Path
 
 import torch
 
-__all__ = ["allow_compiled_graphs", "cpu_has_bf16_units", "say_if_bf16_is_slow", "say_once"]
+__all__ = ["COMPILE_SPEEDUP", "COMPILE_WARMUP_S", "allow_compiled_graphs", "compile_pays", "cpu_has_bf16_units",
+           "resolve_precision", "say_if_bf16_is_slow", "say_once", "use_compile_cache"]
+
+#: What compiling the SORL update costs once: a process that compiled it cold (an empty inductor cache) took 175 s
+#: more than eager at the reference sizes (AMD EPYC Zen 3, 2 threads; issue 37's measurement, benchmarks/RESULTS.md).
+COMPILE_WARMUP_S = 175.0
+#: What it gains per update: the compiled update ran 1.11-1.36x the eager one there; ``compile="auto"`` counts on the
+#: smallest.
+COMPILE_SPEEDUP = 1.11
 
 _log = logging.getLogger(__name__)
 _SAID: set[Hashable] = set()  # the keys say_once has logged
@@ -69,3 +80,62 @@ def say_if_bf16_is_slow(who: str, device: torch.device | str) -> None:
     say_once(_log, ("bf16 is slow", who), "%s: precision='bf16' on a CPU without bf16 units (no avx512_bf16 / AMX): it runs emulated, "
                  "several times slower than fp32 (about 5x for the update in benchmarks/RESULTS.md); "
                  "precision='fp32' is faster here", who)
+
+
+def compile_pays(planned_updates: int, eager_seconds: float, *, warmup_s: float = COMPILE_WARMUP_S,
+                 speedup: float = COMPILE_SPEEDUP) -> tuple[bool, str]:
+    """Whether compiling pays for a run of ``planned_updates`` more updates that take ``eager_seconds`` each eager:
+    when the time it saves, ``planned x eager x (1 - 1 / speedup)``, exceeds the one-time ``warmup_s``; and why.
+
+    Examples:
+        >>> compile_pays(15_000, 0.025)[0], compile_pays(20_000, 0.2)[0]  # the main job; a reference-size 20k run
+        (False, True)
+    """
+    saved = planned_updates * eager_seconds * (1 - 1 / speedup)
+    verdict = "pays" if saved > warmup_s else "does not pay"
+    return saved > warmup_s, (f"compiling {verdict}: {planned_updates} updates x {eager_seconds * 1e3:.1f} ms eager "
+                              f"x (1 - 1/{speedup:g}) = {saved:.0f} s saved against a {warmup_s:.0f} s compile")
+
+
+def _has_bf16_units() -> bool:
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(check() for check in checks if check)
+
+
+def resolve_precision(precision: str, device: torch.device | str, fused: bool) -> str:
+    """``"auto"``: bf16 where the hardware has bf16 units (a CUDA device that supports it, a CPU with avx512_bf16 or
+    AMX) and the update runs on plain tensors, else fp32, said once; any other value as given.
+
+    Examples:
+        >>> resolve_precision("fp32", "cpu", True), resolve_precision("auto", "cpu", False)
+        ('fp32', 'fp32')
+    """
+    if precision != "auto":
+        return precision
+    device = torch.device(device)
+    units = torch.cuda.is_bf16_supported() if device.type == "cuda" else _has_bf16_units()
+    if units and fused:
+        return "bf16"
+    why = "the update runs through the modules (fused=false)" if units else (
+        f"this {device.type.upper()} has no bf16 units" + (" (no avx512_bf16 / AMX)" if device.type == "cpu" else ""))
+    say_once(_log, ("precision auto", why), "precision='auto': fp32, since %s", why)
+    return "fp32"
+
+
+def use_compile_cache(directory: str | Path) -> Path:
+    """Keep torch.compile's caches (inductor's FX graph and AOTAutograd caches, Triton's kernels) in ``directory``,
+    so that a resumed, requeued or next-seed job of the same run warms from them, on this or another machine with
+    the same torch and CPU / GPU kind. Set before the first compile of the process; an explicitly set
+    ``TORCHINDUCTOR_CACHE_DIR`` wins.
+
+    Examples:
+        >>> import tempfile
+        >>> use_compile_cache(tempfile.mkdtemp()).is_dir()
+        True
+    """
+    path = Path(os.environ.get("TORCHINDUCTOR_CACHE_DIR") or directory).expanduser().resolve()
+    path.mkdir(parents=True, exist_ok=True)
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(path)
+    os.environ.setdefault("TRITON_CACHE_DIR", str(path / "triton"))
+    say_once(_log, ("compile cache", str(path)), "torch.compile caches in %s", path)
+    return path

@@ -37,6 +37,7 @@ from torchrl_sorl.modules import (
 )
 from torchrl_sorl.modules.adaptive import AdaptiveSteps, is_adaptive, step_entry
 from torchrl_sorl.objectives import SORLLoss
+from torchrl_sorl.compiling import use_compile_cache
 from torchrl_sorl.update import SORLUpdater, Updater
 
 __all__ = ["FQL", "METHODS", "SORL", "Method", "method_name", "method_named", "method_of"]
@@ -124,7 +125,7 @@ class Method:
         if self.fast_paths:
             return []
         fast = {f"compile.{k}": v for k, v in compile_cfg.items() if k in ("enabled", "fused", "cudagraph") and v is True}
-        if compile_cfg.get("precision", "fp32") != "fp32":
+        if compile_cfg.get("precision", "fp32") not in ("fp32", "auto"):
             fast["compile.precision"] = compile_cfg["precision"]
         return [f"{key}={value!r}: not available with loss={self.name} (allowed: false / fp32)" for key, value in fast.items()]
 
@@ -181,10 +182,13 @@ def _optim_options(optim: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _sorl_updater(loss: SORLLoss, optim: Mapping[str, Any], compile_cfg: Mapping[str, Any]) -> SORLUpdater:
+    enabled = compile_cfg["enabled"]
+    if enabled is not False and compile_cfg.get("cache_dir"):
+        use_compile_cache(compile_cfg["cache_dir"])
     return SORLUpdater(
-        loss, **_optim_options(optim), compile=bool(compile_cfg["enabled"]),
-        fused=compile_cfg.get("fused", False), precision=compile_cfg.get("precision", "fp32"),
-        cudagraph=bool(compile_cfg.get("cudagraph", False)),
+        loss, **_optim_options(optim), compile=enabled, fused=compile_cfg.get("fused", False),
+        precision=compile_cfg.get("precision", "fp32"), cudagraph=bool(compile_cfg.get("cudagraph", False)),
+        planned_updates=int(optim["gradient_steps"]) if enabled == "auto" else None,
     )
 
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import statistics
+import time
 from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any, Literal
@@ -25,7 +27,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_sorl.checkpoint import NonFiniteLossError
-from torchrl_sorl.compiling import allow_compiled_graphs, say_if_bf16_is_slow
+from torchrl_sorl.compiling import allow_compiled_graphs, compile_pays, resolve_precision, say_if_bf16_is_slow
 from torchrl_sorl.modules.ensemble import q_inputs
 from torchrl_sorl.modules.inputs import check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
@@ -441,7 +443,9 @@ class SORLUpdater(Updater):
     a plain-tensor form (a ``ShortcutNet`` actor without encoder, critics from ``make_sorl_critic``) and
     otherwise the module path, saying so once in the log; ``True`` requires it, ``False`` never takes it. Both
     paths compute the same losses (the loss's one definition; tested equal to 1e-5 in fp32, with weights and
-    masks). ``compile=True`` compiles the two loss computations (one graph per step count ``k``, drawn outside
+    masks). ``compile="auto"`` (with ``planned_updates``) times the first ``AUTO_PROBE`` updates eager and compiles
+    when the rest would save more than a cold compile costs (:func:`~torchrl_sorl.compiling.compile_pays`, logged
+    with its reason); ``precision="auto"`` is bf16 only where the hardware has bf16 units. ``compile=True`` compiles the two loss computations (one graph per step count ``k``, drawn outside
     as Python ints). On the plain-tensor path ``precision="bf16"`` runs the networks under bf16 autocast with
     fp32 weights, Adam state and losses, and ``cudagraph=True`` (CUDA only) captures the whole update in one
     CUDA graph per pair of step counts.
@@ -479,14 +483,21 @@ class SORLUpdater(Updater):
         grad_clip_norm: float | None = 1.0,
         tau: float = 0.005,
         optimizer: Literal["reference", "separate"] = "separate",
-        compile: bool = False,
+        compile: bool | Literal["auto"] = False,
         fused: bool | Literal["auto"] = "auto",
-        precision: Literal["fp32", "bf16"] = "fp32",
+        precision: Literal["fp32", "bf16", "auto"] = "fp32",
         cudagraph: bool = False,
         check_finite: bool = True,
+        planned_updates: int | None = None,
     ) -> None:
         if loss.reduction == "none":
             raise ValueError("SORLUpdater steps on a scalar loss: the loss has reduction='none' (use 'mean' or 'sum').")
+        if compile not in (True, False, "auto"):
+            raise ValueError(f"compile must be True, False or 'auto', got {compile!r}.")
+        if compile == "auto" and (planned_updates is None or planned_updates < 1):
+            raise ValueError(f"compile='auto' weighs the run's updates: pass planned_updates >= 1, got {planned_updates!r}.")
+        if precision == "auto":  # bf16 only where the hardware has the units and the path can use them
+            precision = resolve_precision(precision, next(loss.parameters()).device, fused is not False)
         self.fused = _fast_path(loss, fused, precision, cudagraph)
         self.precision, self.cudagraph = precision, cudagraph
         if precision == "bf16":
@@ -500,11 +511,46 @@ class SORLUpdater(Updater):
         if self.fused:
             forwards = self._plain_tensor_forwards()
         self._critic_forward, self._actor_forward = forwards
-        if compile:
-            allow_compiled_graphs(64)
-            self._critic_forward = torch.compile(self._critic_forward, dynamic=False)
-            self._actor_forward = torch.compile(self._actor_forward, dynamic=False)
         self._graphs: dict[tuple[str, int, int], object] = {}
+        self.compiled = False
+        # compile="auto": time the first AUTO_PROBE updates eager, then compile if it pays (compile_pays)
+        self._probe: list[float] | None = [] if compile == "auto" else None
+        self._planned = planned_updates
+        if compile is True:
+            self._compile()
+
+    #: The eager updates ``compile="auto"`` times (the first few warm up and are not counted) before it decides.
+    AUTO_PROBE, AUTO_WARM = 20, 4
+
+    def _compile(self) -> None:
+        allow_compiled_graphs(64)
+        self._critic_forward = torch.compile(self._critic_forward, dynamic=False)
+        self._actor_forward = torch.compile(self._actor_forward, dynamic=False)
+        self._graphs.clear()  # CUDA graphs captured over the eager forwards
+        self.compiled = True
+
+    def step(self, batch: TensorDictBase) -> TensorDict:
+        """One update on ``batch`` (:meth:`Updater.step`); with ``compile="auto"`` the first ones are timed and
+        the update compiled once it is known to pay (logged with the reason)."""
+        if self._probe is None:
+            return super().step(batch)
+        start = time.perf_counter()
+        metrics = super().step(batch)
+        if self.loss_device.type == "cuda":
+            torch.cuda.synchronize(self.loss_device)
+        self._probe.append(time.perf_counter() - start)
+        if len(self._probe) == self.AUTO_PROBE:
+            eager = statistics.median(self._probe[self.AUTO_WARM:])
+            pays, why = compile_pays(max(self._planned - self.AUTO_PROBE, 0), eager)
+            _log.info("SORLUpdater compile='auto': %s; %s", why, "compiling the update" if pays else "staying eager")
+            self._probe = None
+            if pays:
+                self._compile()
+        return metrics
+
+    @property
+    def loss_device(self) -> torch.device:
+        return next(self.loss.parameters()).device
 
     # -- the losses: through the TorchRL modules, or on plain tensors ------------------------------------
     def _module_critic_forward(self, batch: TensorDictBase, num_steps: int) -> tuple[torch.Tensor, dict]:

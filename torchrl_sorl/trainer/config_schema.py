@@ -316,11 +316,12 @@ class CheckpointSettings:
 class CompileSettings:
     """``compile``: the update's fast paths (``docs/fast_path.md``), :class:`~torchrl_sorl.trainer.SORLUpdater`'s."""
 
-    enabled: bool = setting(default_of(SORLUpdater, "compile"), BOOLEAN, "torch.compile the update")
+    enabled: Any = setting("auto", choice(True, False, "auto"), "torch.compile the update; auto (this trainer's default; SORLUpdater's own is false): when the run's updates, timed eager for the first 20, would save more than a cold compile costs (compiling.compile_pays, logged)")
+    cache_dir: str | None = setting("${output_dir}/compile_cache", optional(nullable(STRING)), "where torch.compile keeps its caches (inductor, Triton), so a resumed, requeued or next job warms from them; null: torch's default (the system's temporary folder)")
     fused: Any = setting(default_of(SORLUpdater, "fused"), optional(choice(True, False, "auto")),
                          "the update on plain tensors: auto (where the networks allow), true (required), false")
-    precision: str = setting(default_of(SORLUpdater, "precision"), optional(choice("fp32", "bf16")),
-                             "bf16: autocast with fp32 weights (needs fused)")
+    precision: str = setting(default_of(SORLUpdater, "precision"), optional(choice("fp32", "bf16", "auto")),
+                             "bf16: autocast with fp32 weights (needs fused); auto: bf16 only where the hardware has bf16 units, else fp32 (said once)")
     cudagraph: bool = setting(default_of(SORLUpdater, "cudagraph"), optional(BOOLEAN),
                               "capture the update in CUDA graphs (CUDA only; needs fused)")
 
@@ -643,7 +644,7 @@ def validate_train_config(cfg: Mapping[str, Any]) -> None:
         problems.append("eval.video=True: needs Pillow (pip install pillow), which is not installed")
     subdirs = ["checkpoints", "scaling"] + (["logs"] if backend else []) + (["videos"] if cfg["eval"]["video"] else [])
     fast = cfg["compile"]
-    if fast.get("fused", False) is False and (fast.get("precision", "fp32") != "fp32" or fast.get("cudagraph", False)):
+    if fast.get("fused", False) is False and (fast.get("precision", "fp32") not in ("fp32", "auto") or fast.get("cudagraph", False)):
         problems.append("compile.precision=bf16 and compile.cudagraph=true: allowed only with compile.fused=true or auto")
     if fast.get("cudagraph", False) and not str(cfg["device"]).startswith("cuda"):
         problems.append(f"compile.cudagraph=true: allowed only on a CUDA device, device={cfg['device']!r}")

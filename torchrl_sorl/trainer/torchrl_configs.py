@@ -185,7 +185,7 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     loss_module: Any = MISSING
     replay_buffer: Any = MISSING
     optimizer: Any = None
-    compile: bool = default_of(SORLUpdater, "compile")
+    compile: Any = default_of(SORLUpdater, "compile")  # True, False or "auto" (SORLUpdater's)
     fused: Any = default_of(SORLUpdater, "fused")  # True, False or "auto" (SORLUpdater's)
     precision: str = default_of(SORLUpdater, "precision")
     stop_on_nonfinite: bool = default_of(SORLTrainer, "stop_on_nonfinite")
@@ -378,7 +378,7 @@ def make_sorl_trainer(
     update = {f.name: kwargs.pop(f.name, f.default) for f in fields(UpdateSettings) if f.name != "gradient_steps"}
     check_settings(UpdateSettings, {**update, "gradient_steps": gradient_steps}, "trainer.")
     fast = {"enabled": kwargs.pop("compile", SORLTrainerConfig.compile), "fused": kwargs.pop("fused", SORLTrainerConfig.fused),
-            "precision": kwargs.pop("precision", SORLTrainerConfig.precision)}
+            "precision": kwargs.pop("precision", SORLTrainerConfig.precision), "cache_dir": None}
     if seed is not None:
         torch.manual_seed(seed)
     if not isinstance(loss_module, LossModule):
@@ -392,7 +392,7 @@ def make_sorl_trainer(
         replay_buffer = online_replay_buffer(
             replay_buffer, online_frames=total_frames, offline_fraction=offline_fraction, batch_size=batch_size
         )
-    updater = SORL.make_updater(loss_module, update, fast)  # examples/sorl/train.py's updater, from the same settings
+    updater = SORL.make_updater(loss_module, {**update, "gradient_steps": gradient_steps}, fast)  # examples/sorl/train.py's updater, from the same settings
     apply_adam_settings(updater, kwargs.pop("optimizer", None))
     trainer = SORLTrainer(
         loss_module=loss_module, replay_buffer=replay_buffer, offline_steps=gradient_steps, total_frames=total_frames,
