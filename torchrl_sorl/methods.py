@@ -26,7 +26,7 @@ from torchrl.objectives import FQLLoss
 from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, fql_policy, make_fql_loss
-from torchrl_sorl.compiling import say_once
+from torchrl_sorl.compiling import say_once, use_compile_cache
 from torchrl_sorl.modules import (
     AdaptiveActor,
     BestOfNActor,
@@ -37,7 +37,6 @@ from torchrl_sorl.modules import (
 )
 from torchrl_sorl.modules.adaptive import AdaptiveSteps, is_adaptive, step_entry
 from torchrl_sorl.objectives import SORLLoss
-from torchrl_sorl.compiling import use_compile_cache
 from torchrl_sorl.update import SORLUpdater, Updater
 
 __all__ = ["FQL", "METHODS", "SORL", "Method", "method_name", "method_named", "method_of"]

@@ -27,7 +27,12 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_sorl.checkpoint import NonFiniteLossError
-from torchrl_sorl.compiling import allow_compiled_graphs, compile_pays, resolve_precision, say_if_bf16_is_slow
+from torchrl_sorl.compiling import (
+    allow_compiled_graphs,
+    compile_pays,
+    resolve_precision,
+    say_if_bf16_is_slow,
+)
 from torchrl_sorl.modules.ensemble import q_inputs
 from torchrl_sorl.modules.inputs import check_last_dim, require_keys
 from torchrl_sorl.modules.stacked import FunctionalCritic, FunctionalShortcut
