@@ -258,7 +258,7 @@ OPTIONAL_FILE_KEYS = ("truncated", "episode")
 
 def load_arrays(path: str | Path, *, storage: StorageKind = "memory", device: torch.device | str | None = None,
                 batch_size: int = 256) -> TensorDictReplayBuffer:
-    """A ``.npz`` of transition arrays (:data:`FILE_KEYS`, plus :data:`OPTIONAL_FILE_KEYS`) as a replay buffer,
+    """A ``.npz`` of transition arrays (``FILE_KEYS``, plus ``OPTIONAL_FILE_KEYS``) as a replay buffer,
     validated as :func:`replay_buffer_from_arrays` validates arrays.
 
     >>> import tempfile

@@ -784,7 +784,7 @@ def _store_groups_hidden(names: set[str]) -> Iterator[None]:
 
 @contextlib.contextmanager
 def conf_initialized(overrides: Sequence[str] = ()) -> Iterator[None]:
-    """Hydra initialised on ``conf/`` (:data:`CONF_DIR`), with the ConfigStore groups that would clash hidden, for
+    """Hydra initialised on ``conf/`` (``CONF_DIR``), with the ConfigStore groups that would clash hidden, for
     ``hydra.compose`` in a process that may also hold TorchRL's config groups."""
     plain_keys = {o.split("=", 1)[0] for o in overrides if "=" in o and "." not in o.split("=", 1)[0]}
     groups = {path.name for path in CONF_DIR.iterdir() if path.is_dir() and path.name != "hydra"}  # Hydra's own

@@ -1,14 +1,14 @@
 """The TorchRL-native door (``loss=sorl trainer=sorl ...`` in TorchRL's config groups) as names of the one config tree.
 
-``conf/`` (package data, :data:`~torchrl_sorl.trainer.config_schema.CONF_DIR`) declares every setting, default and
-per-environment value once. The native door's SORL keys are other names for the same settings: :data:`NATIVE_KEYS`
+``conf/`` (package data, ``CONF_DIR``) declares every setting, default and
+per-environment value once. The native door's SORL keys are other names for the same settings: ``NATIVE_KEYS``
 maps each (by its place in ``examples/torchrl_native/config/config.yaml``) to its key in ``conf/``. That one map
 gives everything the native door needs:
 
 - :func:`native_task_overrides`: ``task=<OGBench task>`` on the native door, that task's settings composed from
   ``conf/`` (its environment's network, loss coefficients, discount, lr, budget, ...) as native overrides;
 - :func:`validate_native_config`: the native config checked with the rules of ``conf/``'s keys;
-- :data:`~torchrl_sorl.trainer.resume.NATIVE_FIXED`: the settings a resume may not change;
+- ``NATIVE_FIXED``: the settings a resume may not change;
 - :func:`main_view`: a native checkpoint's config in ``conf/``'s names, which the evaluator rebuilds the loss from.
 
 Espinosa-Dice et al., arXiv 2505.22866.
@@ -186,7 +186,7 @@ def native_command_line(argv: Sequence[str]) -> list[str]:
 
 def main_view(native_cfg: Mapping[str, Any]) -> dict[str, Any]:
     """A native config (resolved, or interpolations it can resolve itself) in ``conf/``'s names: the settings
-    :data:`NATIVE_KEYS` maps, nested (``{"network": {...}, "loss": {"name": "sorl", ...}, ...}``).
+    ``NATIVE_KEYS`` maps, nested (``{"network": {...}, "loss": {"name": "sorl", ...}, ...}``).
 
     >>> main_view({"task_name": "t", "trainer": {"tau": 0.02}, "loss": {"_target_": MOUNTS["loss"][0]}})
     {'task': {'name': 't'}, 'optim': {'tau': 0.02}, 'loss': {'name': 'sorl'}}
@@ -234,9 +234,9 @@ def validate_native_config(cfg: DictConfig) -> None:
     """Raise :class:`~torchrl_sorl.trainer.config_schema.ConfigError` listing every problem of a composed
     TorchRL-native config (``examples/torchrl_native/train_sorl.py``), before anything is instantiated or data read.
 
-    Each group whose ``_target_`` is one of this project's (:data:`MOUNTS`: ``loss=sorl``, ``trainer=sorl``,
+    Each group whose ``_target_`` is one of this project's (``MOUNTS``: ``loss=sorl``, ``trainer=sorl``,
     ``replay_buffer=ogbench``, ``env=ogbench``, and TorchRL's Adam) has its keys checked with the rules of the
-    ``conf/`` keys :data:`NATIVE_KEYS` maps them to; a key that the group's config dataclass does not declare
+    ``conf/`` keys ``NATIVE_KEYS`` maps them to; a key that the group's config dataclass does not declare
     (``+trainer.learning_rate=1``) is named as unknown; the training dataset's task and file are checked as
     ``task.*`` is for ``examples/sorl/train.py``; ``device`` keys parse and exist; two learning rates are refused.
     TorchRL's own groups (``loss=fql``, ``trainer=fql``, ``logger``, ...) are TorchRL's to check.
