@@ -93,6 +93,7 @@ NATIVE_KEYS: dict[str, str] = {
 _NATIVE_RULES: dict[str, dict[str, Rule]] = {
     "trainer": {
         "seed": nullable(TRAIN["seed"]), "batch_size": nullable(TRAIN["optim.batch_size"]), "lr": TRAIN["optim.lr"],
+        "compile_cache_dir": TRAIN["compile.cache_dir"],
         "eval_num_steps": STEP_COUNT_OR_COUNTS,  # M's only: the native evaluation hook takes no adaptive entry
         "total_frames": integer(0), "offline_fraction": nullable(number(0, 1)), "optim_steps_per_batch": POSITIVE,
         "max_norm_growth": nullable(number(1, low_open=True)), "stop_on_nonfinite": BOOLEAN,

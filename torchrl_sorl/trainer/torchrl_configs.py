@@ -186,6 +186,7 @@ class SORLTrainerConfig(UpdateSettings, TrainerConfig):
     replay_buffer: Any = MISSING
     optimizer: Any = None
     compile: Any = default_of(SORLUpdater, "compile")  # True, False or "auto" (SORLUpdater's)
+    compile_cache_dir: str | None = None  # torch.compile's caches (use_compile_cache); null: torch's default
     fused: Any = default_of(SORLUpdater, "fused")  # True, False or "auto" (SORLUpdater's)
     precision: str = default_of(SORLUpdater, "precision")
     stop_on_nonfinite: bool = default_of(SORLTrainer, "stop_on_nonfinite")
@@ -378,7 +379,8 @@ def make_sorl_trainer(
     update = {f.name: kwargs.pop(f.name, f.default) for f in fields(UpdateSettings) if f.name != "gradient_steps"}
     check_settings(UpdateSettings, {**update, "gradient_steps": gradient_steps}, "trainer.")
     fast = {"enabled": kwargs.pop("compile", SORLTrainerConfig.compile), "fused": kwargs.pop("fused", SORLTrainerConfig.fused),
-            "precision": kwargs.pop("precision", SORLTrainerConfig.precision), "cache_dir": None}
+            "precision": kwargs.pop("precision", SORLTrainerConfig.precision),
+            "cache_dir": kwargs.pop("compile_cache_dir", None)}
     if seed is not None:
         torch.manual_seed(seed)
     if not isinstance(loss_module, LossModule):

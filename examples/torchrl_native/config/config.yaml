@@ -72,6 +72,7 @@ trainer:
   checkpoint: ${checkpoint}
   checkpoint_rotation: ${checkpoint_rotation}
   progress_bar: true
+  compile_cache_dir: ${run_dir}/compile_cache   # torch.compile's caches follow the run (when it compiles)
 
 hydra:
   run:
