@@ -206,8 +206,8 @@ def plot_setting(name: str, cells: Cells, tuned: Mapping[str, Any], judge_seeds:
         xs = [judged[e][1] for e in entries]
         ys = [judged[e][0] for e in entries]
         intervals = [wilson_interval(y, n) for y in ys]
-        return xs, ys, [[y - lo for y, (lo, _) in zip(ys, intervals, strict=True)],
-                        [hi - y for y, (_, hi) in zip(ys, intervals, strict=True)]]
+        return xs, ys, [[max(y - lo, 0.0) for y, (lo, _) in zip(ys, intervals, strict=True)],  # (rounding at 1)
+                        [max(hi - y, 0.0) for y, (_, hi) in zip(ys, intervals, strict=True)]]
 
     fixed = sorted(e for e in judged if family(e) is None)
     xs, ys, err = bars(fixed)
