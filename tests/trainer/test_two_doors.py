@@ -113,3 +113,13 @@ def test_a_setting_changed_through_either_door_reaches_the_same_object(key, valu
     through_native = _native_door(task, [f"{_native_name(key)}={value}"], monkeypatch)
     assert through_main == through_native
     assert through_main != _main_door(task, [])  # the change is one the objects show
+
+
+def test_the_native_command_line_keeps_hydra_s_flags_first():
+    line = native_command_line(["--cfg", "job", "-m", "task=scene-play-singletask-task1", "trainer.seed=1,2",
+                                "--info", "defaults"])
+    assert line[:5] == ["--cfg", "job", "-m", "--info", "defaults"] and line[-1] == "trainer.seed=1,2"
+    assert "task_name='scene-play-singletask-task1-v0'" in line
+    assert native_command_line(["--config-name", "fql", "task_name=x"]) == ["--config-name", "fql", "task_name=x"]
+    with pytest.raises(ValueError, match="one task per run"):
+        native_command_line(["task=scene-play-singletask-task1,scene-play-singletask-task2"])

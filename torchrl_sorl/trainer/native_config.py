@@ -153,8 +153,11 @@ def native_task_overrides(task: str = "default", overrides: Sequence[str] = ()) 
     return list(_task_overrides(task, tuple(overrides)))
 
 
-#: Hydra's command-line flags that take a value (the rest of ``-x`` / ``--x`` tokens take none).
-_VALUE_FLAGS = ("--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd", "--info", "-i")
+#: Hydra's command-line flags that take a value (the rest of ``-x`` / ``--x`` tokens take none), and ``--info``'s
+#: optional one.
+_VALUE_FLAGS = ("--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd", "--cfg", "-c", "--package",
+                "-p", "--experimental-rerun")
+_INFO = ("--info", "-i"), ("all", "config", "defaults", "defaults-tree", "plugins", "searchpath")
 
 
 def native_command_line(argv: Sequence[str]) -> list[str]:
@@ -167,14 +170,16 @@ def native_command_line(argv: Sequence[str]) -> list[str]:
     >>> line[0], line[1], line[-1]
     ('-m', "task_name='cube-single-play-singletask-task2-v0'", 'trainer.seed=1,2')
     """
-    flags, overrides, tokens = [], [], iter(argv)
-    for token in tokens:
+    flags, overrides, i = [], [], 0
+    while i < len(argv):
+        token = argv[i]
         if token.startswith("-"):
-            flags.append(token)
-            if token in _VALUE_FLAGS:
-                flags.append(next(tokens, ""))
+            takes = token in _VALUE_FLAGS or (token in _INFO[0] and i + 1 < len(argv) and argv[i + 1] in _INFO[1])
+            flags += argv[i:i + 1 + takes]
+            i += 1 + takes
         else:
             overrides.append(token)
+            i += 1
     names = [flags[i + 1] for i, flag in enumerate(flags[:-1]) if flag in ("--config-name", "-cn")]
     if "fql" in names or any(flag.endswith("=fql") for flag in flags):
         return list(argv)
