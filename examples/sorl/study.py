@@ -799,7 +799,7 @@ ADAPTIVE_ENTRIES = [*(f"adaptive:agree:{t}" for t in ("0.01", "0.02", "0.05", "0
 def adaptive(args: argparse.Namespace) -> None:
     """Train each setting's seeds (no sweep), evaluate each checkpoint on the fixed M's and the plan's adaptive
     entries, then write the page: tuned on seed 0, judged on the others (plan.md)."""
-    from sorl_lab.adaptive_study import plot_setting, read_cells, setting_section  # noqa: PLC0415
+    from sorl_lab.adaptive_study import claim_lines, plot_setting, read_cells, setting_section  # noqa: PLC0415
     from torchrl_sorl.scaling import read_scaling_rows  # noqa: PLC0415
 
     grid = f"sweep.num_steps=[{','.join(map(str, args.num_steps))},{','.join(ADAPTIVE_ENTRIES)}]"
@@ -818,18 +818,21 @@ def adaptive(args: argparse.Namespace) -> None:
              "Declared in [the plan](plan.md) before any run (its rules, tolerances, tuning and judging are applied "
              f"here as written). Command: `python examples/sorl/study.py adaptive --runs {args.runs} --out {args.out}`.",
              ""]
+    sections, judged = [], {}
     for name in args.settings:
         found = {s: read_scaling_rows(p) for s in args.seeds
                  if (p := args.runs / name / f"seed{s}" / "eval" / "scaling.csv").is_file()}
         if set(found) != set(args.seeds):
-            lines += [f"## {name}", "", f"Not evaluated yet: seeds {sorted(set(args.seeds) - set(found))}.", ""]
+            sections += [f"## {name}", "", f"Not evaluated yet: seeds {sorted(set(args.seeds) - set(found))}.", ""]
+            judged[name] = None
             continue
         cells, extra = read_cells(found)
-        section, verdicts, tuned = setting_section(name, cells, extra, args.seeds[0], args.seeds[1:], 50)
+        section, judged[name], tuned = setting_section(name, cells, extra, args.seeds[0], args.seeds[1:], 50)
         args.out.mkdir(parents=True, exist_ok=True)
         plot_setting(name, cells, tuned, args.seeds[1:], 50, args.out / f"{name}.png")
-        lines += [*section[:1], "", f"![{name}]({name}.png)", "", *section[2:]]
-    (args.out / "adaptive.md").write_text("\n".join(lines))
+        sections += [*section[:1], "", f"![{name}]({name}.png)", "", *section[2:]]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "adaptive.md").write_text("\n".join([*lines, *claim_lines(judged), "", *sections]))
     print(f"wrote {args.out / 'adaptive.md'}")
 
 

@@ -73,4 +73,5 @@ def test_report_only_writes_the_page_and_plots_from_scaling_csvs(tmp_path):
     assert "M* = 4" in page and "M_reach = 8" in page  # 0.9 at M = 4 and 8: ties go to the smaller M
     assert "| agree | `adaptive:agree:0.05` | 0.90 | 7.00 | **yes**: reaches M*=4 at 7.00 < 8" in page
     assert "## demo" in page and "Not evaluated yet: seeds [0, 1, 2]" in page
+    assert "- **agree**: default yes; demo not judged yet: **not settled**" in page
     assert matplotlib.image.imread(out / "default.png").shape[-1] in (3, 4)

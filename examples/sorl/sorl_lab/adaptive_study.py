@@ -20,7 +20,7 @@ from typing import Any
 
 from sorl_lab.seeds import wilson_interval
 
-__all__ = ["LADDER", "FAMILIES", "Verdict", "best_fixed", "family", "judge", "pool", "tune"]
+__all__ = ["LADDER", "FAMILIES", "Verdict", "best_fixed", "claim_lines", "family", "judge", "pool", "tune"]
 
 #: The trained ladder the rules choose from: the candidates for "the best fixed M" (M = 16 is reported only).
 LADDER = (1, 2, 4, 8)
@@ -230,3 +230,29 @@ def plot_setting(name: str, cells: Cells, tuned: Mapping[str, Any], judge_seeds:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def claim_lines(verdicts: Mapping[str, Sequence[Verdict] | None]) -> list[str]:
+    """The plan's claim per family: yes in every setting (``None``: a setting not judged yet, so no verdict).
+
+    >>> v = Verdict("q", "adaptive:q:0.1", 1.0, 3.0, 2, 0.9, 4, True, True, "reaches")
+    >>> claim_lines({"a": [v], "b": None})[-1]
+    '- **q**: a yes; b not judged yet: **not settled** (needs every setting)'
+    """
+    lines = ["## The claim, per rule family", "",
+             "It holds for a family when its tuned rule passes in all three settings (plan.md). Three families are "
+             "judged without a multiple-comparison correction.", ""]
+    for name in FAMILIES:
+        parts, settled, holds = [], True, True
+        for setting, found in verdicts.items():
+            if found is None:
+                parts.append(f"{setting} not judged yet")
+                settled = False
+                continue
+            mine = [v for v in found if v.family == name]
+            passed = bool(mine) and mine[0].passes
+            holds &= passed
+            parts.append(f"{setting} {'yes' if passed else 'no'}")
+        verdict = ("**does not hold**" if not holds else "**holds**") if settled or not holds else "**not settled** (needs every setting)"
+        lines.append(f"- **{name}**: {'; '.join(parts)}: {verdict}")
+    return lines
