@@ -104,6 +104,7 @@ nav:
       - "Sequential scaling on a CPU: the demo": results/sequential_scaling_demo/demo.md
       - "Sequential scaling on a CPU: the demo's M x N report": results/sequential_scaling_demo/scaling.md
       - "Adaptive steps per state: the plan": results/adaptive/plan.md
+      - "Adaptive steps per state: results": results/adaptive/adaptive.md
       - Benchmarks: results/benchmarks.md
   - API reference:
       - api/index.md

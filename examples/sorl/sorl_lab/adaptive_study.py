@@ -174,16 +174,18 @@ def setting_section(name: str, cells: Cells, extra: Mapping, tune_seed: int, jud
                   f"{'**yes**' if v.passes else 'no'}: {v.reason} |" for v in verdicts]
         lines.append("")
     lines += ["| entry | pooled success (judge seeds) [95% Wilson] | " + " | ".join(f"seed {s}" for s in seeds)
-              + " | steps per state | evaluations per state | ms per call |", "|---" * (5 + len(seeds)) + "|"]
+              + " | steps per state (judge seeds) | evaluations per state (judge seeds) | ms per call (judge seeds) |",
+              "|---" * (5 + len(seeds)) + "|"]
     n = episodes * len(judge_seeds)
     for entry in sorted(cells, key=_order):
         by_seed = cells[entry]
         pooled = judged.get(entry)
         text = "n/a" if pooled is None else "{:.2f} [{:.2f}, {:.2f}]".format(pooled[0], *wilson_interval(pooled[0], n))
         per_seed = " | ".join(f"{by_seed[s][0]:.2f}" if s in by_seed else "-" for s in seeds)
-        steps = statistics.fmean(v[0] for v in extra[entry].values())
-        evals = statistics.fmean(v[1] for v in by_seed.values())
-        ms = statistics.fmean(v[1] for v in extra[entry].values())
+        judges = [j for j in judge_seeds if j in by_seed] or list(by_seed)  # the verdict's seeds
+        steps = statistics.fmean(extra[entry][j][0] for j in judges)
+        evals = statistics.fmean(by_seed[j][1] for j in judges)
+        ms = statistics.fmean(extra[entry][j][1] for j in judges)
         mark = " (tuned)" if entry in tuned.values() else ""
         lines.append(f"| `{entry}`{mark} | {text} | {per_seed} | {steps:.2f} | {evals:.2f} | {ms:.2f} |")
     return [*lines, ""], verdicts, tuned
