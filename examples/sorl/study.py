@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shutil
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -826,6 +827,11 @@ def adaptive(args: argparse.Namespace) -> None:
             sections += [f"## {name}", "", f"Not evaluated yet: seeds {sorted(set(args.seeds) - set(found))}.", ""]
             judged[name] = None
             continue
+        for seed in found:  # the per-run reports as the evaluator wrote them
+            copied = args.out / "runs" / name / f"seed{seed}"
+            copied.mkdir(parents=True, exist_ok=True)
+            for report in (args.runs / name / f"seed{seed}" / "eval").glob("scaling*"):
+                shutil.copyfile(report, copied / report.name)
         cells, extra = read_cells(found)
         section, judged[name], tuned = setting_section(name, cells, extra, args.seeds[0], args.seeds[1:], 50)
         args.out.mkdir(parents=True, exist_ok=True)

@@ -75,3 +75,4 @@ def test_report_only_writes_the_page_and_plots_from_scaling_csvs(tmp_path):
     assert "## demo" in page and "Not evaluated yet: seeds [0, 1, 2]" in page
     assert "- **agree**: default yes; demo not judged yet: **not settled**" in page
     assert matplotlib.image.imread(out / "default.png").shape[-1] in (3, 4)
+    assert (out / "runs" / "default" / "seed2" / "scaling.csv").is_file()  # the per-run reports beside the page
