@@ -23,8 +23,7 @@ import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl,
 from torchrl_sorl.algorithms.hooks import SORLEvaluationHook
 from torchrl_sorl.envs import make_ogbench_env
 from torchrl_sorl.methods import SORL
-from torchrl_sorl.trainer.config_schema import compose_train_config
-from torchrl_sorl.trainer.native_config import NATIVE_KEYS, native_command_line
+from torchrl_sorl.trainer.native_config import NATIVE_KEYS, native_command_line, task_config
 
 NATIVE_CONFIG = Path(__file__).resolve().parents[2] / "examples/torchrl_native/config"
 PAPER_ENVIRONMENTS = ("antmaze-large-navigate", "antmaze-giant-navigate", "humanoidmaze-medium-navigate",
@@ -33,10 +32,15 @@ PAPER_ENVIRONMENTS = ("antmaze-large-navigate", "antmaze-giant-navigate", "human
 TASKS = ["default", *(f"{env}-singletask-task{i}" for env in PAPER_ENVIRONMENTS for i in range(1, 6))]
 
 
-@functools.cache
 def _specs(task_name: str) -> tuple[int, object]:
-    """The task's observation width and action spec, from its real environment (one per environment)."""
-    env = make_ogbench_env(task_name)
+    """The task's observation width and action spec, from its real environment (the same for an environment's
+    five tasks, so one environment is made per environment)."""
+    return _environment_specs(task_name.split("-singletask")[0])
+
+
+@functools.cache
+def _environment_specs(environment: str) -> tuple[int, object]:
+    env = make_ogbench_env(f"{environment}-singletask-v0")  # OGBench's default task of the environment
     try:
         return env.observation_spec_unbatched["observation"].shape[-1], env.action_spec_unbatched
     finally:
@@ -44,7 +48,7 @@ def _specs(task_name: str) -> tuple[int, object]:
 
 
 def _main_door(task: str, overrides: list[str]) -> dict:
-    cfg = compose_train_config([f"task={task}", "output_dir=/unused", *overrides])
+    cfg = task_config(task, overrides)  # compose_train_config, composed once per task (the native door reads it too)
     obs_dim, spec = _specs(cfg["task"]["name"])
     loss = SORL.build_loss(obs_dim, spec, cfg["network"], cfg["loss"])
     updater = SORL.make_updater(loss, cfg["optim"], cfg["compile"])

@@ -20,6 +20,7 @@ Examples:
 
 from __future__ import annotations
 
+import copy
 import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
@@ -51,7 +52,7 @@ from torchrl_sorl.trainer.config_schema import (
     number,
 )
 
-__all__ = ["MOUNTS", "NATIVE_KEYS", "NATIVE_RULES", "main_view", "native_command_line", "native_task_overrides", "validate_native_config"]
+__all__ = ["MOUNTS", "NATIVE_KEYS", "NATIVE_RULES", "main_view", "native_command_line", "native_task_overrides", "task_config", "validate_native_config"]
 
 _TARGETS = "torchrl_sorl.trainer.torchrl_configs."
 #: Where the native config mounts each of this project's groups, and the ``_target_`` of each.
@@ -136,8 +137,23 @@ def _hydra_value(value: Any) -> str:
 
 
 @functools.cache
+def _task_config(task: str, overrides: tuple[str, ...]) -> dict[str, Any]:
+    return compose_train_config([f"task={task}", "output_dir=.", *overrides])  # (output_dir: not a setting here)
+
+
+def task_config(task: str, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """``conf/`` composed for ``task`` (``output_dir=.``), as :func:`native_task_overrides` reads it: composed once
+    per process and task, a fresh copy each call.
+
+    >>> task_config("scene-play-singletask-task1")["loss"]["discount"]
+    0.99
+    """
+    return copy.deepcopy(_task_config(task, tuple(overrides)))
+
+
+@functools.cache
 def _task_overrides(task: str, overrides: tuple[str, ...]) -> tuple[str, ...]:
-    cfg = flatten(compose_train_config([f"task={task}", "output_dir=.", *overrides]))  # (output_dir: not a setting here)
+    cfg = flatten(_task_config(task, overrides))
     return tuple(f"{native}={_hydra_value(cfg[key])}" for native, key in NATIVE_KEYS.items() if key in cfg)
 
 
