@@ -32,10 +32,25 @@ def test_compile_pays_by_hand():
     assert compile_pays(1_000_000, 0.01)[0]  # a long run of small updates still pays
 
 
-def _decision(overrides, monkeypatch, caplog) -> tuple[SORLUpdater, str]:
+class _Clock:
+    """The probe's clock, ``seconds`` on from each reading to the next (it reads it before and after an update): the eager speed of that
+    config measured alone on this project's 2-core CPU, so that the decision does not depend on how busy the
+    machine running the tests is (on a loaded CI machine the main job's first updates took 136 ms, not 25 ms)."""
+
+    def __init__(self, seconds: float) -> None:
+        self.now, self.seconds = 0.0, seconds
+
+    def __call__(self) -> float:
+        self.now += self.seconds
+        return self.now
+
+
+def _decision(overrides, seconds, monkeypatch, caplog) -> tuple[SORLUpdater, str]:
     """The main door's updater for a composed config, stepped through its probe on batches of the task's widths
-    (torch.compile itself replaced by identity: the decision, not inductor, is under test)."""
+    (torch.compile itself replaced by identity: the decision, not inductor, is under test), at ``seconds`` an
+    update."""
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)
+    monkeypatch.setattr("torchrl_sorl.update._clock", _Clock(seconds))
     cfg = compose_cfg(["output_dir=/unused", *overrides])
     env = make_ogbench_env(cfg["task"]["name"])
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
@@ -49,10 +64,12 @@ def _decision(overrides, monkeypatch, caplog) -> tuple[SORLUpdater, str]:
 
 
 def test_the_main_job_stays_eager_and_a_reference_size_20k_run_compiles(monkeypatch, caplog):
-    main, said = _decision([], monkeypatch, caplog)  # the embedded default: 3 x 128, 15k updates
-    assert not main.compiled and "does not pay" in said and "staying eager" in said
+    # the embedded default (3 x 128, 15k updates) ran at about 40 updates/s alone; reference sizes at 5.11 (issue 37)
+    main, said = _decision([], 0.025, monkeypatch, caplog)
+    assert not main.compiled and "does not pay" in said and "staying eager" in said and "25.0 ms eager" in said
     caplog.clear()
-    long, said = _decision(["network=reference", "optim.gradient_steps=20000"], monkeypatch, caplog)
+    long, said = _decision(["network=reference", "optim.gradient_steps=20000", "optim.batch_size=16"], 1 / 5.11,
+                           monkeypatch, caplog)
     assert long.compiled and "compiling pays" in said and "compiling the update" in said
 
 

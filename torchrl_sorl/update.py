@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import statistics
 import time
 from collections.abc import Callable, Mapping
 from functools import partial
@@ -46,6 +45,7 @@ __all__ = ["OPTIMIZER_MODES", "PRECISIONS", "NonFiniteUpdateError", "PolyakUpdat
 
 OPTIMIZER_MODES = ("reference", "separate")
 PRECISIONS = ("fp32", "bf16")
+_clock = time.perf_counter  # what compile="auto" times its first updates with
 _log = logging.getLogger(__name__)
 
 
@@ -539,13 +539,13 @@ class SORLUpdater(Updater):
         the update compiled once it is known to pay (logged with the reason)."""
         if self._probe is None:
             return super().step(batch)
-        start = time.perf_counter()
+        start = _clock()
         metrics = super().step(batch)
         if self.loss_device.type == "cuda":
             torch.cuda.synchronize(self.loss_device)
-        self._probe.append(time.perf_counter() - start)
+        self._probe.append(_clock() - start)
         if len(self._probe) == self.AUTO_PROBE:
-            eager = statistics.median(self._probe[self.AUTO_WARM:])
+            eager = min(self._probe[self.AUTO_WARM:])  # the least disturbed update: a busy machine inflates the rest
             pays, why = compile_pays(max(self._planned - self.AUTO_PROBE, 0), eager)
             _log.info("SORLUpdater compile='auto': %s; %s", why, "compiling the update" if pays else "staying eager")
             self._probe = None

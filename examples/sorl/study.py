@@ -830,7 +830,7 @@ def adaptive(args: argparse.Namespace) -> None:
         for seed in found:  # the per-run reports as the evaluator wrote them
             copied = args.out / "runs" / name / f"seed{seed}"
             copied.mkdir(parents=True, exist_ok=True)
-            for report in (args.runs / name / f"seed{seed}" / "eval").glob("scaling*"):
+            for report in (args.runs / name / f"seed{seed}" / "eval").glob("scaling*.[cp][sn][vg]"):  # csv, png
                 shutil.copyfile(report, copied / report.name)
         cells, extra = read_cells(found)
         section, judged[name], tuned = setting_section(name, cells, extra, args.seeds[0], args.seeds[1:], 50)

@@ -42,6 +42,7 @@ def tiny_overrides(data_dir: Path, out_dir: Path | None, steps: int = 12, loss: 
         "checkpoint.keep_last=2",
         "logger.log_interval=4",
         "logger.progress=false",
+        "compile.enabled=false",  # compile=auto's timing would make a test's run depend on the machine's load
     ]
 
 
