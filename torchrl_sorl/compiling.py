@@ -64,8 +64,7 @@ def cpu_has_bf16_units() -> bool:
         >>> isinstance(cpu_has_bf16_units(), bool)
         True
     """
-    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
-    return any(check() for check in checks if check) or not any(checks)  # a torch that cannot tell: no word
+    return _has_bf16_units() or not any(_bf16_checks())  # a torch that cannot tell: no word
 
 
 def say_if_bf16_is_slow(who: str, device: torch.device | str) -> None:
@@ -97,9 +96,14 @@ def compile_pays(planned_updates: int, eager_seconds: float, *, warmup_s: float 
                               f"x (1 - 1/{speedup:g}) = {saved:.0f} s saved against a {warmup_s:.0f} s compile")
 
 
+def _bf16_checks() -> list:
+    """torch's tests for this CPU's bf16 units (avx512_bf16, AMX tiles); ``None`` where this torch has none."""
+    return [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+
+
 def _has_bf16_units() -> bool:
-    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
-    return any(check() for check in checks if check)
+    """Whether torch reports bf16 units on this CPU (``False`` where it cannot tell)."""
+    return any(check() for check in _bf16_checks() if check)
 
 
 def resolve_precision(precision: str, device: torch.device | str, fused: bool) -> str:

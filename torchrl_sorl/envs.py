@@ -99,9 +99,7 @@ def _make_gym_env(env_id: str) -> Any:
 
 
 def _make_single_env(env_id: str, device: torch.device | str | None, render: bool) -> EnvBase:
-    env = _quiet_box_cast(GymWrapper)(_make_gym_env(env_id), device=device)
-    env.set_info_dict_reader(OGBenchSuccessReader())
-    env = TransformedEnv(env, DoubleToFloat())
+    env = _gym_env(_make_gym_env(env_id), env_id, device)
     if render:
         # OGBench envs render through ``env.render()`` and declare no ``render_modes``, so gym's pixel wrapper
         # does not apply; TorchRL's render transform calls ``render()`` after every reset and step.
@@ -230,13 +228,24 @@ def _gym_env(gym_env: Any, name: str, device: torch.device | str | None) -> EnvB
     if not isinstance(gym_env.observation_space, gymnasium.spaces.Box):
         raise ValueError(f"{name}: its environment's observations are {type(gym_env.observation_space).__name__}; "
                          "the shortcut policy takes a Box (a flat vector)")
-    env = GymWrapper(gym_env, device=device)
+    env = _quiet_box_cast(GymWrapper)(gym_env, device=device)
     env.set_info_dict_reader(OGBenchSuccessReader())  # info["success"] where the env has it, else False
     return TransformedEnv(env, DoubleToFloat())
 
 
 def _recovered_env(dataset: Any, device: torch.device | str | None) -> EnvBase:
     return _gym_env(dataset.recover_environment(eval_env=True), dataset.spec.dataset_id, device)
+
+
+def _copies(single: Callable[[], EnvBase], num_envs: int, seed: int | None,
+            device: torch.device | str | None) -> EnvBase:
+    """``single()``, or ``num_envs`` of them in a ``SerialEnv``; seeded when ``seed`` is given."""
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    env = single() if num_envs == 1 else SerialEnv(num_envs, single, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
 
 
 def make_gym_env(env_id: str, *, num_envs: int = 1, seed: int | None = None,
@@ -249,16 +258,7 @@ def make_gym_env(env_id: str, *, num_envs: int = 1, seed: int | None = None,
     """
     import gymnasium  # noqa: PLC0415
 
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-
-    def single() -> EnvBase:
-        return _gym_env(gymnasium.make(env_id), env_id, device)
-
-    env = single() if num_envs == 1 else SerialEnv(num_envs, single, device=device)
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return _copies(lambda: _gym_env(gymnasium.make(env_id), env_id, device), num_envs, seed, device)
 
 
 def make_minari_env(
@@ -276,13 +276,5 @@ def make_minari_env(
     """
     from torchrl_sorl.data.minari import open_minari  # noqa: PLC0415  (minari is imported only where used)
 
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     data = open_minari(dataset, download=download) if isinstance(dataset, (str, Path)) else dataset
-    if num_envs == 1:
-        env = _recovered_env(data, device)
-    else:
-        env = SerialEnv(num_envs, functools.partial(_recovered_env, data, device), device=device)
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return _copies(functools.partial(_recovered_env, data, device), num_envs, seed, device)
