@@ -4,8 +4,10 @@ Each attempt is a fresh process that builds the reference-size update (obs 28, a
 ``update_rate.py``), compiles it (``compile=True``) and times ``--updates`` updates, with the system's temporary
 folder emptied first (so torch's default inductor cache, ``/tmp/torchinductor_<user>``, is gone) and
 ``TORCHINDUCTOR_CACHE_DIR`` at the run's cache (``use_compile_cache``, what ``compile.cache_dir`` sets). The first
-attempt finds that cache empty (cold); the next ones find it filled (warm), as a resumed, requeued or next-seed
-job would. Printed: each attempt's wall time to the end of its updates, and cold / warm.
+attempt finds that cache empty (cold); the next ones find it filled (warm), as a resumed or next-seed job would,
+and the last one reads a copy of the cache in another folder, as a requeued job whose run directory was moved
+(or copied to another machine with the same torch and CPU kind) would. Printed: each attempt's wall time to the
+end of its updates, and cold / warm.
 
     python benchmarks/compile_cache.py                   # 1 cold + 2 warm attempts, 20 updates each
     python benchmarks/compile_cache.py --hidden 128 --layers 3 --obs-dim 2 --action-dim 2   # the embedded default's sizes
@@ -14,13 +16,18 @@ job would. Printed: each attempt's wall time to the end of its updates, and cold
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
+import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import cpu_model, report  # noqa: E402  (benchmarks/ is not a package)
 
 CHILD = """
 import sys, time, torch
@@ -67,14 +74,27 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument("--warm", type=int, default=2, help="warm attempts after the cold one")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--markdown", default=None, help="append the result table to this file")
     args = parser.parse_args()
+    import torch
+
     with tempfile.TemporaryDirectory() as run:
-        cache = Path(run) / "compile_cache"
+        cache, moved = Path(run) / "compile_cache", Path(run) / "moved" / "compile_cache"
         cold = attempt(cache, args)
         warm = [attempt(cache, args) for _ in range(args.warm)]
-    print(f"cold (empty run cache, empty /tmp): {cold:.1f} s")
-    print("warm (the run's cache, empty /tmp): " + ", ".join(f"{w:.1f} s" for w in warm))
-    print(f"cold / warm (median): {cold / statistics.median(warm):.2f}x")
+        shutil.copytree(cache, moved)
+        warm_moved = attempt(moved, args)
+    lines = [f"### {datetime.date.today()} on {cpu_model()}, {args.threads} threads (torch {torch.__version__})", "",
+             f"A fresh process compiles the update (obs {args.obs_dim}, action {args.action_dim}, {args.layers} x "
+             f"{args.hidden}, batch 256, `compile=True`) and runs {args.updates} updates, its temporary folder empty "
+             "(torch's default inductor cache gone); wall time of the whole process.", "",
+             "| attempt | run's compile cache | s |", "|---|---|---|",
+             f"| cold | empty | {cold:.1f} |"]
+    lines += [f"| warm {i + 1} | filled by the cold attempt | {w:.1f} |" for i, w in enumerate(warm)]
+    lines += [f"| warm, moved | a copy in another folder | {warm_moved:.1f} |", "",
+              f"cold / warm (median of the warm attempts): {cold / statistics.median(warm):.2f}x; "
+              f"cold / moved: {cold / warm_moved:.2f}x."]
+    report(lines, args.markdown)
 
 
 if __name__ == "__main__":

@@ -4,9 +4,13 @@ Reference sizes by default (obs 28, action 5 as cube-single; actor and critic 4 
 256). Every configuration is built and warmed up first, then timed in interleaved rounds (the median round
 counts), so that a slow spell of a shared machine hits all of them alike. Ratios to the yardstick (a minimal
 plain eager port of the detached math, ``benchmarks/yardstick.py``) are the figures that carry across machines;
-the authors' JAX SORL ran at 0.62x that yardstick on the 2026-12-15 CPU (``issues show 8``).
+the authors' JAX SORL ran at 0.62x that yardstick on the 2026-12-15 CPU (``issues show 8``). With
+``--authors-python`` (a Python with JAX and the authors' dependencies) and ``--reference`` (their checkout), their
+jitted update is timed in the same rounds (``scripts/authors_update_rate.py``, a child process that runs a round
+when asked), and `x JAX` is measured, not estimated.
 
     python benchmarks/update_rate.py                                    # reference sizes, CPU
+    python benchmarks/update_rate.py --authors-python /work/jaxvenv/bin/python --reference /work/sorl_ref
     python benchmarks/update_rate.py --hidden 128 --layers 3 --obs-dim 2 --action-dim 2  # embedded default
     python benchmarks/update_rate.py --device cuda --cudagraph          # GPU, with the CUDA-graph rows
 
@@ -18,6 +22,8 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
+import subprocess
 import statistics
 import sys
 import time
@@ -109,6 +115,36 @@ def make_yardstick(args, device: torch.device, bf16: bool) -> Callable[[], None]
     return lambda: update.step(*batch)
 
 
+class AuthorsUpdate:
+    """The authors' jitted update in a child process (``scripts/authors_update_rate.py``), timed one round at a
+    time when asked, so its rounds interleave with ours."""
+
+    SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "authors_update_rate.py"
+
+    def __init__(self, args) -> None:
+        command = [args.authors_python, str(self.SCRIPT), "--reference", str(args.reference), "--obs-dim",
+                   str(args.obs_dim), "--action-dim", str(args.action_dim), "--hidden", str(args.hidden),
+                   "--layers", str(args.layers), "--batch", str(args.batch), "--warmup", str(args.warmup)]
+        self.child = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        started = self._read()
+        self.version, self.warmup_s = started["jax"], started["warmup_s"]
+
+    def _read(self) -> dict:
+        line = self.child.stdout.readline()
+        if not line:
+            raise RuntimeError(f"the authors' update process stopped (exit {self.child.wait()}); see its stderr")
+        return json.loads(line)
+
+    def timed(self, n: int) -> float:
+        self.child.stdin.write(f"{n}\n")
+        self.child.stdin.flush()
+        return self._read()["updates_per_s"]
+
+    def close(self) -> None:
+        self.child.stdin.close()
+        self.child.wait()
+
+
 def timed(run: Callable[[], None], n: int, device: torch.device, seed: int) -> float:
     torch.manual_seed(seed)  # the same step counts k for every configuration in a round
     synchronize(device)
@@ -129,8 +165,14 @@ def main() -> None:
     parser.add_argument("--skip-compile", action="store_true")
     parser.add_argument("--skip-bf16", action="store_true", help="drop the bf16 rows (slow without bf16 units)")
     parser.add_argument("--cudagraph", action="store_true", help="add the CUDA-graph rows (needs --device cuda)")
-    parser.add_argument("--only", default=None, help="run only the rows whose label contains this text")
+    parser.add_argument("--only", nargs="+", default=None,
+                        help="run only the rows whose label contains one of these texts")
+    parser.add_argument("--authors-python", default=None,
+                        help="a Python with JAX and the authors' dependencies: adds their jitted update as a row")
+    parser.add_argument("--reference", type=Path, default=None, help="checkout of nico-espinosadice/SORL")
     args = parser.parse_args()
+    if (args.authors_python is None) != (args.reference is None):
+        parser.error("--authors-python and --reference go together")
     device = apply_threads(args)
     if args.cudagraph and device.type != "cuda":
         parser.error("--cudagraph needs --device cuda")
@@ -141,7 +183,7 @@ def main() -> None:
     if not args.skip_bf16:
         runners["yardstick under bf16 autocast"] = make_yardstick(args, device, True)
     for label, options in configurations(args):
-        if args.only is None or args.only in label:
+        if args.only is None or any(text in label for text in args.only):
             runners[label] = make_runner(args, device, options)
     warmup_s: dict[str, float] = {}
     for label, run in runners.items():
@@ -150,29 +192,46 @@ def main() -> None:
             run()
         warmup_s[label] = time.perf_counter() - start
         print(f"warm: {label} ({warmup_s[label]:.0f} s)", flush=True)
-    rates: dict[str, list[float]] = {label: [] for label in runners}
+    authors = AuthorsUpdate(args) if args.authors_python else None
+    jax_label = f"the authors' jitted update (JAX {authors.version}, fp32)" if authors else None
+    if authors:
+        warmup_s[jax_label] = authors.warmup_s
+    rates: dict[str, list[float]] = {label: [] for label in [*runners, *([jax_label] if authors else [])]}
     for round_ in range(args.rounds):
         for label, run in runners.items():
             rates[label].append(timed(run, args.updates, device, seed=round_))
+        if authors:
+            rates[jax_label].append(authors.timed(args.updates))
+    if authors:
+        authors.close()
     median = {label: statistics.median(r) for label, r in rates.items()}
     yardstick = median["yardstick (plain PyTorch eager, fp32)"]
+    jax_rate = median[jax_label] / yardstick if authors else JAX_PER_YARDSTICK
+    versus = ("`x JAX` = updates/s over the authors' row, timed in the same rounds; `per round` = the median and "
+              "range of each round's own ratio to the authors' rate in that round (paired, so a slow spell of the "
+              "machine that hits both cancels)" if authors else
+              f"`x JAX` = ratio / {JAX_PER_YARDSTICK}, an estimate from one CPU measurement of the authors' code")
 
     lines = [
         f"### {datetime.date.today()} on {machine(device)} (torch {torch.__version__})",
         "",
         f"Full SORL update (critic + actor Adam steps + both target updates), batch {args.batch}, obs "
         f"{args.obs_dim}, action {args.action_dim}, MLPs {args.layers} x {args.hidden}; median of {args.rounds} "
-        f"interleaved rounds of {args.updates} updates (min-max in brackets). `x JAX` = ratio / "
-        f"{JAX_PER_YARDSTICK}, an estimate from one CPU measurement of the authors' code. `warm-up s`: the "
+        f"interleaved rounds of {args.updates} updates (min-max in brackets). {versus}. `warm-up s`: the "
         f"{args.warmup} warm-up updates, compiling included (less when torch's compile cache already holds the graphs).",
         "",
-        "| update | updates/s | ratio to yardstick | x JAX (est.) | warm-up s |",
-        "|---|---|---|---|---|",
+        f"| update | updates/s | ratio to yardstick | x JAX{' | x JAX per round' if authors else ' (est.)'} | warm-up s |",
+        f"|---|---|---|---|{'---|' if authors else ''}---|",
     ]
     for label, rate in median.items():
         spread = f"{min(rates[label]):.2f}-{max(rates[label]):.2f}"
         ratio = rate / yardstick
-        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / JAX_PER_YARDSTICK:.2f} | {warmup_s[label]:.0f} |")
+        paired = ""
+        if authors:
+            per_round = [ours / theirs for ours, theirs in zip(rates[label], rates[jax_label], strict=True)]
+            paired = f" {statistics.median(per_round):.2f} ({min(per_round):.2f}-{max(per_round):.2f}) |"
+        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / jax_rate:.2f} |{paired} "
+                     f"{warmup_s[label]:.0f} |")
     guard = [f"{label}: {median[label] / median[label + ' unguarded']:.3f}" for label in median
              if label + " unguarded" in median]
     if guard:

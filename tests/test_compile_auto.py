@@ -96,7 +96,10 @@ def test_precision_auto_is_fp32_without_bf16_units(monkeypatch, caplog):
 
 
 def test_the_compile_cache_follows_the_run(tmp_path, monkeypatch):
-    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    # importing tensordict writes torch's default cache folder into the environment: the run's folder still wins
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
     monkeypatch.delenv("TRITON_CACHE_DIR", raising=False)
     path = use_compile_cache(tmp_path / "run" / "compile_cache")
     assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path) and path.is_dir()
@@ -105,3 +108,5 @@ def test_the_compile_cache_follows_the_run(tmp_path, monkeypatch):
     assert cache_dir() == str(path)  # where inductor writes its FX-graph and AOTAutograd caches
     cfg = compose_cfg([f"output_dir={tmp_path / 'out'}"])
     assert cfg["compile"]["cache_dir"] == f"{tmp_path / 'out'}/compile_cache" and cfg["compile"]["enabled"] == "auto"
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))  # one the user set wins
+    assert use_compile_cache(tmp_path / "run" / "compile_cache") == tmp_path / "mine"
