@@ -77,7 +77,8 @@ def configurations(args) -> list[tuple[str, dict]]:
     """(row label, SORLUpdater options) of our paths; ``optimizer``/``detach`` pick the math."""
     rows = []
     for optimizer, detach, math in (("separate", True, "default (separate, detached)"),
-                                    ("reference", False, "reference math (reference, leaked TD gradient)")):
+                                    ("reference", False, "reference math (reference, leaked TD gradient)"),
+                                    ("reference", True, "reference optimizer, detached")):
         base = {"optimizer": optimizer, "detach": detach}
         # "plain": through the TorchRL modules (fused=False); "fused": on plain tensors (the default, fused="auto")
         variants = [("plain", {"fused": False}), ("fused", {"fused": True}),

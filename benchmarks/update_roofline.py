@@ -10,6 +10,11 @@ rewrite of the same arithmetic could gain on this CPU in fp32. Embedded-default 
 
     python benchmarks/update_roofline.py --threads 1
     python benchmarks/update_roofline.py --threads 1 --hidden 512 --layers 4 --obs-dim 28 --action-dim 5
+    python benchmarks/update_roofline.py --threads 2 --hidden 512 --layers 4 --obs-dim 28 --action-dim 5 \
+        --math reference --compile     # the authors' update (joint Adam, leaked TD gradient), compiled
+
+``--math reference`` counts and times the reference math (``optimizer="reference"``, ``detach_next_action=False``);
+``--compile`` times the compiled update (the operations are counted on an eager twin with the same weights).
 
 SORL: Espinosa-Dice et al., arXiv 2505.22866.
 """
@@ -57,20 +62,30 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--updates", type=int, default=60, help="updates counted and timed")
     parser.add_argument("--rounds", type=int, default=3, help="timed rounds; the best counts (a quiet spell)")
+    parser.add_argument("--math", choices=("default", "reference"), default="default",
+                        help="default: separate Adams, detached next action; reference: the authors' update")
+    parser.add_argument("--compile", action="store_true", help="time the compiled update")
     args = parser.parse_args()
     exit_if_parse_only(args)
     device = apply_threads(args)
-    torch.manual_seed(0)
-    updater = SORLUpdater(build(args.obs_dim, args.action_dim, device, args.hidden, True, args.layers))
+    reference = args.math == "reference"
+
+    def make(compile: bool) -> SORLUpdater:
+        torch.manual_seed(0)
+        loss = build(args.obs_dim, args.action_dim, device, args.hidden, not reference, args.layers)
+        return SORLUpdater(loss, optimizer="reference" if reference else "separate", compile=compile)
+
+    updater, counted = make(args.compile), (make(False) if args.compile else None)
+    counted = counted or updater
     batch = random_batch(args.batch, args.obs_dim, args.action_dim, device)
-    for _ in range(10):  # warm-up (allocator, first calls)
+    for _ in range(40 if args.compile else 10):  # warm-up (allocator, first calls; every k compiled)
         updater.step(batch)
 
     torch.manual_seed(1)
     counter, shapes = FlopCounterMode(display=False), _Shapes()
     with counter, shapes:
         for _ in range(args.updates):
-            updater.step(batch)
+            counted.step(batch)
     flops = counter.get_total_flops() / args.updates
     matmul_flops = sum(v for op, v in counter.get_flop_counts()["Global"].items() if str(op) in MATMULS)
     matmul_flops /= args.updates
@@ -100,6 +115,7 @@ def main() -> None:
     lines = [
         f"## Update roofline: {datetime.date.today()}, {machine(device)}",
         "",
+        f"{args.math} math{', compiled' if args.compile else ''}; "
         f"{args.hidden} x {args.layers} networks, obs {args.obs_dim}, action {args.action_dim}, batch {args.batch}; "
         f"{args.updates} updates counted (FlopCounterMode) and timed, best of {args.rounds} rounds.",
         "",

@@ -21,7 +21,8 @@ __all__ = ["COMPILE_SPEEDUP", "COMPILE_WARMUP_S", "allow_compiled_graphs", "comp
            "resolve_precision", "say_if_bf16_is_slow", "say_once", "use_compile_cache"]
 
 #: What compiling the SORL update costs once: a process that compiled it cold (an empty inductor cache) took 175 s
-#: more than eager at the reference sizes (AMD EPYC Zen 3, 2 threads; issue 37's measurement, benchmarks/RESULTS.md).
+#: more than eager at the reference sizes (AMD EPYC Zen 3, 2 threads; issue 37's measurement; 162 s again in
+#: benchmarks/compile_cache.py on 2026-12-24, benchmarks/RESULTS.md).
 COMPILE_WARMUP_S = 175.0
 #: What it gains per update: the compiled update ran 1.11-1.36x the eager one there; ``compile="auto"`` counts on the
 #: smallest.
