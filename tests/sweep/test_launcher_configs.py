@@ -58,6 +58,17 @@ def test_a_paper_sweep_job_passes_the_trainers_validation(tmp_path):
     validate_train_config(_job("paper", tmp_path))
 
 
+def test_the_paper_grids_jobs_share_one_compile_cache(tmp_path):
+    """Each job compiles (compile.enabled=auto at 1M updates) into the sweep's one cache, not its own folder."""
+    caches = set()
+    for env, task_id, seed in (("pointmaze-medium-navigate", 2, 0), ("cube-single-play", 1, 3)):
+        out = tmp_path / "sweeps/paper" / f"{env}-singletask-task{task_id}-v0" / f"seed{seed}"
+        job = compose_cfg(["+sweep=paper", f"ogbench={env}", f"task_id={task_id}", f"seed={seed}", f"output_dir={out}"])
+        assert job["compile"]["enabled"] == "auto" and job["optim"]["gradient_steps"] == 1_000_000
+        caches.add(Path(job["compile"]["cache_dir"]).resolve())
+    assert caches == {tmp_path / "sweeps/paper/compile_cache"}
+
+
 def test_gpu_recipe_is_the_paper_sweep_on_cuda_with_the_fast_update(tmp_path):
     cfg = _compose("+sweep=paper_gpu")
     assert cfg.device == "cuda" and cfg.replay_buffer.storage == "device"

@@ -16,6 +16,11 @@ eval:
     num_samples: [1, 4, 16, 32]
     num_episodes: 50
 
+compile:
+  # one compile cache for the whole grid (hydra.sweep.dir, two levels above each job's <task>/seed<k>): a job's
+  # next seed, its requeued attempt or another task of the same sizes warms from what the first job compiled
+  cache_dir: ${output_dir}/../../compile_cache
+
 checkpoint:
   interval: 25000   # a pre-empted job redoes at most this many updates
   keep_last: 2
