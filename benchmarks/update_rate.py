@@ -23,8 +23,8 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import subprocess
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable

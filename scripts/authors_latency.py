@@ -22,30 +22,40 @@ import time
 from pathlib import Path
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_agent_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--reference`` (their checkout) and the networks' sizes, reference sizes by default (also
+    ``scripts/authors_update_rate.py``'s)."""
     parser.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
     parser.add_argument("--obs-dim", type=int, default=28)
     parser.add_argument("--action-dim", type=int, default=5)
     parser.add_argument("--hidden", type=int, default=512)
     parser.add_argument("--layers", type=int, default=4)
+
+
+def make_agent(args: argparse.Namespace, observations, actions, **settings):
+    """The authors' ``SORLAgent`` with their defaults at ``args``' sizes (and ``settings``), from example rows."""
+    sys.path.insert(0, str(args.reference.resolve()))
+    from agents.sorl import SORLAgent, get_config
+
+    config = get_config()
+    config.update(dict(actor_layer_size=args.hidden, actor_num_layers=args.layers, value_layer_size=args.hidden,
+                       value_num_layers=args.layers, **settings))
+    return SORLAgent.create(0, observations, actions, dict(config))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_agent_arguments(parser)
     parser.add_argument("--cases", nargs="+", default=["1,1", "8,1", "8,32"], help="M,N pairs")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 256])
     parser.add_argument("--calls", type=int, default=300)
     parser.add_argument("--seconds", type=float, default=3.0, help="at most about this long per case")
     args = parser.parse_args(argv)
 
-    sys.path.insert(0, str(args.reference.resolve()))
     import jax
     import numpy as np
-    from agents import agents
-    from agents.sorl import get_config
 
-    config = get_config()
-    config.update(actor_layer_size=args.hidden, actor_num_layers=args.layers, value_layer_size=args.hidden,
-                  value_num_layers=args.layers)
-    agent = agents["sorl"].create(0, np.zeros((1, args.obs_dim), np.float32),
-                                  np.zeros((1, args.action_dim), np.float32), config)
+    agent = make_agent(args, np.zeros((1, args.obs_dim), np.float32), np.zeros((1, args.action_dim), np.float32))
     result, key = {}, jax.random.PRNGKey(0)
     for case in args.cases:
         m, n = map(int, case.split(","))

@@ -18,28 +18,19 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from authors_latency import add_agent_arguments, make_agent
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--reference", type=Path, required=True, help="checkout of nico-espinosadice/SORL")
-    parser.add_argument("--obs-dim", type=int, default=28)
-    parser.add_argument("--action-dim", type=int, default=5)
-    parser.add_argument("--hidden", type=int, default=512)
-    parser.add_argument("--layers", type=int, default=4)
+    add_agent_arguments(parser)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--warmup", type=int, default=40, help="updates before the first round (compiling included)")
     args = parser.parse_args()
-    sys.path.insert(0, str(args.reference.resolve()))
     import jax
-    from agents.sorl import SORLAgent, get_config
 
-    config = get_config()
-    config.update(dict(actor_layer_size=args.hidden, actor_num_layers=args.layers, value_layer_size=args.hidden,
-                       value_num_layers=args.layers, batch_size=args.batch))
     rng = np.random.default_rng(0)
     n = args.batch
     batch = dict(observations=rng.standard_normal((n, args.obs_dim)).astype(np.float32),
@@ -48,7 +39,7 @@ def main() -> None:
                  masks=np.ones(n, np.float32),
                  next_observations=rng.standard_normal((n, args.obs_dim)).astype(np.float32))
     batch = jax.device_put(batch)
-    agent = SORLAgent.create(0, batch["observations"], batch["actions"], dict(config))
+    agent = make_agent(args, batch["observations"], batch["actions"], batch_size=args.batch)
     start = time.perf_counter()
     for _ in range(args.warmup):
         agent, info = agent.update(batch)
