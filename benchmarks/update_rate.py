@@ -207,7 +207,7 @@ def main() -> None:
         authors.close()
     median = {label: statistics.median(r) for label, r in rates.items()}
     yardstick = median["yardstick (plain PyTorch eager, fp32)"]
-    jax_rate = median[jax_label] / yardstick if authors else JAX_PER_YARDSTICK
+    jax_per_yardstick = median[jax_label] / yardstick if authors else JAX_PER_YARDSTICK  # measured, or the estimate
     versus = ("`x JAX` = updates/s over the authors' row, timed in the same rounds; `per round` = the median and "
               "range of each round's own ratio to the authors' rate in that round (paired, so a slow spell of the "
               "machine that hits both cancels)" if authors else
@@ -231,7 +231,7 @@ def main() -> None:
         if authors:
             per_round = [ours / theirs for ours, theirs in zip(rates[label], rates[jax_label], strict=True)]
             paired = f" {statistics.median(per_round):.2f} ({min(per_round):.2f}-{max(per_round):.2f}) |"
-        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / jax_rate:.2f} |{paired} "
+        lines.append(f"| {label} | {rate:.2f} ({spread}) | {ratio:.2f} | {ratio / jax_per_yardstick:.2f} |{paired} "
                      f"{warmup_s[label]:.0f} |")
     guard = [f"{label}: {median[label] / median[label + ' unguarded']:.3f}" for label in median
              if label + " unguarded" in median]

@@ -75,8 +75,8 @@ def main() -> None:
         loss = build(args.obs_dim, args.action_dim, device, args.hidden, not reference, args.layers)
         return SORLUpdater(loss, optimizer="reference" if reference else "separate", compile=compile)
 
-    updater, counted = make(args.compile), (make(False) if args.compile else None)
-    counted = counted or updater
+    updater = make(args.compile)
+    counted = make(False) if args.compile else updater  # FlopCounterMode counts the eager twin's operations
     batch = random_batch(args.batch, args.obs_dim, args.action_dim, device)
     for _ in range(40 if args.compile else 10):  # warm-up (allocator, first calls; every k compiled)
         updater.step(batch)
