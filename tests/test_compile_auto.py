@@ -102,10 +102,10 @@ def test_the_compile_cache_follows_the_run(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())
     monkeypatch.delenv("TRITON_CACHE_DIR", raising=False)
     path = use_compile_cache(tmp_path / "run" / "compile_cache")
-    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path) and path.is_dir()
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path) and not path.exists()  # made by a compile, if any
     from torch._inductor.runtime.cache_dir_utils import cache_dir
 
-    assert cache_dir() == str(path)  # where inductor writes its FX-graph and AOTAutograd caches
+    assert cache_dir() == str(path) and path.is_dir()  # where inductor writes its FX-graph and AOTAutograd caches
     cfg = compose_cfg([f"output_dir={tmp_path / 'out'}"])
     assert cfg["compile"]["cache_dir"] == f"{tmp_path / 'out'}/compile_cache" and cfg["compile"]["enabled"] == "auto"
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))  # one the user set wins

@@ -130,14 +130,16 @@ def resolve_precision(precision: str, device: torch.device | str, fused: bool) -
 def use_compile_cache(directory: str | Path) -> Path:
     """Keep torch.compile's caches (inductor's FX graph and AOTAutograd caches, Triton's kernels) in ``directory``,
     so that a resumed, requeued or next-seed job of the same run warms from them, on this or another machine with
-    the same torch and CPU / GPU kind. Set before the first compile of the process. A ``TORCHINDUCTOR_CACHE_DIR``
-    the user set wins; torch's own default (``<tmp>/torchinductor_<user>``, which importing tensordict already
-    writes into the environment) does not.
+    the same torch and CPU / GPU kind. Set before the first compile of the process; the folder is made by the first
+    compile that writes to it, so a run that stays eager leaves none. A ``TORCHINDUCTOR_CACHE_DIR`` the user set
+    wins; torch's own default (``<tmp>/torchinductor_<user>``, which importing tensordict already writes into the
+    environment) does not.
 
     Examples:
-        >>> import tempfile
-        >>> use_compile_cache(tempfile.mkdtemp()).is_dir()
-        True
+        >>> import os, tempfile
+        >>> path = use_compile_cache(os.path.join(tempfile.mkdtemp(), "compile_cache"))
+        >>> os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path), path.exists()
+        (True, False)
     """
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 
@@ -145,7 +147,6 @@ def use_compile_cache(directory: str | Path) -> Path:
     if chosen and os.path.abspath(chosen) == os.path.abspath(default_cache_dir()):
         chosen = None  # torch's default, written by an import: not the user's choice
     path = Path(chosen or directory).expanduser().resolve()
-    path.mkdir(parents=True, exist_ok=True)
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(path)
     os.environ.setdefault("TRITON_CACHE_DIR", str(path / "triton"))
     say_once(_log, ("compile cache", str(path)), "torch.compile caches in %s", path)
