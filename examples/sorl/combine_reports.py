@@ -3,8 +3,10 @@
 Train with different back-propagated step counts, then plot success vs inference steps for each
 (max_k_backprop, best-of-N) pair (SORL, arXiv 2505.22866, "sequential extrapolation"):
 
-    python examples/sorl/train.py -m loss.max_k_backprop=1,2,8
-    python examples/sorl/combine_reports.py multirun/<task>/*/scaling/scaling.csv --out extrapolation
+    python examples/sorl/train.py -m loss.max_k_backprop=1,2,8 'hydra.sweep.subdir=k${loss.max_k_backprop}/seed${seed}'
+    python examples/sorl/combine_reports.py multirun/<task>/*/*/scaling/scaling.csv --out extrapolation
+
+(one folder per job: the default subdir, ``seed${seed}``, would give all three the same folder, which a run refuses).
 
 Seeds of the same configuration are averaged.
 """

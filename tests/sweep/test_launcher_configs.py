@@ -73,6 +73,7 @@ def test_gpu_recipe_is_the_paper_sweep_on_cuda_with_the_fast_update(tmp_path):
     cfg = _compose("+sweep=paper_gpu")
     assert cfg.device == "cuda" and cfg.replay_buffer.storage == "device"
     assert (cfg.compile.fused, cfg.compile.precision, cfg.compile.cudagraph) == (True, "bf16", True)
+    assert cfg.compile.enabled is False  # not compile=auto on top of the CUDA graphs: that pair is untried
     assert cfg.hydra.sweeper.params == _compose("+sweep=paper").hydra.sweeper.params
     job = _job("paper_gpu", tmp_path)
     if torch.cuda.is_available():

@@ -9,6 +9,7 @@ device: cuda
 replay_buffer:
   storage: device
 compile:
+  enabled: false   # CUDA graphs over the eager update; compiled losses inside CUDA graphs have not been tried
   fused: true
   precision: bf16
   cudagraph: true
