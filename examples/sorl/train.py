@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_sorl.trainer.config_schema import CONF_DIR
 from torchrl_sorl.trainer.loop import exit_on_user_error, train
+from torchrl_sorl.trainer.run_dir import refuse_shared_job_folders
 from torchrl_sorl.trainer.task_override import expand_task_overrides
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,9 @@ log = logging.getLogger(__name__)
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    sweep = OmegaConf.to_container(HydraConfig.get().sweep, resolve=False)
     with exit_on_user_error(reraise=HydraConfig.get().mode == RunMode.MULTIRUN):  # multirun: fail this job only
+        refuse_shared_job_folders(f"{sweep['dir']}/{sweep['subdir']}", "hydra.sweep.subdir")
         summary = train(OmegaConf.to_container(cfg, resolve=True))
     log.info("final evaluation (N=%s): %s", cfg.eval.num_samples, summary["eval"])
     if "report" in summary:

@@ -21,13 +21,14 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
+from omegaconf import OmegaConf
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
 from torchrl_sorl.trainer.loop import USER_ERRORS
 from torchrl_sorl.trainer.native_config import native_command_line, validate_native_config
 from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
-from torchrl_sorl.trainer.run_dir import own_output_dir
+from torchrl_sorl.trainer.run_dir import own_output_dir, refuse_shared_job_folders
 
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")
@@ -35,6 +36,7 @@ def main(cfg) -> None:
     checkpoints = Path(cfg.checkpoint_rotation.directory)
     try:
         validate_native_config(cfg)
+        refuse_shared_job_folders(OmegaConf.to_container(cfg, resolve=False)["run_dir"], "run_dir")
         # the run owns its directory: a lock, and another run's checkpoints refused unless resume= or overwrite=true
         with own_output_dir(checkpoints.parent, resume=cfg.resume is not None, overwrite=cfg.overwrite,
                             checkpoints=checkpoints.name):

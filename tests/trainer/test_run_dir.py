@@ -103,3 +103,47 @@ def test_a_batch_larger_than_the_dataset_is_noted(data_dir, tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="torchrl_sorl.trainer.loop"):
         run(data_dir, tmp_path, 1, "optim.batch_size=1000", "checkpoint.interval=0")
     assert "optim.batch_size=1000 exceeds the dataset's 118 transitions" in caplog.text
+
+
+@pytest.mark.parametrize(("overrides", "params", "unnamed"), [
+    (["seed=0,1,2"], {}, None),                                   # the documented multirun
+    (["ogbench=cube-single-play", "task_id=1,2", "seed=0,1"], {}, None),  # the task is in the folder's name
+    (["seed=0", "loss.max_k_backprop=1,2,8"], {}, "loss.max_k_backprop"),
+    (["+sweep=paper", "loss.q_loss_coef=range(1,3)"], {"seed": "range(8)"}, "loss.q_loss_coef"),
+    (["eval.sweep.num_samples=[1,8]"], {}, None),                 # a list value, not a sweep
+])
+def test_a_multirun_whose_jobs_would_share_a_folder_is_named(overrides, params, unnamed):
+    from torchrl_sorl.trainer.run_dir import shared_job_folder_problem
+
+    problem = shared_job_folder_problem("multirun/${task.name}/seed${seed}", "hydra.sweep.subdir", overrides, params)
+    assert problem is None if unnamed is None else f"the multirun sweeps {unnamed}," in problem
+    named = f"multirun/${{task.name}}/k${{{unnamed}}}/seed${{seed}}"  # naming it in the folder clears it
+    assert shared_job_folder_problem(named, "hydra.sweep.subdir", overrides, params) is None
+
+
+def test_the_paper_grid_names_every_key_it_sweeps():
+    from hydra import compose
+    from omegaconf import OmegaConf
+
+    from tests.trainer.configs import conf_initialized
+    from torchrl_sorl.trainer.run_dir import shared_job_folder_problem
+
+    with conf_initialized(["+sweep=paper"]):
+        hydra_cfg = compose("config", overrides=["+sweep=paper"], return_hydra_config=True).hydra
+    sweep = OmegaConf.to_container(hydra_cfg.sweep, resolve=False)
+    params = {k: str(v) for k, v in OmegaConf.to_container(hydra_cfg.sweeper.params).items()}
+    assert set(params) == {"ogbench", "task_id", "seed"}
+    assert shared_job_folder_problem(f"{sweep['dir']}/{sweep['subdir']}", "hydra.sweep.subdir", ["+sweep=paper"],
+                                     params) is None
+    assert "loss.q_loss_coef" in shared_job_folder_problem(f"{sweep['dir']}/{sweep['subdir']}", "hydra.sweep.subdir",
+                                                           ["+sweep=paper", "loss.q_loss_coef=1,10"], params)
+
+
+def test_train_py_refuses_a_multirun_whose_jobs_would_share_a_folder(tmp_path):
+    """The real script under Hydra's multirun: refused before any data is read or made."""
+    out = subprocess.run([sys.executable, "examples/sorl/train.py", "-m", "loss.max_k_backprop=1,2",
+                          f"hydra.sweep.dir={tmp_path / 'sweep'}", f"task.dataset_dir={tmp_path / 'data'}"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0
+    assert "the multirun sweeps loss.max_k_backprop, but its job folders" in out.stderr
+    assert not (tmp_path / "data").exists() and not list((tmp_path / "sweep").rglob("checkpoints"))

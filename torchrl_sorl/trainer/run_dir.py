@@ -3,7 +3,9 @@
 ``<output_dir>/.lock`` is held with ``flock`` for the whole run (the kernel releases it when the process dies,
 so a killed run never leaves a stale lock). A directory that already holds checkpoints is refused unless
 the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first). The
-staging directories of a write that a kill interrupted are removed.
+staging directories of a write that a kill interrupted are removed. A Hydra multirun whose job folders do not
+name every key it sweeps is refused before any job starts (:func:`shared_job_folder_problem`): its jobs would
+share one folder.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import os
 import shutil
 import socket
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 from torchrl_sorl.checkpoint import saved_steps
@@ -26,11 +28,15 @@ try:
 except ImportError:  # Windows: no flock
     fcntl = None
 
-__all__ = ["OutputDirectoryError", "own_output_dir"]
+__all__ = ["OutputDirectoryError", "own_output_dir", "refuse_shared_job_folders", "shared_job_folder_problem"]
 
 log = logging.getLogger(__name__)
 
 LOCK_NAME = ".lock"
+#: Keys that change ``${task.name}`` (the task groups; ``task=`` is expanded to ``ogbench`` + ``task_id`` first).
+TASK_KEYS = ("ogbench", "task_id", "task", "task.name")
+#: Parts of a folder pattern that differ for every job whatever it sweeps.
+PER_JOB = ("hydra.job.num", "hydra.job.override_dirname", "hydra:job.num", "hydra:job.override_dirname")
 
 
 class OutputDirectoryError(ConfigError):
@@ -103,3 +109,54 @@ def own_output_dir(out_dir: Path, *, resume: bool, overwrite: bool, checkpoints:
         ckpt_dir = out_dir / checkpoints
         _claim_checkpoints(ckpt_dir, resume=resume, overwrite=overwrite)
         yield ckpt_dir
+
+
+def shared_job_folder_problem(folder: str, setting: str, sweep_overrides: Sequence[str],
+                              sweeper_params: Mapping[str, str]) -> str | None:
+    """Why the jobs of a Hydra multirun would share a folder, or ``None``: a key the sweep varies (a sweep in
+    ``sweep_overrides``, its command line as ``multirun.yaml`` records it, or in ``sweeper_params``) that the
+    jobs' unresolved folder pattern ``folder`` (set by ``setting``) does not name. Sharing one, the second job
+    would be refused, or with ``resume=true`` (``+sweep=paper``) continue the first one's checkpoint.
+
+    Examples:
+        >>> folder = "multirun/${task.name}/seed${seed}"
+        >>> print(shared_job_folder_problem(folder, "hydra.sweep.subdir", ["seed=0,1", "task_id=1,2"], {}))
+        None
+        >>> shared_job_folder_problem(folder, "hydra.sweep.subdir", ["loss.q_loss_coef=1,10"], {})[:45]
+        'the multirun sweeps loss.q_loss_coef, but its'
+    """
+    if any(part in folder for part in PER_JOB):
+        return None
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    given = [*sweep_overrides, *(f"{key}={value}" for key, value in sweeper_params.items())]
+    swept = dict.fromkeys(o.key_or_group for o in OverridesParser.create().parse_overrides(given)
+                          if o.is_sweep_override())
+    unnamed = [key for key in swept if "${" + key + "}" not in folder
+               and not (key in TASK_KEYS and "${task.name}" in folder)]
+    if not unnamed:
+        return None
+    parts = "/".join(f"{key.split('.')[-1]}${{{key}}}" for key in unnamed)
+    return (f"the multirun sweeps {', '.join(unnamed)}, but its job folders ({folder!r}) do not name it, so jobs "
+            f"would share one folder (the second refused, or with resume=true continuing the first one's "
+            f"checkpoint); add it to {setting}, e.g. as a folder level '{parts}'")
+
+
+def refuse_shared_job_folders(folder: str, setting: str) -> None:
+    """In one job of a Hydra multirun: raise :class:`OutputDirectoryError` when the sweep's jobs would share a
+    folder (:func:`shared_job_folder_problem`, reading the sweep's ``multirun.yaml``); nothing outside a
+    multirun. Called before the job reads any data."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+    from omegaconf import OmegaConf
+
+    hydra_cfg = HydraConfig.get()
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return
+    recorded = Path(hydra_cfg.sweep.dir) / "multirun.yaml"
+    overrides = OmegaConf.load(recorded).hydra.overrides.task if recorded.is_file() else hydra_cfg.overrides.task
+    params = hydra_cfg.sweeper.get("params")
+    params = OmegaConf.to_container(params) if params is not None else {}
+    problem = shared_job_folder_problem(folder, setting, list(overrides), {k: str(v) for k, v in params.items()})
+    if problem:
+        raise OutputDirectoryError(problem)
