@@ -275,3 +275,35 @@ def test_non_finite_spec_bounds_and_missing_keys_are_refused():
             ShortcutActor(net, spec=Bounded(low, high, shape=(ACTION_DIM,)))
     with pytest.raises(KeyError, match=r"ShortcutActor reads \['observation'\]"):
         ShortcutActor(net)(TensorDict(obs=torch.zeros(2, OBS_DIM), batch_size=[2]))
+
+
+def test_policies_refuse_the_critic_modules_a_loss_copied_and_from_loss_ranks_with_the_trained_ones():
+    """SORLLoss trains a stacked copy of the critics it is given; their modules keep the initial weights, so a
+    best-of-N (or the adaptive q rule) built from them would rank with untrained critics: refused, naming from_loss."""
+    from torchrl_sorl.modules import AdaptiveActor
+    from torchrl_sorl.trainer import SORLUpdater
+
+    torch.manual_seed(0)
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    critics = make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,))
+    loss = SORLLoss(actor, critics)
+    loss.make_value_estimator(gamma=0.99)
+    batch = TensorDict({"observation": torch.randn(32, OBS_DIM), "action": torch.rand(32, ACTION_DIM) * 2 - 1,
+                        ("next", "observation"): torch.randn(32, OBS_DIM), ("next", "reward"): torch.ones(32, 1),
+                        ("next", "done"): torch.zeros(32, 1, dtype=torch.bool),
+                        ("next", "terminated"): torch.zeros(32, 1, dtype=torch.bool)}, batch_size=[32])
+    updater = SORLUpdater(loss, lr=1e-2)
+    for _ in range(5):
+        updater.step(batch)
+    initial = TensorDict.from_modules(*critics)  # the modules' own weights: never trained
+    assert not all(torch.equal(a, b) for a, b in zip(loss.qvalue_network_params.values(True, True),
+                                                     initial.values(True, True), strict=True))
+    for build in (lambda: BestOfNActor(actor, critics, num_samples=4),
+                  lambda: BestOfNActor(actor, critics[0], num_samples=4),
+                  lambda: AdaptiveActor(actor, "adaptive:q:0.01", max_steps=8, qvalue_network=critics)):
+        with pytest.raises(ValueError, match=r"copied into a loss .*from_loss\(loss"):
+            build()
+    policy = BestOfNActor.from_loss(loss, num_samples=4)  # the trained ensemble
+    assert policy.qvalue_params is loss.qvalue_network_params
+    out = policy(TensorDict(observation=torch.zeros(3, OBS_DIM), batch_size=[3]))
+    assert out["action"].shape == (3, ACTION_DIM)

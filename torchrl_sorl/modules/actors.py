@@ -14,14 +14,19 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_sorl.modules.ensemble import check_qvalue_keys, per_candidate, step_conditioned_values
+from torchrl_sorl.modules.ensemble import (
+    check_qvalue_keys,
+    ensemble_of,
+    per_candidate,
+    step_conditioned_values,
+)
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
 from torchrl_sorl.modules.verifier import Verifier, select_best
 
@@ -328,10 +333,7 @@ class BestOfNActor(TensorDictModuleBase):
         super().__init__()
         if not isinstance(actor, ShortcutActor):
             raise TypeError(f"actor must be a ShortcutActor, got {type(actor).__name__}.")
-        if isinstance(qvalue_network, (list, tuple)):
-            if qvalue_params is None and len(qvalue_network) > 1:
-                qvalue_params = TensorDict.from_modules(*qvalue_network, as_module=True)
-            qvalue_network = qvalue_network[0]
+        qvalue_network, qvalue_params = ensemble_of(qvalue_network, qvalue_params, "BestOfNActor")
         self.actor = actor
         self.qvalue_network = qvalue_network
         self.qvalue_params = qvalue_params

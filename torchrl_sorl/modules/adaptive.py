@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
@@ -43,6 +43,7 @@ from torchrl_sorl.modules.actors import ShortcutActor, validate_num_steps
 from torchrl_sorl.modules.ensemble import (
     aggregate_members,
     check_qvalue_keys,
+    ensemble_of,
     step_conditioned_values,
     validate_q_agg,
 )
@@ -215,10 +216,7 @@ class AdaptiveActor(TensorDictModuleBase):
         self.ladder = [2**i for i in range(int(math.log2(validate_num_steps(max_steps))) + 1)]
         self.num_steps_key, self.state_action_value_key = num_steps_key, state_action_value_key
         self.action_key = actor.out_keys[0]
-        if isinstance(qvalue_network, (list, tuple)):
-            if qvalue_params is None and len(qvalue_network) > 1:
-                qvalue_params = TensorDict.from_modules(*qvalue_network, as_module=True)
-            qvalue_network = qvalue_network[0]
+        qvalue_network, qvalue_params = ensemble_of(qvalue_network, qvalue_params, "AdaptiveActor")
         self._state_keys: list[NestedKey] = []
         if self.steps.rule == "q":
             if qvalue_network is None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Literal
 
 import torch
@@ -10,8 +10,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["aggregate_members", "check_qvalue_keys", "ensemble_values", "per_candidate", "q_inputs",
-           "step_conditioned_values", "validate_q_agg"]
+__all__ = ["aggregate_members", "check_qvalue_keys", "ensemble_of", "ensemble_values", "mark_copied_by_loss",
+           "per_candidate", "q_inputs", "step_conditioned_values", "validate_q_agg"]
+
+#: Set on the Q networks a loss stacked into parameters of its own: their own weights stay the initial ones.
+COPIED_BY_LOSS = "_sorl_copied_by_loss"
 
 
 def per_candidate(value: torch.Tensor, num_samples: int) -> torch.Tensor:
@@ -84,6 +87,39 @@ def ensemble_values(
                              "random numbers: vmap randomness 'same' is not possible (use 'different' or 'error').")
         return torch.stack([member(member_params, tensordict) for member_params in params.unbind(0)])
     return torch.vmap(member, in_dims=(0, None), randomness=randomness)(params, tensordict)
+
+
+def mark_copied_by_loss(qvalue_network: TensorDictModuleBase | Sequence[TensorDictModuleBase]) -> None:
+    """Mark the Q networks a loss has just copied into its stacked parameters (``SORLLoss`` does), so that
+    :func:`ensemble_of` refuses to rank with their own, untrained, weights."""
+    for module in qvalue_network if isinstance(qvalue_network, (list, tuple)) else [qvalue_network]:
+        module.__dict__[COPIED_BY_LOSS] = True  # a plain attribute: no parameter, buffer or submodule
+
+
+def ensemble_of(qvalue_network: TensorDictModuleBase | Sequence[TensorDictModuleBase] | None,
+                qvalue_params: TensorDictBase | None, caller: str) -> tuple[TensorDictModuleBase | None,
+                                                                         TensorDictBase | None]:
+    """A policy's Q ensemble as (the functional module, its stacked weights or ``None`` for the module's own): a
+    list of members is stacked here. Refuses members a loss copied (:func:`mark_copied_by_loss`) when no
+    ``qvalue_params`` are given: the loss trains its copy, so their own weights are the untrained initial ones.
+
+    Examples:
+        >>> from torchrl_sorl.modules import make_sorl_critic
+        >>> module, params = ensemble_of(make_sorl_critic(3, 2, hidden_sizes=(8,)), None, "BestOfNActor")
+        >>> params.batch_size
+        torch.Size([2])
+    """
+    members = qvalue_network if isinstance(qvalue_network, (list, tuple)) else [qvalue_network]
+    if qvalue_params is None and any(getattr(m, COPIED_BY_LOSS, False) for m in members if m is not None):
+        raise ValueError(f"{caller}: these Q networks were copied into a loss when it was built; the loss trains "
+                         "its copy (loss.qvalue_network_params), so their own weights are still the initial ones. "
+                         f"Build the policy with {caller}.from_loss(loss, ...), or pass "
+                         "qvalue_params=loss.qvalue_network_params.")
+    if isinstance(qvalue_network, (list, tuple)):
+        if qvalue_params is None and len(qvalue_network) > 1:
+            qvalue_params = TensorDict.from_modules(*qvalue_network, as_module=True)
+        qvalue_network = qvalue_network[0]
+    return qvalue_network, qvalue_params
 
 
 def check_qvalue_keys(qvalue_network: TensorDictModuleBase, action_key: NestedKey, value_key: NestedKey) -> None:

@@ -148,7 +148,9 @@ def make_sorl_critic(
     Each member reads ``[observation, action, num_steps]`` (``num_steps`` = the number of Euler steps that
     produced the action, as a float) and writes ``value_key`` (``state_action_value``, whatever the input keys:
     TorchRL's ``ValueOperator`` would name it ``state_value`` for an action key other than ``"action"``). Pass the
-    list to ``SORLLoss`` (its parameters are stacked into one ensemble) or to ``BestOfNActor``.
+    list to ``SORLLoss`` (its parameters are copied, stacked, into one ensemble that the loss trains; the list's own
+    weights stay the initial ones, so a policy over the trained critics is ``BestOfNActor.from_loss(loss)``, and
+    ``BestOfNActor`` refuses the list itself), or to ``BestOfNActor`` directly (an untrained critic).
 
     Examples:
         >>> critics = make_sorl_critic(3, 2, hidden_sizes=(16,))

@@ -22,7 +22,12 @@ from torchrl.objectives.value import TD0Estimator, ValueEstimatorBase
 from torchrl.objectives.value.functional import td0_return_estimate
 
 from torchrl_sorl.modules.actors import ShortcutActor, euler_sample, validate_num_steps
-from torchrl_sorl.modules.ensemble import aggregate_members, step_conditioned_values, validate_q_agg
+from torchrl_sorl.modules.ensemble import (
+    aggregate_members,
+    mark_copied_by_loss,
+    step_conditioned_values,
+    validate_q_agg,
+)
 from torchrl_sorl.modules.inputs import require_keys
 
 __all__ = ["SORLLoss", "SORLNetworks", "consistency_target", "flow_path", "summed_actor_terms"]
@@ -211,6 +216,7 @@ class SORLLoss(LossModule):
         self.convert_to_functional(
             qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=True
         )
+        mark_copied_by_loss(qvalue_network)  # their own weights are not trained: policies must read the loss's
         self.num_qvalue_nets = num_qvalue_nets
         self.denoise_timesteps = denoise_timesteps
         self.max_k_backprop = max_k_backprop
