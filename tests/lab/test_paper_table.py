@@ -133,3 +133,25 @@ def test_published_numbers_are_the_papers():
     assert PUBLISHED_SUCCESS["antmaze-large-navigate"] == {"BC": 11, "IQL": 53, "ReBRAC": 81, "IDQL": 21,
                                                            "FQL": 79, "SORL": 89}
     assert PUBLISHED_SUCCESS["cube-double-play"]["SORL"] == 25
+
+
+def test_runs_that_differ_beside_task_and_seed_are_refused_in_one_table_and_reported_one_setting_at_a_time(
+        sweep, tmp_path, capsys):
+    """A key swept beside the grid (here loss=sorl,fql in its own folder level): one table would average the two
+    settings as seeds, so it is refused, naming the key; --where reports one setting."""
+    for loss, value in (("sorl", 0.9), ("fql", 0.1)):
+        job = tmp_path / "mixed" / f"{ENV}-singletask-task1-v0" / loss / "seed0"
+        (job / ".hydra").mkdir(parents=True)
+        (job / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"seed": 0, "task_id": 1,
+                                                                    "task": {"name": f"{ENV}-singletask-task1-v0"}}))
+        (job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"ogbench={ENV}", "task_id=1", "seed=0",
+                                                                       f"loss={loss}"]))
+        (job / "scaling").mkdir()
+        (job / "scaling" / "scaling.csv").write_text(f"num_steps,num_samples,success_rate\n1,1,{value}\n")
+    with pytest.raises(ValueError, match=r"differ in loss besides task and seed.*--where loss=fql"):
+        write_sweep_report(tmp_path / "mixed")
+    aggregate.main([str(tmp_path / "mixed"), "--where", "loss=sorl", "--out", str(tmp_path / "sorl")])
+    assert "| 90 |" in (tmp_path / "sorl" / "table.md").read_text()
+    with pytest.raises(SystemExit) as exit_info:
+        aggregate.main([str(tmp_path / "mixed")])
+    assert exit_info.value.code == 2 and "besides task and seed" in capsys.readouterr().err

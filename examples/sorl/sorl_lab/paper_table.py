@@ -32,6 +32,7 @@ from sorl_lab.sweep_runs import (
 __all__ = ["environment_cells", "run_rows", "write_sweep_report"]
 
 ENV_KEYS = ["environment", "num_samples", "num_steps"]
+GRID_KEYS = {"ogbench", "task_id", "task", "seed"}  # what one table's runs may differ in
 TASK_KEYS = ["environment", "task_id", "num_samples", "num_steps"]
 
 
@@ -121,11 +122,15 @@ def _swept_keys(runs: Sequence[Run]) -> set[str]:
     return {key for key, seen in values.items() if len(seen) > 1}
 
 
-def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Aggregate every run under ``sweep_dir`` into ``out_dir`` (default ``<sweep_dir>/report``).
+def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path | None = None,
+                       where: Sequence[str] = ()) -> dict[str, Any]:
+    """Aggregate every run under ``sweep_dir`` (those whose overrides hold each ``key=value`` of ``where``) into
+    ``out_dir`` (default ``<sweep_dir>/report``).
 
     Returns the paths written (``table``, ``environments_csv``, ``tasks_csv``, ``plot``; only ``table`` when no
-    run has finished) and the ``runs``. Raises ``FileNotFoundError`` when ``sweep_dir`` holds no run.
+    run has finished) and the ``runs``. Raises ``FileNotFoundError`` when ``sweep_dir`` holds no run (or none
+    matches ``where``), and ``ValueError`` when the runs differ in a key besides task and seed (a key swept beside
+    the grid): one table would average its settings as if they were seeds.
 
     Examples:
         >>> # paths = write_sweep_report("sweeps/paper"); print(paths["table"].read_text())
@@ -135,6 +140,15 @@ def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path | None = None)
     runs = find_runs(sweep_dir)
     if not runs:
         raise FileNotFoundError(f"{sweep_dir}: no runs (no .hydra/config.yaml below it, no multirun.yaml)")
+    runs = [r for r in runs if all(r.override(key) == value for key, _, value in (w.partition("=") for w in where))]
+    if not runs:
+        raise FileNotFoundError(f"{sweep_dir}: no run has {' '.join(where)}")
+    extra = sorted(_swept_keys(runs) - GRID_KEYS)
+    if extra:
+        values = {key: sorted({r.override(key) for r in runs} - {None}) for key in extra}
+        raise ValueError(f"{sweep_dir}: the runs differ in {', '.join(extra)} besides task and seed, so one table "
+                         "would average those settings as if they were seeds; report one setting at a time, e.g. "
+                         + " ".join(f"--where {key}={vals[0]}" for key, vals in values.items()))
     out.mkdir(parents=True, exist_ok=True)
     tasks: dict[str, set[int]] = {}
     for run in runs:
