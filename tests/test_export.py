@@ -435,6 +435,10 @@ def _budget_path_exports_the_best_cell_within_the_budget(run: Path, tmp_path: Pa
     other = write_scaling_report([{**r, "max_k_backprop": 64} for r in rows], tmp_path / "other")["csv"]
     with pytest.raises(ConfigError, match=r"its rows record max_k_backprop=\[64\]"):
         export("budget_ms=1.0", f"report={other}")
+    ranked = write_scaling_report([{**r, "verifier": "lcb:1"} for r in rows], tmp_path / "ranked")["csv"]
+    with pytest.raises(ConfigError, match=r"its rows record verifier=\['lcb:1'\] \(the exported policy's: 'argmax'\)"):
+        export("budget_ms=1.0", f"report={ranked}")  # best-of-2 measured with another ranking rule
+    assert export("budget_ms=0.5", f"report={ranked}")["num_samples"] == 1  # at N = 1 no rule ranks
     with pytest.raises(ConfigError, match=r"num_steps='adaptive:agree:0.05': an adaptive-steps policy .* Export a "
                                           r"fixed M \(num_steps=M\) or best-of-N"):
         export_checkpoint(_compose([f"checkpoint={run / 'checkpoints'}", "num_steps=adaptive:agree:0.05",

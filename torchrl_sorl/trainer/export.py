@@ -47,14 +47,15 @@ def budget_cell(cfg: Mapping[str, Any]) -> Cell:
 
 
 def _check_report_settings(report: str, settings: Mapping[str, Any]) -> None:
-    """Refuse a report whose rows record other loss settings (``max_k_backprop``, ...) than the checkpoint's: its
-    latencies and successes were measured on another policy."""
+    """Refuse a report whose rows record other loss settings (``max_k_backprop``, ...) than the checkpoint's, or
+    (best-of-N) another ranking rule than the export's ``verifier``: its latencies and successes were measured on
+    another policy."""
     rows = read_scaling_rows(Path(report).expanduser())
     other = {key: sorted({row[key] for row in rows if key in row and row[key] != value}, key=str)
              for key, value in settings.items()}
     other = {key: values for key, values in other.items() if values}
     if other:
-        found = ", ".join(f"{key}={values} (the checkpoint's: {settings[key]!r})" for key, values in other.items())
+        found = ", ".join(f"{key}={values} (the exported policy's: {settings[key]!r})" for key, values in other.items())
         raise ConfigError(f"invalid export config (1 problem(s)):\n  report={report!r}: its rows record {found}; "
                           "allowed: a report of this checkpoint")
 
@@ -92,8 +93,9 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
     if cell is None:
         num_steps, num_samples = int(cfg["num_steps"]), int(cfg["num_samples"])
     else:
-        _check_report_settings(cfg["report"], source["loss_settings"])
         num_steps, num_samples = cell.num_steps, cell.num_samples
+        ranked = {"verifier": cfg.get("verifier", "argmax")} if num_samples > 1 else {}  # who picked the candidate
+        _check_report_settings(cfg["report"], {**source["loss_settings"], **ranked})
         source["chosen_cell"] = {"budget_ms": cfg["budget_ms"], "report": str(cfg["report"]),
                                  "latency_key": cfg.get("budget_latency", CALL_LATENCY_KEY), **dataclasses.asdict(cell)}
     with policy_maker(loss, cfg.get("verifier", "argmax")) as make:
