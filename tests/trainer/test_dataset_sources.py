@@ -79,3 +79,18 @@ def test_a_tiny_job_trains_on_a_transitions_file_and_is_evaluated_in_its_gym_env
         validate_train_config(compose_cfg([*overrides[:-3], "dataset=arrays", "task.name=/no/file.npz",
                                            "task.env=NoSuchEnv-v9"]))
     assert "task.name='/no/file.npz': no such file" in str(err.value) and "task.env='NoSuchEnv-v9'" in str(err.value)
+
+
+def test_a_transitions_file_keeps_actions_beyond_unit_bounds_where_its_env_acts_there(tmp_path):
+    """Pendulum acts in [-2, 2]: its file's actions stay in those units (the actor maps the spec's bounds onto its
+    [-1, 1]); clipping them to [-1, 1] destroyed half the data. A unit-box env's file is clipped as before."""
+    from torchrl_sorl.trainer.builders import load_task_dataset
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "pendulum.npz"
+    actions = rng.uniform(-2, 2, (64, 1)).astype(np.float32)
+    np.savez(path, observations=rng.standard_normal((64, 3)), actions=actions, rewards=np.zeros(64),
+             next_observations=rng.standard_normal((64, 3)), terminated=np.zeros(64))
+    for env, expected in (("Pendulum-v1", actions), ("MountainCarContinuous-v0", np.clip(actions, -1 + 1e-5, 1 - 1e-5))):
+        buffer = load_task_dataset({"name": str(path), "source": "arrays", "env": env}, batch_size=8, storage="memory")
+        np.testing.assert_allclose(buffer.storage[:]["action"].numpy(), expected, rtol=0, atol=1e-6)

@@ -257,9 +257,10 @@ OPTIONAL_FILE_KEYS = ("truncated", "episode")
 
 
 def load_arrays(path: str | Path, *, storage: StorageKind = "memory", device: torch.device | str | None = None,
-                batch_size: int = 256) -> TensorDictReplayBuffer:
+                batch_size: int = 256, clip: bool = True) -> TensorDictReplayBuffer:
     """A ``.npz`` of transition arrays (``FILE_KEYS``, plus ``OPTIONAL_FILE_KEYS``) as a replay buffer,
-    validated as :func:`replay_buffer_from_arrays` validates arrays.
+    validated as :func:`replay_buffer_from_arrays` validates arrays. ``clip=False`` keeps actions as they are, for
+    an env whose action bounds are not within [-1, 1] (the actor maps its spec's bounds onto its model space).
 
     >>> import tempfile
     >>> path = Path(tempfile.mkdtemp()) / "t.npz"
@@ -277,5 +278,5 @@ def load_arrays(path: str | Path, *, storage: StorageKind = "memory", device: to
     return replay_buffer_from_arrays(
         arrays["observations"], arrays["actions"], arrays["rewards"], arrays["next_observations"],
         arrays["terminated"], truncated=arrays.get("truncated"), episode=arrays.get("episode"), storage=storage,
-        device=device, batch_size=batch_size,
+        device=device, batch_size=batch_size, clip=clip,
     )

@@ -92,8 +92,8 @@ def minari_to_tensordict(dataset, *, clip: bool | None = None) -> TensorDict:
         clip = _unit_box(dataset.action_space)
         if not clip:
             logger.warning(
-                "%s: action space %s is not within [-1, 1]; actions are left unclipped, rescale "
-                "them before training SORL (its policy acts in [-1, 1])",
+                "%s: action space %s is not within [-1, 1]; actions are left unclipped (an actor whose "
+                "spec is this space maps its bounds onto the model's [-1, 1])",
                 source,
                 dataset.action_space,
             )

@@ -89,8 +89,14 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
     if task_source(task) == "minari":
         return load_minari(task["name"], storage=storage, device=device, batch_size=batch_size,
                            download=bool(task.get("download", False)))
-    if task_source(task) == "arrays":
-        return load_arrays(task["name"], storage=storage, device=device, batch_size=batch_size)
+    if task_source(task) == "arrays":  # clipped to [-1, 1] only where the env acts there (else the data's units)
+        env = make_task_env(task)
+        try:
+            bounds = env.action_spec.space
+            unit = bool((bounds.low >= -1).all() and (bounds.high <= 1).all())
+        finally:
+            env.close()
+        return load_arrays(task["name"], storage=storage, device=device, batch_size=batch_size, clip=unit)
     path = dataset_path(task)
     dataset = OGBenchName.parse(task["name"]).dataset
     generate = task.get("generate") or {}
