@@ -160,7 +160,8 @@ def _sorl_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any]
 
 def _fql_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any], loss: Mapping[str, Any]) -> FQLLoss:
     """TorchRL's ``FQLLoss`` with the reference's networks sized by ``network`` (:func:`~torchrl_sorl.baselines.
-    make_fql_loss`; ``loss`` holds its keyword arguments).
+    make_fql_loss`; ``loss`` holds its keyword arguments). Refuses an action spec beyond [-1, 1]: FQL's networks
+    and its one-step policy act in [-1, 1] (no mapping of the spec's bounds, unlike SORL's actor).
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -168,6 +169,12 @@ def _fql_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any],
         >>> FQL.build_loss(3, Bounded(-1, 1, shape=(2,)), net, {"name": "fql", "alpha": 10.0}).alpha
         10.0
     """
+    space = getattr(action_spec, "space", None)
+    if space is not None and not (bool((space.low >= -1).all()) and bool((space.high <= 1).all())):
+        raise ValueError(f"loss=fql acts in [-1, 1] (TorchRL's FQLLoss and its one-step policy clip there), but the "
+                         f"env's action bounds are {space.low.tolist()} .. {space.high.tolist()}: its actions would "
+                         "silently cover the wrong range. Use loss=sorl (its actor maps the env's bounds), or an env "
+                         "and data in [-1, 1].")
     return make_fql_loss(
         obs_dim, action_spec.shape[-1], actor_hidden=tuple(network["actor_hidden"]),
         critic_hidden=tuple(network["critic_hidden"]), actor_layer_norm=network["actor_layer_norm"],

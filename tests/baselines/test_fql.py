@@ -181,3 +181,15 @@ def test_a_non_finite_update_is_refused_and_changes_nothing(mode, bad):
     assert updater.completed_updates == 1
     updater.step(make_batch(n=7, seed=3))  # and it goes on
     assert updater.completed_updates == 2
+
+
+def test_fql_is_refused_for_an_env_acting_beyond_unit_bounds():
+    """FQL's networks and one-step policy act in [-1, 1]; SORL's actor maps the spec's bounds, FQL's does not."""
+    from torchrl.data import Bounded
+
+    from torchrl_sorl.methods import FQL
+
+    net = {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False, "critic_layer_norm": True}
+    assert FQL.build_loss(3, Bounded(-1, 1, shape=(2,)), net, {"name": "fql", "alpha": 10.0}).alpha == 10.0
+    with pytest.raises(ValueError, match=r"loss=fql acts in \[-1, 1\].*bounds are \[-2.0\] .. \[2.0\].*loss=sorl"):
+        FQL.build_loss(3, Bounded(-2, 2, shape=(1,)), net, {"name": "fql", "alpha": 10.0})
