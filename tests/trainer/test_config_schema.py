@@ -162,6 +162,12 @@ def test_evaluate_config_is_validated(tmp_path):
     with pytest.raises(ConfigError, match=r"checkpoint=.*missing.pt': allowed: an existing checkpoint \(a checkpoint-") as err:
         validate_evaluate_config(cfg)
     assert "sweep" not in str(err.value)
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "scaling.csv").write_text("num_steps,num_samples,success_rate\n1,1,0.9\n")  # an earlier report
+    cfg["checkpoint"] = str(tmp_path / "checkpoints")
+    with pytest.raises(ConfigError, match=r"holds a scaling report \(scaling.csv\) already.*or overwrite=true"):
+        validate_evaluate_config(cfg)
+    validate_evaluate_config({**cfg, "overwrite": True})
 
 
 def _one_line_error(stderr: str, match: str) -> None:

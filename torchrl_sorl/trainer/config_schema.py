@@ -404,6 +404,7 @@ class EvaluateSettings:
     seed: int = setting(0, integer(0), "the sweep's seed")
     device: str = setting("cpu", STRING, "a torch device")
     output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "where the report goes")
+    overwrite: bool = setting(False, BOOLEAN, "replace a scaling report output_dir already holds (else refused)")
     num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
     sweep: SweepSettings = group(SweepSettings)
 
@@ -693,6 +694,9 @@ def validate_evaluate_config(cfg: Mapping[str, Any]) -> None:
         problems.append(f"checkpoint={cfg['checkpoint']!r}: allowed: an existing checkpoint (a checkpoint-<step> "
                         "directory), a run's checkpoints directory or an exported policy file")
     problems += _output_problems("output_dir", Path(cfg["output_dir"]), [])
+    if (Path(cfg["output_dir"]) / "scaling.csv").is_file() and not cfg.get("overwrite", False):
+        problems.append(f"output_dir={cfg['output_dir']!r}: it holds a scaling report (scaling.csv) already, which "
+                        "this evaluation would replace; allowed: another folder, or overwrite=true")
     _raise(problems, "evaluation")
 
 
