@@ -366,15 +366,18 @@ def test_native_resume_applies_records_and_refuses_changed_settings(tmp_path, ca
         with pytest.raises(ResumeError, match=key):
             _resumed(data, run, changed)
     with caplog.at_level("WARNING", logger="torchrl_sorl.trainer.resume"):
-        trainer = _resumed(data, run, ["trainer.gradient_steps=8", "optimizer.lr=0.5", "loss.discount=0.5"])
+        trainer = _resumed(data, run, ["trainer.gradient_steps=8", "optimizer.lr=0.5", "loss.discount=0.5",
+                                       "optimizer.eps=0.001"])
     optimizers = trainer.updater.state_dict()
     assert trainer.completed_steps == 4 and {g["lr"] for o in optimizers.values() for g in o["param_groups"]} == {0.5}
+    assert {g["eps"] for o in optimizers.values() for g in o["param_groups"]} == {0.001}  # applied, as recorded
     assert trainer.loss_module.value_estimator.gamma.item() == 0.5
     assert "optimizer.lr changed from 0.001 to 0.5: the optimisers' learning rate is set" in caplog.text
     trainer.train()
     record = Checkpoint.read_component(run / "checkpoints/checkpoint-000000000008", "resumes")
     assert record == [{"step": 4, "checkpoint": "checkpoint-000000000004", "changes": {
-        "loss.discount": [0.99, 0.5], "optimizer.lr": [0.001, 0.5], "trainer.gradient_steps": [4, 8]}}]
+        "loss.discount": [0.99, 0.5], "optimizer.eps": [1e-08, 0.001], "optimizer.lr": [0.001, 0.5],
+        "trainer.gradient_steps": [4, 8]}}]
 
 
 def test_resume_on_another_dataset_is_refused(tmp_path):

@@ -42,9 +42,11 @@ from torchrl_sorl.interrupts import interrupts_kept, signals_deferred
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.update import SORLUpdater
 
-__all__ = ["SORLTrainer", "apply_adam_settings", "online_replay_buffer", "with_learning_rates"]
+__all__ = ["ADAM_SETTINGS", "SORLTrainer", "apply_adam_settings", "online_replay_buffer", "with_adam_settings"]
 
 _ADAM_DEFAULTS = {"weight_decay": 0.0, "amsgrad": False, "maximize": False, "decoupled_weight_decay": False}
+#: The Adam settings a run's config decides (TorchRL's ``optimizer=adam`` partial), on a fresh run and on resume.
+ADAM_SETTINGS = ("lr", "betas", "eps")
 
 
 def apply_adam_settings(updater: SORLUpdater, optimizer: Callable[..., torch.optim.Optimizer] | None) -> None:
@@ -72,7 +74,7 @@ def apply_adam_settings(updater: SORLUpdater, optimizer: Callable[..., torch.opt
     for name, default in _ADAM_DEFAULTS.items():
         if keywords.get(name, default) != default:
             raise ValueError(f"optimizer.{name}={keywords[name]!r} is not supported by SORL's update (use {default!r}).")
-    settings = {k: keywords[k] for k in ("lr", "betas", "eps") if keywords.get(k) is not None}
+    settings = {k: keywords[k] for k in ADAM_SETTINGS if keywords.get(k) is not None}
     if "betas" in settings:
         settings["betas"] = tuple(settings["betas"])
     for opt in updater.optimizers.values():
@@ -122,21 +124,22 @@ def _parameter_norm(module: torch.nn.Module) -> float:
     return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0
 
 
-def with_learning_rates(state: Any, source: Any) -> Any:
-    """A copy of the (nested) optimiser ``state_dict`` ``state`` whose param groups have the learning rates of
-    ``source``'s (the same optimisers' ``state_dict``, for example before a restore).
+def with_adam_settings(state: Any, source: Any) -> Any:
+    """A copy of the (nested) optimiser ``state_dict`` ``state`` whose param groups have the :data:`ADAM_SETTINGS`
+    (learning rate, betas, eps) of ``source``'s (the same optimisers' ``state_dict``, for example before a restore).
 
-    >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-4)
+    >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-4, eps=1e-8)
     >>> built = {"actor": opt.state_dict()}
-    >>> opt.param_groups[0]["lr"] = 0.5
-    >>> with_learning_rates({"actor": opt.state_dict()}, built)["actor"]["param_groups"][0]["lr"]
-    0.0001
+    >>> opt.param_groups[0].update(lr=0.5, eps=1e-3)
+    >>> group = with_adam_settings({"actor": opt.state_dict()}, built)["actor"]["param_groups"][0]
+    >>> group["lr"], group["eps"]
+    (0.0001, 1e-08)
     """
     if not isinstance(state, Mapping) or not isinstance(source, Mapping):
         return state
-    out = {key: with_learning_rates(value, source.get(key)) for key, value in state.items()}
+    out = {key: with_adam_settings(value, source.get(key)) for key, value in state.items()}
     if "param_groups" in state:
-        out["param_groups"] = [{**group, "lr": kept["lr"]}
+        out["param_groups"] = [{**group, **{k: kept[k] for k in ADAM_SETTINGS if k in kept}}
                                for group, kept in zip(state["param_groups"], source["param_groups"], strict=True)]
     return out
 
@@ -359,8 +362,8 @@ class SORLTrainer(OfflineToOnlineTrainer):
         components (by name) first and refuses by raising: resume checks the run's identity there, so the
         checkpoint is read once for both checks and once by TorchRL's restore.
 
-        The learning rates and the TD discount stay those this trainer was built with: they are settings, not
-        learned values, so a resumed run's config decides them (the checkpoint's optimiser and loss state hold
+        The Adam settings (learning rate, betas, eps) and the TD discount stay those this trainer was built
+        with: they are settings, not learned values, so a resumed run's config decides them (the checkpoint's optimiser and loss state hold
         them too, and TorchRL's restore alone would bring the old values back)."""
         path = resolve_checkpoint(file)
         state = read_checkpoint(path)
@@ -371,7 +374,7 @@ class SORLTrainer(OfflineToOnlineTrainer):
         built = self.updater.state_dict()
         settings = {k: v.clone() for k, v in self.loss_module.state_dict().items() if k.startswith(_SETTING_BUFFERS)}
         super().load_from_file(path, **kwargs)
-        self.updater.load_state_dict(with_learning_rates(self.updater.state_dict(), built))
+        self.updater.load_state_dict(with_adam_settings(self.updater.state_dict(), built))
         self.loss_module.load_state_dict(settings, strict=False)
         self._saved_step, self._good_norm = self.completed_steps, _parameter_norm(self.loss_module)
         return self
