@@ -29,7 +29,7 @@ def make_policy(loss: LossModule, num_steps: int | AdaptiveSteps, num_samples: i
     by ``verifier``, :class:`~torchrl_sorl.modules.verifier.Verifier`'s text form, with the loss's ``q_agg``):
     the loss's method's policy (:class:`~torchrl_sorl.methods.Method`).
 
-    SORL: this sets ``loss.actor_network.num_steps``; :func:`acting_policy` restores it afterwards. The policy
+    SORL: this sets ``loss.shortcut_actor.num_steps``; :func:`acting_policy` restores it afterwards. The policy
     acts through :class:`~torchrl_sorl.modules.FastPolicy` (plain tensors, eager: the same actions for the same
     noise) where the networks have a plain-tensor form, else through the modules (said once in the log). FQL:
     its one-step policy (best-of-N over its critic); ``num_steps`` must be 1. An adaptive rule as ``num_steps``

@@ -206,7 +206,8 @@ def _sorl_policy(loss: SORLLoss, num_steps: int | str | AdaptiveSteps, num_sampl
                  verifier: str) -> TensorDictModuleBase:
     """The shortcut actor at M steps, best-of-N when N > 1 (ranked by ``verifier``), through
     :class:`~torchrl_sorl.modules.FastPolicy` where the networks have a plain-tensor form (else the modules, said
-    once in the log). Sets ``loss.actor_network.num_steps`` (``Method.training_steps`` restores it). An adaptive
+    once in the log). Sets the loss's ``ShortcutActor``'s ``num_steps`` (``loss.shortcut_actor``: the actor itself,
+    or the one behind an encoder; ``Method.training_steps`` restores it). An adaptive
     ``num_steps`` (``"adaptive:<rule>:<tol>"``) gives :class:`~torchrl_sorl.modules.AdaptiveActor` up to the loss's
     ``max_k_backprop``, at N = 1 only."""
     entry = step_entry(num_steps)
@@ -215,10 +216,9 @@ def _sorl_policy(loss: SORLLoss, num_steps: int | str | AdaptiveSteps, num_sampl
             raise ValueError(f"num_steps={entry.name!r} acts at N = 1 only (it picks M per state), got num_samples="
                              f"{num_samples}; use a fixed M for best-of-N.")
         return AdaptiveActor.from_loss(loss, entry)
-    actor = loss.actor_network
-    actor.num_steps = num_steps
-    policy = actor if num_samples == 1 else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps,
-                                                                   verifier=verifier)
+    loss.shortcut_actor.num_steps = num_steps  # not the encoder's TensorDictSequential, which would ignore it
+    policy = (loss.actor_network if num_samples == 1
+              else BestOfNActor.from_loss(loss, num_samples=num_samples, num_steps=num_steps, verifier=verifier))
     try:
         return FastPolicy(policy, compile=False)
     except (TypeError, ValueError) as error:
@@ -249,7 +249,7 @@ SORL = Method(
     name="sorl", loss_type=SORLLoss, build_loss=_sorl_loss, make_updater=_sorl_updater, policy=_sorl_policy,
     loss_terms=_sorl_terms,
     settings=lambda loss: {"max_k_backprop": int(loss.max_k_backprop), "q_loss_coef": float(loss.q_loss_coef)},
-    training_steps=lambda loss: loss.actor_network.steps(loss.actor_network.num_steps),
+    training_steps=lambda loss: loss.shortcut_actor.steps(loss.shortcut_actor.num_steps),
 )
 FQL = Method(
     name="fql", loss_type=FQLLoss, build_loss=_fql_loss, make_updater=_fql_updater, policy=_fql_policy,

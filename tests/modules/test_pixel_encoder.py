@@ -102,3 +102,22 @@ def test_an_actor_sequential_must_end_in_a_shortcut_actor():
     encoder = _encoder("embedding")
     with pytest.raises(TypeError, match="TensorDictSequential whose last module is one, got TensorDictSequential"):
         SORLLoss(TensorDictSequential(encoder, encoder), ValueOperator(nn.Linear(3, 1), in_keys=["x", "action"]))
+
+
+def test_make_policy_sets_m_on_the_shortcut_actor_behind_an_encoder(env):
+    """acting.make_policy(loss, M, 1) with an encoder actor acts at M: it set num_steps on the TensorDictSequential
+    before, which ignored it, so the policy silently acted at the actor's own M."""
+    from torchrl_sorl.acting import acting_policy
+
+    loss = _pixel_loss(env)
+    trained_m = loss.shortcut_actor.num_steps
+    calls = []
+    hook = loss.shortcut_actor.network.register_forward_hook(lambda *args: calls.append(1))
+    obs = env.reset()
+    for m in (1, 4):
+        calls.clear()
+        with acting_policy(loss, m, 1) as policy, torch.no_grad():
+            policy(obs.clone())
+        assert len(calls) == m, f"M={m}: {len(calls)} network calls"
+    hook.remove()
+    assert loss.shortcut_actor.num_steps == trained_m  # restored afterwards
