@@ -75,6 +75,10 @@ def test_a_tiny_job_trains_on_a_transitions_file_and_is_evaluated_in_its_gym_env
                  "task.env=MountainCarContinuous-v0", "eval.interval=0", "eval.num_steps=[1]"]
     summary = train(compose_cfg(overrides))
     assert summary["step"] == 12 and summary["eval"]["eval/M1/episode_length_mean"] == 999  # gymnasium's limit
+    evaluated, _ = evaluate_checkpoint(compose_cfg(  # the checkpoint names its gym env (it raised KeyError 'env')
+        [f"checkpoint={tmp_path / 'run' / 'checkpoints'}", f"output_dir={tmp_path / 'eval'}", "num_envs=1",
+         "sweep.num_episodes=1", "sweep.num_steps=[1]", "sweep.num_samples=[1]"], config_name="evaluate"))
+    assert evaluated[0]["episode_length_mean"] == 999
     with pytest.raises(ConfigError) as err:
         validate_train_config(compose_cfg([*overrides[:-3], "dataset=arrays", "task.name=/no/file.npz",
                                            "task.env=NoSuchEnv-v9"]))

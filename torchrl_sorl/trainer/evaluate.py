@@ -39,12 +39,14 @@ def _native(train_cfg: Mapping[str, Any]) -> bool:
 
 
 def task_of(train_cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """The task a checkpoint's config trained on (``name`` and ``source``): ``task`` (examples/sorl/train.py) or
-    ``env.name`` (examples/torchrl_native/train_sorl.py, TorchRL's config tree: OGBench)."""
+    """The task a checkpoint's config trained on (``name`` and ``source``, and a transition-arrays file's gymnasium
+    ``env``): ``task`` (examples/sorl/train.py) or ``env.name`` (examples/torchrl_native/train_sorl.py, TorchRL's
+    config tree: OGBench)."""
     if _native(train_cfg):
         return {"name": str(OmegaConf.create(train_cfg).env.name), "source": "ogbench"}
-    return {"name": train_cfg["task"]["name"], "source": task_source(train_cfg["task"]),
-            "download": train_cfg["task"].get("download", False)}
+    task = train_cfg["task"]
+    return {"name": task["name"], "source": task_source(task), "download": task.get("download", False),
+            **({"env": task["env"]} if task.get("env") else {})}
 
 
 def rebuild_loss(train_cfg: Mapping[str, Any], env: EnvBase) -> LossModule:
