@@ -307,3 +307,23 @@ def test_policies_refuse_the_critic_modules_a_loss_copied_and_from_loss_ranks_wi
     assert policy.qvalue_params is loss.qvalue_network_params
     out = policy(TensorDict(observation=torch.zeros(3, OBS_DIM), batch_size=[3]))
     assert out["action"].shape == (3, ACTION_DIM)
+
+
+def test_best_of_n_under_zero_noise_says_its_candidates_are_one_action(caplog):
+    """Under a deterministic exploration type with deterministic='zero_noise', the N candidates all start from zero
+    noise: the same action, N times the compute. Said once in the log (it was silent)."""
+    from torchrl_sorl import compiling
+
+    compiling._SAID.discard("best-of-N under zero noise")
+    actor = ShortcutActor(ShortcutNet(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)))
+    best = BestOfNActor(actor, make_sorl_critic(OBS_DIM, ACTION_DIM, hidden_sizes=(8,)), num_samples=4,
+                        return_all_values=True)
+    td = TensorDict(observation=torch.randn(3, OBS_DIM), batch_size=[3])
+    with caplog.at_level("WARNING"), set_exploration_type(ExplorationType.DETERMINISTIC):
+        values = best(td.clone())["action_value"]
+        best(td.clone())
+    torch.testing.assert_close(values, values[..., :1].expand_as(values))  # the 4 candidates are one action
+    assert caplog.text.count("all 4 candidates start from zero noise") == 1
+    with set_exploration_type(ExplorationType.RANDOM):
+        values = best(td.clone())["action_value"]
+    assert (values - values[..., :1]).abs().max() > 1e-3

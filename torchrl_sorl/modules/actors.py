@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import math
 from collections.abc import Callable, Iterator, Sequence
 from typing import Literal
@@ -21,6 +22,7 @@ from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from torchrl_sorl.compiling import say_once
 from torchrl_sorl.modules.ensemble import (
     check_qvalue_keys,
     ensemble_of,
@@ -33,6 +35,7 @@ from torchrl_sorl.modules.verifier import Verifier, select_best
 __all__ = ["ShortcutActor", "BestOfNActor", "Verifier", "draw_initial_noise", "euler_sample", "select_best",
            "validate_num_steps"]
 
+_log = logging.getLogger(__name__)
 _MODEL_LOW, _MODEL_HIGH = -1.0, 1.0
 _DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
 
@@ -260,8 +263,15 @@ class ShortcutActor(TensorDictModuleBase):
         return self.from_model_space(self.sample_model_space(observation, num_steps, noise))
 
     def initial_noise(self, observation: torch.Tensor, *leading: int) -> torch.Tensor:
-        """``x_0`` of shape ``[*leading, *B, A]``: zeros under a deterministic exploration type if so configured."""
+        """``x_0`` of shape ``[*leading, *B, A]``: zeros under a deterministic exploration type if so configured
+        (then best-of-N's ``leading = (N,)`` candidates are all the same action, said once in the log)."""
         shape = (*leading, *observation.shape[:-1], self.action_dim)
+        if leading and leading[0] > 1 and self.deterministic == "zero_noise" and \
+                exploration_type() in _DETERMINISTIC_TYPES:
+            say_once(_log, "best-of-N under zero noise", "best-of-N under a deterministic exploration type (%s) "
+                     "with deterministic='zero_noise': all %d candidates start from zero noise and are the same "
+                     "action, so N changes nothing but the compute; act under ExplorationType.RANDOM, or build the "
+                     "actor with deterministic='sample'", exploration_type(), leading[0])
         return draw_initial_noise(shape, deterministic=self.deterministic, device=observation.device,
                                   dtype=observation.dtype)
 
