@@ -404,7 +404,7 @@ class EvaluateSettings:
     seed: int = setting(0, integer(0), "the sweep's seed")
     device: str = setting("cpu", STRING, "a torch device")
     output_dir: str = setting("${hydra:runtime.output_dir}", STRING, "where the report goes")
-    overwrite: bool = setting(False, BOOLEAN, "replace a scaling report output_dir already holds (else refused)")
+    overwrite: bool = setting(False, optional(BOOLEAN), "replace a scaling report output_dir already holds (else refused)")
     num_envs: int = setting(10, POSITIVE, "parallel simulator copies")
     sweep: SweepSettings = group(SweepSettings)
 
