@@ -21,26 +21,35 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
+from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
+from torchrl.checkpoint import resolve_checkpoint_path
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
 from torchrl_sorl.trainer.loop import USER_ERRORS
-from torchrl_sorl.trainer.native_config import native_command_line, validate_native_config
+from torchrl_sorl.trainer.native_config import native_command_parts, validate_native_config
 from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
 from torchrl_sorl.trainer.run_dir import own_output_dir, refuse_shared_job_folders
+
+_INJECTED: list[str] = []  # the task's settings put before the command line's own (native_command_parts)
 
 
 @hydra.main(config_path="config", config_name="config", version_base="1.3")
 def main(cfg) -> None:
     checkpoints = Path(cfg.checkpoint_rotation.directory)
+    if cfg.resume is not None:  # TorchRL continues the resumed run's rotation: the folder this run owns
+        checkpoints = resolve_checkpoint_path(Path(to_absolute_path(str(cfg.resume)))).parent
     try:
         validate_native_config(cfg)
         refuse_shared_job_folders(OmegaConf.to_container(cfg, resolve=False)["run_dir"], "run_dir")
         # the run owns its directory: a lock, and another run's checkpoints refused unless resume= or overwrite=true
         with own_output_dir(checkpoints.parent, resume=cfg.resume is not None, overwrite=cfg.overwrite,
                             checkpoints=checkpoints.name):
-            trainer = instantiate_sorl_trainer(cfg)  # resume=: changed settings checked and recorded
+            # resume=: the checkpoint's saved config with the command line's own overrides only (not the task's
+            # settings injected before them, which would override the saved ones); changes checked and recorded
+            own = list(HydraConfig.get().overrides.task)[len(_INJECTED):] if cfg.resume is not None else None
+            trainer = instantiate_sorl_trainer(cfg, overrides=own)
             # SIGTERM / SIGUSR1 / Ctrl-C: stop at the next update, write a last checkpoint, exit 128 + the signal
             with stop_requested_by_signal(trainer, f"resume={checkpoints}"):
                 trainer.train()
@@ -53,7 +62,9 @@ def main(cfg) -> None:
 
 if __name__ == "__main__":
     try:  # task=<OGBench task> -> that task's settings from conf/, before the command line's own overrides
-        sys.argv[1:] = native_command_line(sys.argv[1:])
+        flags, injected, own = native_command_parts(sys.argv[1:])
+        sys.argv[1:] = [*flags, *injected, *own]
+        _INJECTED.extend(injected)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -452,3 +452,20 @@ def test_both_doors_build_the_embedded_default_s_loss_with_the_same_code(tmp_pat
         ours.q_loss_coef, ours.max_k_backprop, ours.value_estimator.gamma)
     mine, other = ours.state_dict(), theirs.state_dict()
     assert mine.keys() == other.keys() and all(torch.equal(mine[k], other[k]) for k in mine)
+
+
+def test_the_native_script_resumes_with_its_own_overrides_only_into_the_resumed_run(tmp_path):
+    """``train_sorl.py resume=<run>/checkpoints``: the task's settings the script puts before the command line did
+    override the checkpoint's saved config (TorchRL's resume_config applies the command line), so a resume logged
+    and recorded the default task's lr, intervals and compile as the user's changes; and the lock, log and
+    .hydra went to the default task's run_dir. Now only the command line's own overrides apply, in the run's dir."""
+    data, run, elsewhere = tmp_path / "data", tmp_path / "run", tmp_path / "cwd"
+    elsewhere.mkdir()
+    script = str(ROOT / "examples/torchrl_native/train_sorl.py")
+    first = [*_tiny(data, run, 4), "optimizer.lr=0.0003", "trainer.validation_interval=0", "trainer.compile=false"]
+    for line in (first, [f"resume={run / 'checkpoints'}", "trainer.gradient_steps=6"]):
+        subprocess.run([sys.executable, script, *line], cwd=elsewhere, env=SCRIPT_ENV, check=True,
+                       capture_output=True, timeout=300)
+    record = Checkpoint.read_component(run / "checkpoints/checkpoint-000000000006", "resumes")
+    assert record[-1]["changes"] == {"trainer.gradient_steps": [4, 6]}
+    assert (run / ".hydra").is_dir() and not (elsewhere / "outputs").exists()

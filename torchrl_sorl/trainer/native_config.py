@@ -24,6 +24,7 @@ import copy
 import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -52,7 +53,8 @@ from torchrl_sorl.trainer.config_schema import (
     number,
 )
 
-__all__ = ["MOUNTS", "NATIVE_KEYS", "NATIVE_RULES", "main_view", "native_command_line", "native_task_overrides", "task_config", "validate_native_config"]
+__all__ = ["MOUNTS", "NATIVE_KEYS", "NATIVE_RULES", "main_view", "native_command_line", "native_command_parts", "native_task_overrides",
+           "task_config", "validate_native_config"]
 
 _TARGETS = "torchrl_sorl.trainer.torchrl_configs."
 #: Where the native config mounts each of this project's groups, and the ``_target_`` of each.
@@ -177,14 +179,27 @@ _INFO = ("--info", "-i"), ("all", "config", "defaults", "defaults-tree", "plugin
 
 
 def native_command_line(argv: Sequence[str]) -> list[str]:
-    """A native script's command line with its task's settings (:func:`native_task_overrides`) before its own
-    overrides, so that the command line still wins: ``task=<OGBench task>`` (default: ``conf/``'s embedded
-    default) picks them. Hydra's flags stay first. ``--config-name fql`` (TorchRL's ``loss=fql``, its own names)
-    is left as it is.
+    """:func:`native_command_parts` joined: the line the native script hands Hydra.
 
     >>> line = native_command_line(["-m", "task=cube-single-play-singletask-task2", "trainer.seed=1,2"])
     >>> line[0], line[1], line[-1]
     ('-m', "task_name='cube-single-play-singletask-task2-v0'", 'trainer.seed=1,2')
+    """
+    flags, injected, own = native_command_parts(argv)
+    return [*flags, *injected, *own]
+
+
+def native_command_parts(argv: Sequence[str]) -> tuple[list[str], list[str], list[str]]:
+    """A native script's command line in three parts, joined in this order so that the command line still wins:
+    Hydra's flags, its task's settings (:func:`native_task_overrides`; ``task=<OGBench task>``, default
+    ``conf/``'s embedded default, picks them; none for ``--config-name fql``, TorchRL's ``loss=fql`` in its own
+    names) and the command line's own overrides. On a resume
+    (``resume=<run_dir>/checkpoints``) the own overrides gain the resumed run's ``run_dir`` unless they name one,
+    so that the lock, the log and ``.hydra`` go where the checkpoints do; the script hands TorchRL's resume only
+    the own overrides, so the task's injected settings do not override the checkpoint's saved ones.
+
+    >>> native_command_parts(["resume=/r/checkpoints", "trainer.gradient_steps=8"])[2]
+    ['resume=/r/checkpoints', 'trainer.gradient_steps=8', "run_dir='/r'"]
     """
     flags, overrides, i = [], [], 0
     while i < len(argv):
@@ -198,12 +213,17 @@ def native_command_line(argv: Sequence[str]) -> list[str]:
             i += 1
     names = [flags[i + 1] for i, flag in enumerate(flags[:-1]) if flag in ("--config-name", "-cn")]
     if "fql" in names or any(flag.endswith("=fql") for flag in flags):
-        return list(argv)
+        return flags, [], overrides
     tasks = [o.partition("=")[2] for o in overrides if o.startswith("task=")]
     if len(tasks) > 1 or any("," in t for t in tasks):
         raise ValueError(f"task={tasks}: one task per run on the TorchRL-native door (launch one run per task)")
     rest = [o for o in overrides if not o.startswith("task=")]
-    return [*flags, *native_task_overrides(tasks[0] if tasks else "default"), *rest]
+    resumed = [Path(v) for k, _, v in (o.partition("=") for o in rest) if k == "resume" and v not in ("", "null")]
+    if resumed:
+        rotation = resumed[-1].parent if resumed[-1].name.startswith("checkpoint-") else resumed[-1]
+        if rotation.name == "checkpoints" and not any(o.startswith("run_dir=") for o in rest):
+            rest.append(f"run_dir={_hydra_value(str(rotation.parent))}")
+    return flags, native_task_overrides(tasks[0] if tasks else "default"), rest
 
 
 def main_view(native_cfg: Mapping[str, Any]) -> dict[str, Any]:
