@@ -39,8 +39,11 @@ def test_a_fresh_run_refuses_a_directory_with_another_runs_checkpoints(data_dir,
     with pytest.raises(OutputDirectoryError, match="holds 2 checkpoint.*latest: checkpoint-000000000008.*resume=true"):
         run(data_dir, tmp_path, 4)
     assert _snapshot(tmp_path / "checkpoints") == before  # nothing deleted, nothing written
-    run(data_dir, tmp_path, 4, "overwrite=true")
+    (tmp_path / "scaling").mkdir()
+    (tmp_path / "scaling" / "scaling.csv").write_text("num_steps,num_samples,success_rate\n1,1,0.9\n")  # its report
+    run(data_dir, tmp_path, 4, "overwrite=true")  # (this run writes no report: eval.sweep.enabled=false)
     assert list(_snapshot(tmp_path / "checkpoints")) == ["checkpoint-000000000004"]
+    assert not (tmp_path / "scaling").exists()  # the earlier run's report does not stand beside this run's checkpoints
 
 
 def test_an_uncreatable_checkpoint_directory_fails_before_any_data_is_made(tmp_path):

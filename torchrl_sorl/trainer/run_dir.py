@@ -2,7 +2,8 @@
 
 ``<output_dir>/.lock`` is held with ``flock`` for the whole run (the kernel releases it when the process dies,
 so a killed run never leaves a stale lock). A directory that already holds checkpoints is refused unless
-the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first). The
+the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first, and the
+earlier run's report, logs and videos, :data:`RUN_PRODUCTS`). The
 staging directories of a write that a kill interrupted are removed. A Hydra multirun whose job folders do not
 name every key it sweeps is refused before any job starts (:func:`shared_job_folder_problem`): its jobs would
 share one folder.
@@ -33,6 +34,8 @@ __all__ = ["OutputDirectoryError", "own_output_dir", "refuse_shared_job_folders"
 log = logging.getLogger(__name__)
 
 LOCK_NAME = ".lock"
+#: What a run writes beside its checkpoints; ``overwrite=true`` removes an earlier run's along with them.
+RUN_PRODUCTS = ("scaling", "logs", "videos")
 #: Keys that change ``${task.name}`` (the task groups; ``task=`` is expanded to ``ogbench`` + ``task_id`` first).
 TASK_KEYS = ("ogbench", "task_id", "task", "task.name")
 #: Parts of a folder pattern that differ for every job whatever it sweeps.
@@ -85,6 +88,10 @@ def _claim_checkpoints(ckpt_dir: Path, *, resume: bool, overwrite: bool) -> None
                     len(existing), ckpt_dir, ", ".join(p.name for p in existing))
         for path in existing:
             shutil.rmtree(path)
+    if overwrite and not resume:  # the earlier run's report, logs and videos would sit beside this run's checkpoints
+        for product in (p for p in (ckpt_dir.parent / name for name in RUN_PRODUCTS) if p.exists()):
+            log.warning("overwrite=true: deleting the previous run's %s", product)
+            shutil.rmtree(product)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     for stage in ckpt_dir.glob(".checkpoint-*"):  # TorchRL's staging (or deleting) of an interrupted write
         shutil.rmtree(stage, ignore_errors=True)
