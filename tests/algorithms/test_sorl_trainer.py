@@ -209,6 +209,8 @@ BAD_NATIVE = [
     (["trainer.save_trainer_interval=0"], r"trainer.save_trainer_interval=0: allowed: an integer >= 1"),
     (["trainer.max_norm_growth=0.5"], r"trainer.max_norm_growth=0.5: allowed: "),
     (["trainer.lr=0.5", "optimizer.lr=1e-3"], r"trainer.lr=0.5 and optimizer.lr=0.001: two learning rates"),
+    *(([f"{group}.name=pointmaze-medium-navigate-singletask-task1-v0"], rf"{group}.name=.*task1.*another task than "
+       r"task_name='pointmaze-medium-navigate-singletask-task3-v0'") for group in ("dataset", "validation_dataset", "env")),
 ]
 
 

@@ -280,7 +280,8 @@ def validate_native_config(cfg: DictConfig) -> None:
     ``replay_buffer=ogbench``, ``env=ogbench``, and TorchRL's Adam) has its keys checked with the rules of the
     ``conf/`` keys ``NATIVE_KEYS`` maps them to; a key that the group's config dataclass does not declare
     (``+trainer.learning_rate=1``) is named as unknown; the training dataset's task and file are checked as
-    ``task.*`` is for ``examples/sorl/train.py``; ``device`` keys parse and exist; two learning rates are refused.
+    ``task.*`` is for ``examples/sorl/train.py``; ``device`` keys parse and exist; two learning rates are refused,
+    and so is a dataset, validation dataset or env of another task than ``task_name``.
     TorchRL's own groups (``loss=fql``, ``trainer=fql``, ``logger``, ...) are TorchRL's to check.
 
     >>> validate_native_config(OmegaConf.create({"trainer": {"_target_": _TARGETS + "make_sorl_trainer", "tau": 2}}))
@@ -309,6 +310,11 @@ def validate_native_config(cfg: DictConfig) -> None:
             found += _task_problems(values, f"{name}.")
         if not found and target in MOUNTS["trainer"]:
             found += _learning_rate_problems(name, values)
+        task = cfg.get("task_name")
+        if not found and target in (*MOUNTS["dataset"], *MOUNTS["env"]) and task and values.get("name") != task:
+            found.append(f"{name}.name={values.get('name')!r}: another task than task_name={task!r}; the run would "
+                         "train, validate or evaluate on another task than its name and folder say; allowed: "
+                         "${task_name} (task=<task> sets it)")
         problems += found
     _raise(problems, "TorchRL-native training")
 
