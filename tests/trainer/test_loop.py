@@ -195,4 +195,14 @@ def test_extrapolation_report_combines_runs(tmp_path):
     report = combine.main([*map(str, paths), "--out", str(tmp_path / "combined")])
     text = report["markdown"].read_text()
     assert report["steps_plot"].is_file() and "max_k_backprop" in text
-    assert len(combine.read_rows(paths)) == 12
+    assert len(combine.read_rows(paths)[0]) == 12
+    # a report of another configuration in the same series is refused, not averaged in as a seed
+    other = [{"max_k_backprop": 8, "verifier": "lcb:1", "num_steps": 1, "num_samples": 1, "success_rate": 0.0,
+              "latency_ms_per_state": 0.1}]
+    argmax = [{**row, "verifier": "argmax"} for row in other]
+    paths = [write_scaling_report(r, tmp_path / name)["csv"] for r, name in ((other, "lcb"), (argmax, "argmax"))]
+    with pytest.raises(SystemExit) as exit_info:
+        combine.main([*map(str, paths), "--out", str(tmp_path / "mixed")])
+    assert exit_info.value.code == 2
+    assert combine.main([*map(str, paths), "--out", str(tmp_path / "split"), "--series", "max_k_backprop",
+                         "num_samples", "verifier"])["csv"].is_file()
