@@ -439,6 +439,10 @@ def _budget_path_exports_the_best_cell_within_the_budget(run: Path, tmp_path: Pa
     with pytest.raises(ConfigError, match=r"its rows record verifier=\['lcb:1'\] \(the exported policy's: 'argmax'\)"):
         export("budget_ms=1.0", f"report={ranked}")  # best-of-2 measured with another ranking rule
     assert export("budget_ms=0.5", f"report={ranked}")["num_samples"] == 1  # at N = 1 no rule ranks
+    elsewhere = write_scaling_report([{"task": "cube-single-play-singletask-task2-v0", **r} for r in rows],
+                                     tmp_path / "elsewhere")["csv"]
+    with pytest.raises(ConfigError, match=r"its rows record task=\['cube-single-play-singletask-task2-v0'\]"):
+        export("budget_ms=1.0", f"report={elsewhere}")  # measured on another task
     with pytest.raises(ConfigError, match=r"num_steps='adaptive:agree:0.05': an adaptive-steps policy .* Export a "
                                           r"fixed M \(num_steps=M\) or best-of-N"):
         export_checkpoint(_compose([f"checkpoint={run / 'checkpoints'}", "num_steps=adaptive:agree:0.05",

@@ -164,7 +164,8 @@ def evaluate_exported(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Pat
     with interrupts_kept():
         rows = run_scaling_sweep(lambda m, n: actor, env, num_steps=[cell[0]], num_samples=[cell[1]],
                                  num_episodes=int(cfg["sweep"]["num_episodes"]), seed=int(cfg["seed"]),
-                                 extra={**(meta.get("loss_settings") or {}), "verifier": meta.get("verifier") or "none"})
+                                 extra={"task": task, **(meta.get("loss_settings") or {}),
+                                        "verifier": meta.get("verifier") or "none"})
         title = f"{meta.get('method', 'sorl').upper()} on {task} (exported policy {path.name}, {meta['format']})"
         report = write_scaling_report(rows, Path(cfg["output_dir"]), title=title)
     env.close()

@@ -47,9 +47,9 @@ def budget_cell(cfg: Mapping[str, Any]) -> Cell:
 
 
 def _check_report_settings(report: str, settings: Mapping[str, Any]) -> None:
-    """Refuse a report whose rows record other loss settings (``max_k_backprop``, ...) than the checkpoint's, or
-    (best-of-N) another ranking rule than the export's ``verifier``: its latencies and successes were measured on
-    another policy."""
+    """Refuse a report whose rows record another task or other loss settings (``max_k_backprop``, ...) than the
+    checkpoint's, or (best-of-N) another ranking rule than the export's ``verifier``: its latencies and successes
+    were measured on another policy. (Rows name no checkpoint: another seed's report of the same task passes.)"""
     rows = read_scaling_rows(Path(report).expanduser())
     other = {key: sorted({row[key] for row in rows if key in row and row[key] != value}, key=str)
              for key, value in settings.items()}
@@ -95,7 +95,7 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
     else:
         num_steps, num_samples = cell.num_steps, cell.num_samples
         ranked = {"verifier": cfg.get("verifier", "argmax")} if num_samples > 1 else {}  # who picked the candidate
-        _check_report_settings(cfg["report"], {**source["loss_settings"], **ranked})
+        _check_report_settings(cfg["report"], {"task": task["name"], **source["loss_settings"], **ranked})
         source["chosen_cell"] = {"budget_ms": cfg["budget_ms"], "report": str(cfg["report"]),
                                  "latency_key": cfg.get("budget_latency", CALL_LATENCY_KEY), **dataclasses.asdict(cell)}
     with policy_maker(loss, cfg.get("verifier", "argmax")) as make:

@@ -196,7 +196,7 @@ def scaling_sweep(loss: LossModule, env, sweep: Mapping[str, Any], seed: int, ou
             make, env,
             num_steps=list(sweep["num_steps"]), num_samples=[int(n) for n in sweep["num_samples"]],
             num_episodes=int(sweep["num_episodes"]), seed=seed,
-            extra={**method_of(loss).settings(loss), "verifier": sweep["verifier"]},
+            extra={"task": task, **method_of(loss).settings(loss), "verifier": sweep["verifier"]},
             num_critics=_num_critics(loss),
         )
     report = write_scaling_report(rows, out_dir, title=f"{method_of(loss).name.upper()} on {task}")
