@@ -125,7 +125,7 @@ def _parameter_norm(module: torch.nn.Module) -> float:
 
 
 def with_adam_settings(state: Any, source: Any) -> Any:
-    """A copy of the (nested) optimiser ``state_dict`` ``state`` whose param groups have the :data:`ADAM_SETTINGS`
+    """A copy of the (nested) optimiser ``state_dict`` ``state`` whose param groups have the ``ADAM_SETTINGS``
     (learning rate, betas, eps) of ``source``'s (the same optimisers' ``state_dict``, for example before a restore).
 
     >>> opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1e-4, eps=1e-8)

@@ -3,7 +3,7 @@
 ``<output_dir>/.lock`` is held with ``flock`` for the whole run (the kernel releases it when the process dies,
 so a killed run never leaves a stale lock). A directory that already holds checkpoints is refused unless
 the run resumes them (``resume=true``) or replaces them (``overwrite=true``, which deletes them first, and the
-earlier run's report, logs and videos, :data:`RUN_PRODUCTS`). The
+earlier run's report, logs and videos, ``RUN_PRODUCTS``). The
 staging directories of a write that a kill interrupted are removed. A Hydra multirun whose job folders do not
 name every key it sweeps is refused before any job starts (:func:`shared_job_folder_problem`): its jobs would
 share one folder.
