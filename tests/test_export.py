@@ -134,6 +134,13 @@ def test_an_aotinductor_package_gives_the_eager_best_of_n_action(policies, tmp_p
         torch.testing.assert_close(package(obs, noise), want, atol=1e-5, rtol=0)
     (fresh,) = _fresh_process_actions([path], obs, noise)  # the package reloads without the trainer too
     torch.testing.assert_close(fresh, want, atol=1e-5, rtol=0)
+    wide = torch.randn(7, OBS + 3)  # views: a column slice, an expanded row, a transposed noise tensor
+    transposed = noise.transpose(0, 1).contiguous().transpose(0, 1)  # the same values in another memory layout
+    for view, noise_view in ((wide[:, :OBS], noise), (obs[:1].expand(7, OBS), noise), (obs, transposed)):
+        torch.testing.assert_close(policy(view, noise_view), policy(view.contiguous(), noise_view.contiguous()),
+                                   atol=0, rtol=0)  # the package read a view's memory as contiguous: wrong actions
+    want, drawn = eager_and_noise(policies["M2xN4"], 2, 4, wide[:, :OBS].contiguous())
+    torch.testing.assert_close(policy(wide[:, :OBS], drawn), want, atol=1e-5, rtol=0)
     data = path.read_bytes()
     for fraction in (0.1, 0.5, 0.9):  # a truncated package (a copy cut short) is refused, naming the file
         truncated = tmp_path / f"truncated-{fraction}.pt2"

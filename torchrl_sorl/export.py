@@ -412,8 +412,11 @@ class ExportedPolicy:
         return action.numpy() if as_numpy else action
 
     def _run(self, inputs: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        # contiguous: an AOTInductor package reads its inputs' memory as contiguous, so a view (a slice, an
+        # expand, a transpose) gave wrong actions silently; free when the input is contiguous already
+        inputs = tuple(t.contiguous() for t in inputs)
         if self.format == "onnx":
-            feed = {name: t.contiguous().numpy() for name, t in zip(_INPUTS, inputs, strict=False)}
+            feed = {name: t.numpy() for name, t in zip(_INPUTS, inputs, strict=False)}
             return torch.from_numpy(self.runner.run([_OUTPUT], feed)[0])
         with torch.no_grad():
             return self.runner(*inputs)
