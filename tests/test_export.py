@@ -465,3 +465,15 @@ def test_an_adaptive_policy_is_refused_with_the_alternative_named(policies, tmp_
         export_policy(adaptive, tmp_path / "a.pt2", num_steps=4)
     assert str(error.value) == ADAPTIVE_NOT_EXPORTED
     assert not (tmp_path / "a.pt2").exists()
+
+
+def test_an_exported_best_of_n_under_zero_noise_says_its_candidates_are_one_action(exported, caplog):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_sorl import compiling
+
+    compiling._SAID.discard("best-of-N under zero noise")
+    actor = load_exported(exported[("program", "M2xN4")]).as_actor()
+    with caplog.at_level("WARNING"), set_exploration_type(ExplorationType.DETERMINISTIC):
+        actor(TensorDict(observation=torch.randn(3, OBS), batch_size=[3]))
+    assert "all 4 candidates start from zero noise" in caplog.text

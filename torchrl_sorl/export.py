@@ -500,7 +500,7 @@ class ExportedActor(TensorDictModuleBase):
         noise = None
         if policy.metadata["noise_input"]:
             leading = (policy.num_samples,) if policy.num_samples > 1 else ()
-            noise = draw_initial_noise((*leading, *batch, policy.action_dim),
+            noise = draw_initial_noise((*leading, *batch, policy.action_dim), num_samples=policy.num_samples,
                                        deterministic=policy.metadata["deterministic"], dtype=observation.dtype)
             noise = noise.reshape(*leading, -1, policy.action_dim)
         action = policy(observation.reshape(-1, policy.observation_dim), noise)

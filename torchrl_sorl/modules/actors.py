@@ -92,10 +92,11 @@ def euler_sample(
 
 def draw_initial_noise(
     shape: Sequence[int], *, deterministic: Literal["zero_noise", "sample"], device: torch.device | str | None = None,
-    dtype: torch.dtype | None = None,
+    dtype: torch.dtype | None = None, num_samples: int = 1,
 ) -> torch.Tensor:
     """The sampler's ``x_0`` of ``shape``: ``N(0, I)``, or zeros under a deterministic exploration type (``DETERMINISTIC``,
     ``MODE``, ``MEAN``) when ``deterministic="zero_noise"`` (:class:`ShortcutActor`'s rule, shared by exported policies).
+    Zeros for ``num_samples > 1`` best-of-N candidates make them one action: said once in the log.
 
     Examples:
         >>> from torchrl.envs.utils import set_exploration_type
@@ -105,6 +106,11 @@ def draw_initial_noise(
                 [0.]])
     """
     if deterministic == "zero_noise" and exploration_type() in _DETERMINISTIC_TYPES:
+        if num_samples > 1:
+            say_once(_log, "best-of-N under zero noise", "best-of-N under a deterministic exploration type (%s) with "
+                     "deterministic='zero_noise': all %d candidates start from zero noise and are the same action, so "
+                     "N changes nothing but the compute; act under ExplorationType.RANDOM, or build the actor with "
+                     "deterministic='sample'", exploration_type(), num_samples)
         return torch.zeros(tuple(shape), device=device, dtype=dtype)
     return torch.randn(tuple(shape), device=device, dtype=dtype)
 
@@ -266,14 +272,8 @@ class ShortcutActor(TensorDictModuleBase):
         """``x_0`` of shape ``[*leading, *B, A]``: zeros under a deterministic exploration type if so configured
         (then best-of-N's ``leading = (N,)`` candidates are all the same action, said once in the log)."""
         shape = (*leading, *observation.shape[:-1], self.action_dim)
-        if leading and leading[0] > 1 and self.deterministic == "zero_noise" and \
-                exploration_type() in _DETERMINISTIC_TYPES:
-            say_once(_log, "best-of-N under zero noise", "best-of-N under a deterministic exploration type (%s) "
-                     "with deterministic='zero_noise': all %d candidates start from zero noise and are the same "
-                     "action, so N changes nothing but the compute; act under ExplorationType.RANDOM, or build the "
-                     "actor with deterministic='sample'", exploration_type(), leading[0])
         return draw_initial_noise(shape, deterministic=self.deterministic, device=observation.device,
-                                  dtype=observation.dtype)
+                                  dtype=observation.dtype, num_samples=leading[0] if leading else 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         require_keys(tensordict, self.in_keys, caller="ShortcutActor")
