@@ -79,6 +79,15 @@ def test_a_tiny_job_trains_on_a_transitions_file_and_is_evaluated_in_its_gym_env
         [f"checkpoint={tmp_path / 'run' / 'checkpoints'}", f"output_dir={tmp_path / 'eval'}", "num_envs=1",
          "sweep.num_episodes=1", "sweep.num_steps=[1]", "sweep.num_samples=[1]"], config_name="evaluate"))
     assert evaluated[0]["episode_length_mean"] == 999
+    from torchrl_sorl.trainer.export import export_checkpoint
+
+    exported = tmp_path / "policy.pt2prog"  # a file exported from it records the env too, and evaluates in it
+    export_checkpoint(compose_cfg([f"checkpoint={tmp_path / 'run' / 'checkpoints'}", "num_steps=1", "num_samples=1",
+                                   "format=program", f"output={exported}"], config_name="export"))
+    evaluated, _ = evaluate_checkpoint(compose_cfg(
+        [f"checkpoint={exported}", f"output_dir={tmp_path / 'eval_file'}", "num_envs=1", "sweep.num_episodes=1"],
+        config_name="evaluate"))
+    assert evaluated[0]["episode_length_mean"] == 999
     with pytest.raises(ConfigError) as err:
         validate_train_config(compose_cfg([*overrides[:-3], "dataset=arrays", "task.name=/no/file.npz",
                                            "task.env=NoSuchEnv-v9"]))

@@ -145,7 +145,12 @@ def evaluate_exported(cfg: Mapping[str, Any]) -> tuple[list[dict], dict[str, Pat
     if not task:
         raise CheckpointMismatchError(f"refusing {path}: it records no task (exported without a checkpoint), so "
                                       "the environment to evaluate it in is unknown.")
-    env = make_task_env({"name": task, "source": meta.get("task_source", "ogbench")}, num_envs=int(cfg["num_envs"]),
+    source = meta.get("task_source", "ogbench")
+    if source == "arrays" and not meta.get("task_env"):
+        raise CheckpointMismatchError(f"refusing {path}: exported from a transition-arrays run without its gymnasium "
+                                      "env recorded (task_env), so the environment to evaluate it in is unknown; "
+                                      "export it again from its checkpoint.")
+    env = make_task_env({"name": task, "source": source, "env": meta.get("task_env")}, num_envs=int(cfg["num_envs"]),
                         seed=int(cfg["seed"]))
     spec = env.action_spec_unbatched
     found = {"observation_dim": env.observation_spec_unbatched[meta["observation_key"]].shape[-1],

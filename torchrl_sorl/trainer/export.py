@@ -87,7 +87,8 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
         loss = load_trained_loss(path, state, env).cpu()
     finally:
         env.close()
-    source = {"task": task["name"], "task_source": task["source"], "method": method.name, "checkpoint": str(path),
+    source = {"task": task["name"], "task_source": task["source"], **({"task_env": task["env"]} if task.get("env") else {}),
+              "method": method.name, "checkpoint": str(path),
               "checkpoint_digest": Checkpoint.manifest(path).get("metadata", {}).get(DIGEST_KEY),
               "loss_settings": method.settings(loss)}
     if cell is None:
