@@ -73,6 +73,15 @@ def test_the_main_job_stays_eager_and_a_reference_size_20k_run_compiles(monkeypa
     assert long.compiled and "compiling pays" in said and "compiling the update" in said
 
 
+def test_a_run_resumed_near_its_end_weighs_the_updates_left(monkeypatch, caplog):
+    """The same 20k-update reference-size run resumed at update 19,990: 10 updates left do not pay for a compile
+    (it weighed the whole budget before)."""
+    monkeypatch.setattr(SORLUpdater, "completed_updates", property(lambda self: 19_990))
+    resumed, said = _decision(["network=reference", "optim.gradient_steps=20000", "optim.batch_size=16"], 1 / 5.11,
+                              monkeypatch, caplog)
+    assert not resumed.compiled and "does not pay" in said and "10 updates" in said
+
+
 def test_auto_needs_the_run_s_length_and_true_false_still_force(monkeypatch):
     loss = SORL.build_loss(3, make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0").action_spec_unbatched,
                            {"actor_hidden": [8], "critic_hidden": [8], "actor_layer_norm": False,

@@ -546,7 +546,8 @@ class SORLUpdater(Updater):
         self._probe.append(_clock() - start)
         if len(self._probe) == self.AUTO_PROBE:
             eager = min(self._probe[self.AUTO_WARM:])  # the least disturbed update: a busy machine inflates the rest
-            pays, why = compile_pays(max(self._planned - self.AUTO_PROBE, 0), eager)
+            # the updates left (a resumed run's Adam state counts the checkpoint's), not the whole budget
+            pays, why = compile_pays(max(self._planned - self.completed_updates, 0), eager)
             _log.info("SORLUpdater compile='auto': %s; %s", why, "compiling the update" if pays else "staying eager")
             self._probe = None
             if pays:
