@@ -358,10 +358,13 @@ def test_native_resume_applies_records_and_refuses_changed_settings(tmp_path, ca
     """As examples/sorl/train.py's resume: a new lr and discount are the config's, not the checkpoint's (TorchRL's
     restore alone brings the old ones back), each change is logged and recorded in later checkpoints; a changed
     seed or ladder, or a budget already passed, is refused by name."""
-    from torchrl_sorl.trainer.resume import ResumeError
+    from torchrl_sorl.trainer.resume import ResumeError, instantiate_sorl_trainer
 
     data, run = tmp_path / "data", tmp_path / "run"
-    instantiate_trainer(_compose(_tiny(data, run, 4))).train()
+    instantiate_trainer(_compose([*_tiny(data, run, 4), "trainer.save_trainer_interval=2"])).train()
+    with pytest.raises(ResumeError, match=r"checkpoint-000000000002 is not the newest .*checkpoint-000000000004 are "
+                                          r"newer.*Move the newer checkpoints out"):  # rotation would drop this run's
+        instantiate_sorl_trainer(_compose([*_tiny(data, run, 8), f"resume={run / 'checkpoints/checkpoint-000000000002'}"]))
     for changed, key in ((["trainer.seed=3"], "trainer.seed: 0 in the checkpoint, 3 now"),
                          (["loss.denoise_timesteps=4"], "loss.denoise_timesteps: 8 in the checkpoint, 4 now"),
                          (["trainer.gradient_steps=2"], "trainer.gradient_steps=2: .* already at step 4")):

@@ -148,6 +148,14 @@ def instantiate_sorl_trainer(cfg: DictConfig, overrides: Sequence[str] | None = 
     if resume in (None, ""):
         return instantiate_trainer(cfg, overrides=overrides)
     path = resolve_checkpoint_path(Path(to_absolute_path(str(resume))))
+    steps = saved_steps(path.parent)
+    own = next((step for step, saved in steps.items() if saved.resolve() == path.resolve()), None)
+    newer = [saved.name for step, saved in steps.items() if own is not None and step > own]
+    if newer:  # TorchRL's rotation keeps the highest steps: this run's saves would go, and the old branch stay
+        raise ResumeError(f"resume={str(resume)!r}: {path.name} is not the newest checkpoint in {path.parent} "
+                          f"({', '.join(newer)} are newer). Checkpoint rotation keeps the highest steps, so this "
+                          "run's saves would be deleted and a later resume of the folder would continue the newer "
+                          "run. Move the newer checkpoints out of the folder first, or resume the newest.")
     saved = Checkpoint.read_component(path, "config", default=None)
     changes = {}
     if saved is not None:  # without it TorchRL warns and runs the current config as is
