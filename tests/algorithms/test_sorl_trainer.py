@@ -402,8 +402,13 @@ def test_online_finetuning_acts_in_pointmaze_and_logs_success(tmp_path, offline_
                     f"trainer.offline_fraction={fraction}"])
     trainer = instantiate_trainer(cfg)
     before = copy.deepcopy(trainer.loss_module.actor_network.state_dict())
+    seen, save = [], trainer.save_trainer
+    trainer.save_trainer = lambda force_save=False: (save(force_save=force_save),
+                                                      seen.append((trainer.completed_steps, trainer._saved_step)))
     trainer.train()
     assert trainer.completed_steps == 6 + 40 and trainer.collected_frames == 40
+    # an online phase's periodic save is the divergence check's new baseline (it stayed at the offline end)
+    assert any(6 < step == saved for step, saved in seen[:-1])
     online = trainer._modules["online_episodes"]
     assert online.episodes == 2 and set(online.last) >= {"online/success_rate", "online/return_mean"}
     success_log = tmp_path / "run/logs/sorl/scalars/online/success_rate.csv"

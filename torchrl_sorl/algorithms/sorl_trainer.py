@@ -396,9 +396,10 @@ class SORLTrainer(OfflineToOnlineTrainer):
         rotation = self.checkpoint_rotation
         write = (checkpoint_write(rotation.directory, self.completed_steps, self._state_bytes())
                  if rotation is not None else contextlib.nullcontext())
+        last_save = getattr(self, "_last_save", None)  # TorchRL moves it when the interval's save is due
         with signals_deferred(), write:
             super().save_trainer(force_save=force_save)
-        if force_save:
+        if force_save or getattr(self, "_last_save", None) != last_save:  # a checkpoint was written: the new baseline
             self._saved_step, self._good_norm = self.completed_steps, norm
 
     def _state_bytes(self) -> int:
