@@ -27,6 +27,7 @@ from torchrl.checkpoint import resolve_checkpoint_path
 
 import torchrl_sorl.trainer.torchrl_configs  # noqa: F401  (registers loss=sorl, trainer=sorl, env/replay_buffer=ogbench, model=fql_*)
 from torchrl_sorl.interrupts import stop_requested_by_signal
+from torchrl_sorl.trainer.config_schema import ConfigError
 from torchrl_sorl.trainer.loop import USER_ERRORS
 from torchrl_sorl.trainer.native_config import native_command_parts, validate_native_config
 from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
@@ -35,13 +36,21 @@ from torchrl_sorl.trainer.run_dir import own_output_dir, refuse_shared_job_folde
 _INJECTED: list[str] = []  # the task's settings put before the command line's own (native_command_parts)
 
 
+def _resumed_rotation(resume: str) -> Path:
+    """The checkpoints folder a ``resume=`` continues (a missing one is a config error, not a traceback)."""
+    try:
+        return resolve_checkpoint_path(Path(to_absolute_path(str(resume)))).parent
+    except FileNotFoundError as err:
+        raise ConfigError(f"resume={resume!r}: {err}") from None
+
+
 @hydra.main(config_path="config", config_name="config", version_base="1.3")
 def main(cfg) -> None:
-    checkpoints = Path(cfg.checkpoint_rotation.directory)
-    if cfg.resume is not None:  # TorchRL continues the resumed run's rotation: the folder this run owns
-        checkpoints = resolve_checkpoint_path(Path(to_absolute_path(str(cfg.resume)))).parent
     try:
         validate_native_config(cfg)
+        checkpoints = Path(cfg.checkpoint_rotation.directory)
+        if cfg.resume is not None:  # TorchRL continues the resumed run's rotation: the folder this run owns
+            checkpoints = _resumed_rotation(cfg.resume)
         refuse_shared_job_folders(OmegaConf.to_container(cfg, resolve=False)["run_dir"], "run_dir")
         # the run owns its directory: a lock, and another run's checkpoints refused unless resume= or overwrite=true
         with own_output_dir(checkpoints.parent, resume=cfg.resume is not None, overwrite=cfg.overwrite,

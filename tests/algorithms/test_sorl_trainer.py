@@ -479,3 +479,9 @@ def test_the_native_script_resumes_with_its_own_overrides_only_into_the_resumed_
     record = Checkpoint.read_component(run / "checkpoints/checkpoint-000000000006", "resumes")
     assert record[-1]["changes"] == {"trainer.gradient_steps": [4, 6]}
     assert (run / ".hydra").is_dir() and not (elsewhere / "outputs").exists()
+
+
+def test_the_native_script_names_a_missing_resume_folder_and_exits_2(tmp_path):
+    done = subprocess.run([sys.executable, str(SCRIPT), f"resume={tmp_path / 'nowhere' / 'checkpoints'}"],
+                          cwd=tmp_path, env=SCRIPT_ENV, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "error: resume=" in done.stderr and "Traceback" not in done.stderr
