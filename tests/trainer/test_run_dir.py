@@ -150,3 +150,17 @@ def test_train_py_refuses_a_multirun_whose_jobs_would_share_a_folder(tmp_path):
     assert out.returncode != 0
     assert "the multirun sweeps loss.max_k_backprop, but its job folders" in out.stderr
     assert not (tmp_path / "data").exists() and not list((tmp_path / "sweep").rglob("checkpoints"))
+
+
+def test_resume_past_a_damaged_newest_checkpoint_names_the_newest_intact_one(data_dir, tmp_path):
+    import os
+
+    from torchrl_sorl.checkpoint import CheckpointError
+
+    run(data_dir, tmp_path, 8)
+    newest = saved_steps(tmp_path / "checkpoints")[8]
+    tensor = max(newest.glob("components/*-loss_module/state/tensor_*.memmap"), key=lambda p: p.stat().st_size)
+    os.truncate(tensor, tensor.stat().st_size // 2)  # a copy cut short
+    with pytest.raises(CheckpointError, match=r"digest.*The newest intact checkpoint is checkpoint-000000000004 "
+                                              r"\(step 4\): move checkpoint-000000000008 out"):
+        run(data_dir, tmp_path, 12, "resume=true")

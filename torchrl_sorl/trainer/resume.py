@@ -22,7 +22,7 @@ from torchrl.checkpoint import Checkpoint, resolve_checkpoint_path, resume_confi
 from torchrl.trainers import Trainer
 
 from torchrl_sorl.algorithms import SORLTrainer
-from torchrl_sorl.checkpoint import CheckpointError, saved_steps, verify_checkpoint
+from torchrl_sorl.checkpoint import CheckpointError, read_checkpoint, saved_steps, verify_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, flatten
 from torchrl_sorl.trainer.native_config import NATIVE_KEYS
 from torchrl_sorl.trainer.task_override import RENAMED
@@ -113,10 +113,27 @@ def resume_run(trainer: SORLTrainer, ckpt_dir: Path, cfg: Mapping[str, Any], ide
         _refuse_fixed(state["changes"], FIXED, latest, "output_dir")
         _refuse_passed_budget(int(cfg["optim"]["gradient_steps"]), step, "optim.gradient_steps", latest)
 
-    trainer.load_from_file(latest, check=check)  # the lr and discount stay the config's (load_from_file)
+    try:
+        trainer.load_from_file(latest, check=check)  # the Adam settings and discount stay the config's
+    except CheckpointError as err:  # damaged: say which earlier one is intact, and how to go back to it
+        raise CheckpointError(f"{err} {_newest_intact(steps, step)}") from err
     if step == int(cfg["optim"]["gradient_steps"]):
         log.info("the checkpoint is already at optim.gradient_steps=%d: no training, evaluation only", step)
     return [*state["run"].get("resumes", []), _record(state["changes"], step, latest)]
+
+
+def _newest_intact(steps: Mapping[int, Path], damaged: int) -> str:
+    """Where a resume past the damaged checkpoint of step ``damaged`` can continue from: the newest intact earlier
+    one of ``steps``, with what to do; or that there is none."""
+    for step, path in sorted(steps.items(), reverse=True):
+        if step < damaged:
+            try:
+                read_checkpoint(path)
+            except CheckpointError:
+                continue
+            return (f"The newest intact checkpoint is {path.name} (step {step}): move {steps[damaged].name} out of "
+                    f"{path.parent} and resume again to continue from it.")
+    return "No earlier checkpoint there is intact."
 
 
 def _record(changes: Mapping[str, tuple[Any, Any]], step: int, path: Path) -> dict[str, Any]:
