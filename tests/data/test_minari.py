@@ -82,3 +82,21 @@ def test_errors(minari_root, tmp_path):
 
         make_minari_dataset(gym.make("Pendulum-v1", max_episode_steps=None).unwrapped, _random_policy("P"),
                             1, "x/y-v0", progress=False)  # fmt: skip
+
+
+def test_an_episode_limit_above_the_env_s_own_is_recorded_as_run_and_discrete_actions_are_refused(minari_root):
+    """max_episode_steps above Pendulum's registered 200: the episodes run to it and the recorded limit is it (an
+    inner TimeLimit cut them at 200 while the metadata said 300); an env instance with a lower limit is refused; a
+    Discrete-action dataset is refused by name (it loaded class indices as continuous actions)."""
+    import gymnasium as gym
+
+    dataset = make_minari_dataset("Pendulum-v1", _random_policy("P"), 1, "pendulum/long-v0", seed=0,
+                                  max_episode_steps=300, progress=False, **META)
+    assert [len(e.actions) for e in dataset.iterate_episodes()] == [300]
+    assert dataset.spec.env_spec.max_episode_steps == 300
+    with pytest.raises(ValueError, match=r"max_episode_steps=300 is above the env's own time limit \(200\)"):
+        make_minari_dataset(gym.make("Pendulum-v1"), _random_policy("P"), 1, "pendulum/cut-v0", max_episode_steps=300,
+                            progress=False)
+    make_minari_dataset("CartPole-v1", lambda obs: 0, 1, "cartpole/zero-v0", seed=0, progress=False, **META)
+    with pytest.raises(ValueError, match=r"action space is Discrete\(2\); only Box"):
+        load_minari("cartpole/zero-v0", use_cache=False)

@@ -61,6 +61,9 @@ def minari_to_tensordict(dataset, *, clip: bool | None = None) -> TensorDict:
     >>> minari_to_tensordict(open_minari("cartpole/test-v0"))  # doctest: +SKIP
     """
     source = f"minari dataset {dataset.spec.dataset_id!r}"
+    if not isinstance(dataset.action_space, gym.spaces.Box):
+        raise ValueError(f"{source}: its action space is {dataset.action_space}; only Box (continuous) actions are "
+                         "supported (SORL's policy samples continuous actions)")
     if dataset.total_episodes == 0:
         raise ValueError(f"{source}: dataset is empty (0 episodes)")
     parts: dict[str, list[np.ndarray]] = {
@@ -179,10 +182,17 @@ def make_minari_dataset(
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    env = gym.make(env) if isinstance(env, str) else env
-    if max_episode_steps is not None:
+    if isinstance(env, str):  # the registered limit replaced, not wrapped (an inner limit would still cut episodes)
+        env = gym.make(env, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
+    elif max_episode_steps is not None:
+        inner = None if env.spec is None else env.spec.max_episode_steps
+        if inner is not None and inner < max_episode_steps:
+            raise ValueError(f"{env}: max_episode_steps={max_episode_steps} is above the env's own time limit "
+                             f"({inner}), which would still cut every episode at {inner} while the dataset records "
+                             f"{max_episode_steps}; make the env with gym.make(..., max_episode_steps="
+                             f"{max_episode_steps}), or pass its id")
         env = gym.wrappers.TimeLimit(env, max_episode_steps)
-    elif env.spec is None or env.spec.max_episode_steps is None:
+    if env.spec is None or env.spec.max_episode_steps is None:
         raise ValueError(f"{env}: has no time limit; pass max_episode_steps=")
     act = _numpy_policy(policy)
     buffers = []
