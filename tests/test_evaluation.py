@@ -89,6 +89,10 @@ def test_render_adds_pixels_and_records_a_gif(tmp_path):
         assert gif.n_frames == 4  # the reset frame and one per step
         assert gif.size == (pixels.shape[-2], pixels.shape[-3])
     env.close()
+    plain = make_ogbench_env("pointmaze-medium-navigate-singletask-task1-v0", seed=0)
+    with pytest.raises(ValueError, match=r"renders frames \('pixels'\): make it with render=True"):
+        record_video(RandomPolicy(plain.action_spec), plain, tmp_path / "none.gif")  # before a 1000-step episode
+    plain.close()
 
 
 def test_torchrl_actor_on_batched_env():

@@ -188,6 +188,9 @@ def record_video(
 
     if env.batch_size.numel() > 1:
         raise ValueError(f"record_video needs a single env, got batch size {tuple(env.batch_size)}")
+    if "pixels" not in env.observation_spec.keys():  # checked before the episode, not after it
+        raise ValueError("record_video needs an env that renders frames ('pixels'): make it with render=True "
+                         f"(make_ogbench_env(..., render=True)); this one observes {list(env.observation_spec.keys())}")
     # Without max_steps the episode runs to its end: OGBench's time limit always comes first.
     steps = max_steps if max_steps is not None else 10**7
     with _acting(env, seed, exploration_type):
