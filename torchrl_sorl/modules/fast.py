@@ -5,7 +5,9 @@ Espinosa-Dice et al., arXiv 2505.22866: sampling is ``M`` Euler steps of the sho
 :class:`BestOfNActor` and computes the same actions for the same noise (the noise is drawn by the wrapped
 policy's own ``initial_noise``, so exploration types behave as there) without building TensorDicts or
 vmapping over a functional call inside the sampler. The weights are read from the wrapped policy's modules
-(the same tensors, so training in place is seen); with ``compile=True`` the sampler is ``torch.compile``-d and
+(the same tensors, so training in place is seen; tensors replaced after construction, as by
+``load_state_dict(..., assign=True)``, are not: build a new FastPolicy then, a check per call would cost the
+latency this class exists for); with ``compile=True`` the sampler is ``torch.compile``-d and
 each ``(M, N, batch shape)`` gets its own graph with a fixed loop count (torch's recompile limit is raised so
 that all of them stay compiled; at its default of 8 a best-of-N sweep silently ran eagerly).
 """
