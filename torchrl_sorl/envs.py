@@ -198,7 +198,9 @@ def make_ogbench_env(
     Float32 ``"observation"``, ``"action"`` in [-1, 1], ``"success"`` read from ``info`` and OGBench's own episode
     limit (``truncated``); OGBench's single-task envs terminate at success. With ``num_envs > 1`` the copies run in
     an :class:`OGBenchVectorEnv` (batch size ``[num_envs]``; one policy call serves every copy), or in a
-    :class:`~torchrl.envs.ParallelEnv` with ``parallel=True`` (worker processes; only worth it with spare cores).
+    :class:`~torchrl.envs.ParallelEnv` with ``parallel=True`` (worker processes; only worth it with spare cores;
+    OGBench draws the mazes' start noise from numpy's global generator, which a seed does not reach in the workers,
+    so seeded episodes do not repeat there: use the default for a seeded evaluation).
     ``render=True`` (one copy) adds ``"pixels"`` (needs ``MUJOCO_GL=egl`` on a headless machine).
 
     >>> env = make_ogbench_env("cube-single-play-singletask-task2-v0", seed=0)
