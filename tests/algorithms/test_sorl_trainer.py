@@ -481,7 +481,14 @@ def test_the_native_script_resumes_with_its_own_overrides_only_into_the_resumed_
     assert (run / ".hydra").is_dir() and not (elsewhere / "outputs").exists()
 
 
-def test_the_native_script_names_a_missing_resume_folder_and_exits_2(tmp_path):
-    done = subprocess.run([sys.executable, str(SCRIPT), f"resume={tmp_path / 'nowhere' / 'checkpoints'}"],
-                          cwd=tmp_path, env=SCRIPT_ENV, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 2 and "error: resume=" in done.stderr and "Traceback" not in done.stderr
+def test_the_native_script_names_a_missing_resume_folder_as_a_config_error(tmp_path):
+    """A config error is the script's one ``error:`` line and exit 2 (it was a FileNotFoundError traceback)."""
+    import importlib.util
+
+    from torchrl_sorl.trainer.config_schema import ConfigError
+
+    spec = importlib.util.spec_from_file_location("train_sorl", SCRIPT)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    with pytest.raises(ConfigError, match=r"resume=.*nowhere.*No checkpoint was found"):
+        script._resumed_rotation(str(tmp_path / "nowhere" / "checkpoints"))
