@@ -46,8 +46,8 @@ def mixed_settings(rows: list[dict], settings: list[str], series: list[str]) -> 
     mixed = []
     for column in (c for c in settings if c not in series):
         values: dict[tuple, set] = {}
-        for row in rows:
-            values.setdefault(tuple(row.get(k) for k in series), set()).add(row.get(column))
+        for row in (r for r in rows if r.get(column) not in (None, "")):  # a report written before the column has none
+            values.setdefault(tuple(row.get(k) for k in series), set()).add(row[column])
         if any(len(v) > 1 for v in values.values()):
             mixed.append(column)
     return mixed

@@ -33,7 +33,7 @@ from torchrl_sorl.trainer.native_config import native_command_parts, validate_na
 from torchrl_sorl.trainer.resume import instantiate_sorl_trainer
 from torchrl_sorl.trainer.run_dir import own_output_dir, refuse_shared_job_folders
 
-_INJECTED: list[str] = []  # the task's settings put before the command line's own (native_command_parts)
+_OWN_KEYS: set[str] = set()  # the keys of the command line's own overrides (native_command_parts), not the task's
 
 
 def _resumed_rotation(resume: str) -> Path:
@@ -57,7 +57,8 @@ def main(cfg) -> None:
                             checkpoints=checkpoints.name):
             # resume=: the checkpoint's saved config with the command line's own overrides only (not the task's
             # settings injected before them, which would override the saved ones); changes checked and recorded
-            own = list(HydraConfig.get().overrides.task)[len(_INJECTED):] if cfg.resume is not None else None
+            own = None if cfg.resume is None else [  # this job's values of the command line's own keys
+                o for o in HydraConfig.get().overrides.task if o.partition("=")[0].lstrip("+~") in _OWN_KEYS]
             trainer = instantiate_sorl_trainer(cfg, overrides=own)
             # SIGTERM / SIGUSR1 / Ctrl-C: stop at the next update, write a last checkpoint, exit 128 + the signal
             with stop_requested_by_signal(trainer, f"resume={checkpoints}"):
@@ -73,7 +74,7 @@ if __name__ == "__main__":
     try:  # task=<OGBench task> -> that task's settings from conf/, before the command line's own overrides
         flags, injected, own = native_command_parts(sys.argv[1:])
         sys.argv[1:] = [*flags, *injected, *own]
-        _INJECTED.extend(injected)
+        _OWN_KEYS.update(o.partition("=")[0].lstrip("+~") for o in own)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

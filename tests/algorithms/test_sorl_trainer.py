@@ -492,3 +492,12 @@ def test_the_native_script_names_a_missing_resume_folder_as_a_config_error(tmp_p
     spec.loader.exec_module(script)
     with pytest.raises(ConfigError, match=r"resume=.*nowhere.*No checkpoint was found"):
         script._resumed_rotation(str(tmp_path / "nowhere" / "checkpoints"))
+
+
+def test_the_run_folder_is_not_a_setting_change_on_resume():
+    """TorchRL saves the native config unresolved (run_dir: outputs/.../${task_name}/...); the resumed run's
+    literal run_dir is where it runs, not a change to record (it was logged and recorded as one)."""
+    from torchrl_sorl.trainer.resume import config_changes
+
+    saved = {"run_dir": "outputs/torchrl_native/${task_name}/seed${trainer.seed}", "trainer": {"tau": 0.005}}
+    assert config_changes(saved, {"run_dir": "/runs/x", "trainer": {"tau": 0.01}}) == {"trainer.tau": (0.005, 0.01)}

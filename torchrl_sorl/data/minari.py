@@ -192,7 +192,7 @@ def make_minari_dataset(
                              f"{max_episode_steps}; make the env with gym.make(..., max_episode_steps="
                              f"{max_episode_steps}), or pass its id")
         env = gym.wrappers.TimeLimit(env, max_episode_steps)
-    if env.spec is None or env.spec.max_episode_steps is None:
+    if max_episode_steps is None and (env.spec is None or env.spec.max_episode_steps is None):
         raise ValueError(f"{env}: has no time limit; pass max_episode_steps=")
     act = _numpy_policy(policy)
     buffers = []

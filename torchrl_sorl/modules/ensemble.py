@@ -112,9 +112,9 @@ def ensemble_of(qvalue_network: TensorDictModuleBase | Sequence[TensorDictModule
     members = qvalue_network if isinstance(qvalue_network, (list, tuple)) else [qvalue_network]
     if qvalue_params is None and any(getattr(m, COPIED_BY_LOSS, False) for m in members if m is not None):
         raise ValueError(f"{caller}: these Q networks were copied into a loss when it was built; the loss trains "
-                         "its copy (loss.qvalue_network_params), so their own weights are still the initial ones. "
-                         f"Build the policy with {caller}.from_loss(loss, ...), or pass "
-                         "qvalue_params=loss.qvalue_network_params.")
+                         "its copy (loss.qvalue_network_params), not them, so their own weights are not the trained "
+                         f"ones (unless copied back by hand). Build the policy with {caller}.from_loss(loss, ...), "
+                         "or pass qvalue_params= (e.g. loss.qvalue_network_params).")
     if isinstance(qvalue_network, (list, tuple)):
         if qvalue_params is None and len(qvalue_network) > 1:
             qvalue_params = TensorDict.from_modules(*qvalue_network, as_module=True)

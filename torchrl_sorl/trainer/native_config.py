@@ -211,6 +211,11 @@ def native_command_parts(argv: Sequence[str]) -> tuple[list[str], list[str], lis
         else:
             overrides.append(token)
             i += 1
+    resumed = [Path(v) for k, _, v in (o.partition("=") for o in overrides) if k == "resume" and v not in ("", "null")]
+    if resumed:
+        rotation = resumed[-1].parent if resumed[-1].name.startswith("checkpoint-") else resumed[-1]
+        if rotation.name == "checkpoints" and not any(o.startswith("run_dir=") for o in overrides):
+            overrides.append(f"run_dir={_hydra_value(str(rotation.parent))}")
     names = [flags[i + 1] for i, flag in enumerate(flags[:-1]) if flag in ("--config-name", "-cn")]
     if "fql" in names or any(flag.endswith("=fql") for flag in flags):
         return flags, [], overrides
@@ -218,11 +223,6 @@ def native_command_parts(argv: Sequence[str]) -> tuple[list[str], list[str], lis
     if len(tasks) > 1 or any("," in t for t in tasks):
         raise ValueError(f"task={tasks}: one task per run on the TorchRL-native door (launch one run per task)")
     rest = [o for o in overrides if not o.startswith("task=")]
-    resumed = [Path(v) for k, _, v in (o.partition("=") for o in rest) if k == "resume" and v not in ("", "null")]
-    if resumed:
-        rotation = resumed[-1].parent if resumed[-1].name.startswith("checkpoint-") else resumed[-1]
-        if rotation.name == "checkpoints" and not any(o.startswith("run_dir=") for o in rest):
-            rest.append(f"run_dir={_hydra_value(str(rotation.parent))}")
     return flags, native_task_overrides(tasks[0] if tasks else "default"), rest
 
 

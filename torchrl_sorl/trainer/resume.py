@@ -39,7 +39,7 @@ FIXED = ("seed", "task.name", "network.", "loss.name", "loss.num_qvalue_nets", "
 NATIVE_FIXED = (*(native for native, key in NATIVE_KEYS.items()
                   if any(key == f or (f.endswith(".") and key.startswith(f)) for f in FIXED)), "loss._target_")
 #: Where and how a run was started, not what it is.
-IGNORED = ("resume", "overwrite", "output_dir")
+IGNORED = ("resume", "overwrite", "output_dir", "run_dir")  # the native door's run folder is run_dir
 #: Stands for a key that one of the two configs does not have.
 ABSENT = "<absent>"
 _NOTES = {  # by the setting's last name: optim.lr here, optimizer.lr on the TorchRL-native path
@@ -115,8 +115,12 @@ def resume_run(trainer: SORLTrainer, ckpt_dir: Path, cfg: Mapping[str, Any], ide
 
     try:
         trainer.load_from_file(latest, check=check)  # the Adam settings and discount stay the config's
-    except CheckpointError as err:  # damaged: say which earlier one is intact, and how to go back to it
-        raise CheckpointError(f"{err} {_newest_intact(steps, step)}") from err
+    except CheckpointError as err:  # damaged (its digest fails): say which earlier one is intact, and how to go back
+        try:
+            read_checkpoint(latest)
+        except CheckpointError:
+            raise CheckpointError(f"{err} {_newest_intact(steps, step)}") from err
+        raise
     if step == int(cfg["optim"]["gradient_steps"]):
         log.info("the checkpoint is already at optim.gradient_steps=%d: no training, evaluation only", step)
     return [*state["run"].get("resumes", []), _record(state["changes"], step, latest)]

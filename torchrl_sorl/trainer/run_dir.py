@@ -149,10 +149,22 @@ def shared_job_folder_problem(folder: str, setting: str, sweep_overrides: Sequen
             f"checkpoint); add it to {setting}, e.g. as a folder level '{parts}'")
 
 
+def _records_this_job(recorded: Sequence[str], job: Sequence[str]) -> bool:
+    """Whether a sweep's recorded command line could have launched a job with overrides ``job``: each fixed
+    override is among the job's, each swept key is set by it."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    keys = {item.partition("=")[0].lstrip("+~") for item in job}
+    return all(o.key_or_group in keys if o.is_sweep_override() else o.input_line in job
+               for o in OverridesParser.create().parse_overrides(list(recorded)))
+
+
 def refuse_shared_job_folders(folder: str, setting: str) -> None:
     """In one job of a Hydra multirun: raise :class:`OutputDirectoryError` when the sweep's jobs would share a
-    folder (:func:`shared_job_folder_problem`, reading the sweep's ``multirun.yaml``); nothing outside a
-    multirun. Called before the job reads any data."""
+    folder (:func:`shared_job_folder_problem`, reading the sweep's ``multirun.yaml`` and its sweeper params); nothing
+    outside a multirun. Called before the job reads any data. A ``multirun.yaml`` that is not this sweep's (an
+    earlier one in a folder this job's task shares; the sweep's own is under the first task's folder when the
+    sweep folder names the task) is not read: the sweep's first jobs check it."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
     from omegaconf import OmegaConf
@@ -161,7 +173,9 @@ def refuse_shared_job_folders(folder: str, setting: str) -> None:
     if hydra_cfg.mode != RunMode.MULTIRUN:
         return
     recorded = Path(hydra_cfg.sweep.dir) / "multirun.yaml"
-    overrides = OmegaConf.load(recorded).hydra.overrides.task if recorded.is_file() else hydra_cfg.overrides.task
+    overrides = list(OmegaConf.load(recorded).hydra.overrides.task) if recorded.is_file() else []
+    if not _records_this_job(overrides, list(hydra_cfg.overrides.task)):
+        overrides = []
     params = hydra_cfg.sweeper.get("params")
     params = OmegaConf.to_container(params) if params is not None else {}
     problem = shared_job_folder_problem(folder, setting, list(overrides), {k: str(v) for k, v in params.items()})

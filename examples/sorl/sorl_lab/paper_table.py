@@ -143,9 +143,10 @@ def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path | None = None,
     runs = [r for r in runs if all(r.override(key) == value for key, _, value in (w.partition("=") for w in where))]
     if not runs:
         raise FileNotFoundError(f"{sweep_dir}: no run has {' '.join(where)}")
-    extra = sorted(_swept_keys(runs) - GRID_KEYS)
+    keys = {item.partition("=")[0].lstrip("+~") for run in runs for item in run.overrides} - GRID_KEYS
+    extra = sorted(k for k in keys if len({r.override(k) for r in runs}) > 1)  # a run without the key counts too
     if extra:
-        values = {key: sorted({r.override(key) for r in runs} - {None}) for key in extra}
+        values = {key: sorted({r.override(key) for r in runs} - {None}) or ["<unset>"] for key in extra}
         raise ValueError(f"{sweep_dir}: the runs differ in {', '.join(extra)} besides task and seed, so one table "
                          "would average those settings as if they were seeds; report one setting at a time, e.g. "
                          + " ".join(f"--where {key}={vals[0]}" for key, vals in values.items()))
