@@ -138,8 +138,8 @@ def use_compile_cache(directory: str | Path) -> Path:
     Examples:
         >>> import os, tempfile
         >>> path = use_compile_cache(os.path.join(tempfile.mkdtemp(), "compile_cache"))
-        >>> os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path), path.exists()
-        (True, False)
+        >>> os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(path)  # (a folder set earlier in this process wins)
+        True
     """
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 

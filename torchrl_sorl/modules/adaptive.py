@@ -183,6 +183,7 @@ class AdaptiveActor(TensorDictModuleBase):
         distance: ``"l2"`` (default) or ``"max"`` (max-abs): how ``"agree"`` measures two actions.
 
     Examples:
+        >>> from tensordict import TensorDict
         >>> from torchrl_sorl.modules import ShortcutNet
         >>> actor = ShortcutActor(ShortcutNet(3, 2, hidden_sizes=(16,)))
         >>> policy = AdaptiveActor(actor, "adaptive:agree:inf", max_steps=8)
