@@ -464,6 +464,7 @@ def test_both_doors_build_the_embedded_default_s_loss_with_the_same_code(tmp_pat
     assert mine.keys() == other.keys() and all(torch.equal(mine[k], other[k]) for k in mine)
 
 
+@pytest.mark.slow  # 18 s: two script processes; the suite's 10-minute budget
 def test_the_native_script_resumes_with_its_own_overrides_only_into_the_resumed_run(tmp_path):
     """``train_sorl.py resume=<run>/checkpoints``: the task's settings the script puts before the command line did
     override the checkpoint's saved config (TorchRL's resume_config applies the command line), so a resume logged

@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "gpu_check.sh"
 STEPS = ("python", "cuda-tests", "update-rate", "latency", "sweep", "sweep-jobs", "report")
@@ -24,6 +26,7 @@ def outcomes(logs: Path) -> dict[str, str]:
     return {line.split("\t")[0]: line.split("\t")[1] for line in (logs / "steps.tsv").read_text().splitlines()}
 
 
+@pytest.mark.slow  # 35 s: the GPU check's dry run (its script runs on a GPU machine only); -m slow runs it
 def test_dry_run_parses_every_command_and_writes_its_section_to_the_log_folder_only(tmp_path):
     results = (ROOT / "benchmarks" / "RESULTS.md").read_text()
     done = dry_run(SCRIPT, tmp_path / "logs")
@@ -35,6 +38,7 @@ def test_dry_run_parses_every_command_and_writes_its_section_to_the_log_folder_o
     assert (ROOT / "benchmarks" / "RESULTS.md").read_text() == results  # a dry run appends nothing there
 
 
+@pytest.mark.slow  # 32 s: a second dry run of the GPU check
 def test_dry_run_fails_on_a_wrong_command(tmp_path):
     """One wrong command in each step: an unknown flag, a bad choice, a missing test, an unknown config key."""
     text = SCRIPT.read_text()

@@ -61,6 +61,7 @@ def _success(path: Path) -> dict[tuple[int, int], float]:
         return {(int(r["num_samples"]), int(r["num_steps"])): float(r["success_rate"]) for r in csv.DictReader(file)}
 
 
+@pytest.mark.slow  # 56 s: a real parallel sweep with a kill; the suite's 10-minute budget
 def test_joblib_sweep_runs_in_parallel_resumes_a_killed_job_and_aggregates(tmp_path):
     sweep_dir, data_dir = tmp_path / "sweep", tmp_path / "data"
     killed = sweep_dir / TASK.format(1) / "seed0"
