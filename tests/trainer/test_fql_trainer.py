@@ -86,6 +86,7 @@ def test_resume_refuses_to_switch_the_loss(data_dir, tmp_path):
         train(compose_cfg(tiny_overrides(data_dir, tmp_path, steps=8, loss="fql") + quiet + ["resume=true"]))
 
 
+@pytest.mark.slow  # 30 s: script processes; the suite's 10-minute budget
 def test_fql_checkpoint_is_evaluated_by_the_script_and_m_other_than_1_is_refused(data_dir, tmp_path):
     out = tmp_path / "run"
     overrides = [*tiny_overrides(data_dir, out, steps=4, loss="fql"), f"hydra.run.dir={out}"]

@@ -154,6 +154,7 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_
     assert all(torch.isfinite(v).all() for v in params.values() if v.is_floating_point())
 
 
+@pytest.mark.slow  # 28 s: three script processes; the suite's 10-minute budget
 def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
     out = tmp_path / "run"
     overrides = ["task=default", *tiny_overrides(data_dir, out, steps=4), "eval.num_steps=[1]"]  # task= is expanded
