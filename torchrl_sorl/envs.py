@@ -26,13 +26,26 @@ from torchrl.record import PixelRenderTransform
 
 from torchrl_sorl.data.ogbench import ogbench_env_id
 
-__all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "episode_limit", "make_gym_env", "make_minari_env", "make_ogbench_env"]
+__all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "acts_in_unit_box", "episode_limit", "make_gym_env", "make_minari_env",
+           "make_ogbench_env"]
 
 # OGBench's manipulation envs build a new float32 ``Box`` from float64 bounds on every ``action_space`` access
 # (inside ``reset`` too, never inside ``step``); gymnasium warns about the cast each time. The warning is
 # harmless and silenced locally.
 _BOX_CAST_WARNING = r".*precision lowered by casting to float32"
 
+
+
+def acts_in_unit_box(action_spec) -> bool:
+    """Whether a bounded action spec lies within [-1, 1] (OGBench's range; data there is clipped to it, and FQL acts
+    only there).
+
+    >>> from torchrl.data import Bounded
+    >>> acts_in_unit_box(Bounded(-1, 1, shape=(2,))), acts_in_unit_box(Bounded(-2, 2, shape=(1,)))
+    (True, False)
+    """
+    space = action_spec.space
+    return bool((space.low >= -1).all()) and bool((space.high <= 1).all())
 
 def episode_limit(name: str) -> int:
     """The episode step limit OGBench registers for a task (dataset-style name or env id).

@@ -27,6 +27,7 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_sorl.baselines import FQLUpdater, fql_loss_terms, fql_policy, make_fql_loss
 from torchrl_sorl.compiling import say_once, use_compile_cache
+from torchrl_sorl.envs import acts_in_unit_box
 from torchrl_sorl.modules import (
     AdaptiveActor,
     BestOfNActor,
@@ -170,7 +171,7 @@ def _fql_loss(obs_dim: int, action_spec: TensorSpec, network: Mapping[str, Any],
         10.0
     """
     space = getattr(action_spec, "space", None)
-    if space is not None and not (bool((space.low >= -1).all()) and bool((space.high <= 1).all())):
+    if space is not None and not acts_in_unit_box(action_spec):
         raise ValueError(f"loss=fql acts in [-1, 1] (TorchRL's FQLLoss and its one-step policy clip there), but the "
                          f"env's action bounds are {space.low.tolist()} .. {space.high.tolist()}: its actions would "
                          "silently cover the wrong range. Use loss=sorl (its actor maps the env's bounds), or an env "

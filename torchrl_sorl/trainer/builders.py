@@ -20,7 +20,7 @@ from torchrl_sorl.data import (
 )
 from torchrl_sorl.data.ogbench import dataset_file
 from torchrl_sorl.data.validation import check_widths
-from torchrl_sorl.envs import make_gym_env, make_minari_env, make_ogbench_env
+from torchrl_sorl.envs import acts_in_unit_box, make_gym_env, make_minari_env, make_ogbench_env
 
 __all__ = ["check_dataset_matches_env", "dataset_path", "load_task_dataset", "load_validation_dataset", "make_task_env",
            "task_source"]
@@ -92,8 +92,7 @@ def load_task_dataset(task: Mapping[str, Any], *, batch_size: int, storage: str,
     if task_source(task) == "arrays":  # clipped to [-1, 1] only where the env acts there (else the data's units)
         env = make_task_env(task)
         try:
-            bounds = env.action_spec.space
-            unit = bool((bounds.low >= -1).all() and (bounds.high <= 1).all())
+            unit = acts_in_unit_box(env.action_spec)
         finally:
             env.close()
         return load_arrays(task["name"], storage=storage, device=device, batch_size=batch_size, clip=unit)
