@@ -19,12 +19,13 @@ from torchrl.objectives.common import LossModule
 from torchrl_sorl.evaluation import evaluate_policy
 from torchrl_sorl.methods import method_of
 from torchrl_sorl.modules.adaptive import AdaptiveSteps, step_entry, step_name
+from torchrl_sorl.modules.verifier import DEFAULT_VERIFIER
 
 __all__ = ["acting_policy", "as_list", "evaluate_steps", "make_policy", "policy_maker"]
 
 
 def make_policy(loss: LossModule, num_steps: int | AdaptiveSteps, num_samples: int,
-                verifier: str = "argmax") -> TensorDictModuleBase:
+                verifier: str = DEFAULT_VERIFIER) -> TensorDictModuleBase:
     """The trained actor set to ``num_steps`` Euler steps, wrapped in best-of-``num_samples`` when N > 1 (ranked
     by ``verifier``, :class:`~torchrl_sorl.modules.verifier.Verifier`'s text form, with the loss's ``q_agg``):
     the loss's method's policy (:class:`~torchrl_sorl.methods.Method`).
@@ -42,7 +43,7 @@ def make_policy(loss: LossModule, num_steps: int | AdaptiveSteps, num_samples: i
 
 
 @contextlib.contextmanager
-def policy_maker(loss: LossModule, verifier: str = "argmax") -> Iterator[Callable[[int, int], TensorDictModuleBase]]:
+def policy_maker(loss: LossModule, verifier: str = DEFAULT_VERIFIER) -> Iterator[Callable[[int, int], TensorDictModuleBase]]:
     """:func:`make_policy` bound to ``loss`` (and ``verifier``) for a ``with`` block; a SORL actor's training step
     count is restored."""
     with method_of(loss).training_steps(loss):

@@ -30,7 +30,7 @@ from torchrl_sorl.modules.ensemble import (
     step_conditioned_values,
 )
 from torchrl_sorl.modules.inputs import check_finite_observation, require_keys
-from torchrl_sorl.modules.verifier import Verifier, select_best
+from torchrl_sorl.modules.verifier import DEFAULT_VERIFIER, Verifier, select_best
 
 __all__ = ["ShortcutActor", "BestOfNActor", "Verifier", "draw_initial_noise", "euler_sample", "select_best",
            "validate_num_steps"]
@@ -448,7 +448,7 @@ def _verifier(verifier: Verifier | str | None, q_agg: str | None) -> Verifier:
     """``verifier`` as a :class:`Verifier` (text parsed with ``q_agg``); a Verifier with another ``q_agg`` than
     the one given is refused rather than one of the two silently ignored."""
     if verifier is None or isinstance(verifier, str):
-        return Verifier.parse(verifier or "argmax", q_agg or "mean")
+        return Verifier.parse(verifier or DEFAULT_VERIFIER, q_agg or "mean")
     if not isinstance(verifier, Verifier):
         raise TypeError(f"verifier must be a Verifier or its text form, got {type(verifier).__name__}.")
     if q_agg is not None and q_agg != verifier.q_agg:

@@ -35,11 +35,14 @@ import torch
 
 from torchrl_sorl.modules.ensemble import aggregate_members, validate_q_agg
 
-__all__ = ["Verifier", "select_best"]
+__all__ = ["DEFAULT_VERIFIER", "Verifier", "select_best"]
 
 RULES = ("argmax", "lcb", "margin", "consensus", "improve")
 OPTION = {"lcb": "beta", "margin": "margin", "consensus": "weight", "improve": "beta"}  # each rule's one number
 MEAN_ONLY = ("lcb", "improve")  # the rules that rank by the members' mean and std: they need q_agg="mean"
+#: ``BestOfNActor``'s rule when none is given, and the configs' ``sweep.verifier`` default: the authors' argmax
+#: (the verifier study's two declared rounds, ``docs/results/verifier``, decide whether another rule replaces it).
+DEFAULT_VERIFIER = "argmax"
 #: The text forms :meth:`Verifier.parse` reads (the configs' ``sweep.verifier``).
 FORMS = ("'argmax', 'lcb:<beta>', 'margin:<fraction>', 'consensus:<weight>' or 'improve:<beta>' (each number "
          "finite and >= 0)")

@@ -43,7 +43,7 @@ from torchrl_sorl.export import ADAPTIVE_NOT_EXPORTED, FORMATS
 from torchrl_sorl.methods import METHODS, method_name, method_named
 from torchrl_sorl.modules import ShortcutNet, make_sorl_critic
 from torchrl_sorl.modules.adaptive import ADAPTIVE_FORMS, is_adaptive, step_entry
-from torchrl_sorl.modules.verifier import FORMS, Verifier
+from torchrl_sorl.modules.verifier import DEFAULT_VERIFIER, FORMS, Verifier
 from torchrl_sorl.objectives import SORLLoss
 from torchrl_sorl.scaling import CALL_LATENCY_KEY, LATENCY_KEY
 from torchrl_sorl.trainer.builders import GENERATABLE_PREFIXES, dataset_path, task_source
@@ -278,7 +278,7 @@ class SweepSettings:
     num_steps: list[Any] = setting([1, 2, 4, 8, 16], STEP_ENTRIES, "the Euler step counts M, and adaptive rules adaptive:<rule>:<tol> (torchrl_sorl.modules.adaptive; evaluated at N = 1 only)")
     num_samples: list[int] = setting([1, 4, 16, 32], list_of(POSITIVE, distinct=True), "the best-of-N sample counts N")
     num_episodes: int = setting(50, POSITIVE, "episodes per cell")
-    verifier: str = setting("argmax", VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction>, consensus:<weight> or improve:<beta> (torchrl_sorl.modules.verifier)")
+    verifier: str = setting(DEFAULT_VERIFIER, VERIFIER, "best-of-N's ranking rule: argmax (the authors'), lcb:<beta>, margin:<fraction>, consensus:<weight> or improve:<beta> (torchrl_sorl.modules.verifier)")
 
 
 @dataclass
@@ -416,7 +416,7 @@ class ExportSettings:
     checkpoint: str = setting(MISSING, STRING, "a checkpoint (checkpoints/checkpoint-<step>) or a run's checkpoints directory (its newest)")
     num_steps: int = setting(1, power_of_two(), "the Euler steps M the policy is fixed at")
     num_samples: int = setting(1, POSITIVE, "best-of-N (N > 1: the Q ensemble goes inside the file)")
-    verifier: str = setting("argmax", optional(VERIFIER), "best-of-N's ranking rule inside the file (N > 1; as sweep.verifier)")
+    verifier: str = setting(DEFAULT_VERIFIER, optional(VERIFIER), "best-of-N's ranking rule inside the file (N > 1; as sweep.verifier)")
     format: str = setting("pt2", choice(*FORMATS), "pt2: AOTInductor package; program: torch.export program; onnx: ONNX")
     output: str = setting(MISSING, STRING, "the file to write (ending in .pt2 for format=pt2)")
     noise_input: bool = setting(True, BOOLEAN, "the sampler's noise is an input (callers can fix it); false: drawn inside")

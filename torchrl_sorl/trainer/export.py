@@ -20,6 +20,7 @@ from torchrl_sorl.acting import policy_maker
 from torchrl_sorl.checkpoint import DIGEST_KEY, read_checkpoint, resolve_checkpoint
 from torchrl_sorl.export import export_policy
 from torchrl_sorl.methods import method_of
+from torchrl_sorl.modules.verifier import DEFAULT_VERIFIER
 from torchrl_sorl.scaling import CALL_LATENCY_KEY, Cell, choose_cell, read_scaling_rows
 from torchrl_sorl.trainer.builders import make_task_env
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_export_config
@@ -95,11 +96,11 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
         num_steps, num_samples = int(cfg["num_steps"]), int(cfg["num_samples"])
     else:
         num_steps, num_samples = cell.num_steps, cell.num_samples
-        ranked = {"verifier": cfg.get("verifier", "argmax")} if num_samples > 1 else {}  # who picked the candidate
+        ranked = {"verifier": cfg.get("verifier", DEFAULT_VERIFIER)} if num_samples > 1 else {}  # who picked the candidate
         _check_report_settings(cfg["report"], {"task": task["name"], **source["loss_settings"], **ranked})
         source["chosen_cell"] = {"budget_ms": cfg["budget_ms"], "report": str(cfg["report"]),
                                  "latency_key": cfg.get("budget_latency", CALL_LATENCY_KEY), **dataclasses.asdict(cell)}
-    with policy_maker(loss, cfg.get("verifier", "argmax")) as make:
+    with policy_maker(loss, cfg.get("verifier", DEFAULT_VERIFIER)) as make:
         policy = make(num_steps, num_samples)
         metadata = export_policy(policy, cfg["output"], num_steps=num_steps, num_samples=num_samples,
                                  format=cfg["format"], noise_input=bool(cfg["noise_input"]), threads=cfg["threads"],
