@@ -53,8 +53,8 @@ from omegaconf import OmegaConf
 from sorl_lab.seeds import (
     aggregate_seeds,
     cells_table,
-    chance_of_harm,
     fisher_exact,
+    harm_counts,
     plot_cells,
     t_interval,
     wilson_interval,
@@ -383,15 +383,17 @@ def _harm(rows: list[dict]) -> tuple[int, float]:
     return below, sum(r["success_rate"] for r in scaled) / max(len(scaled), 1)
 
 
-def _noise_floor(rows: list[dict], cells: int) -> tuple[float, float]:
-    """For a rule that never hurts, over ``rows``' runs: the expected harmed cells (``cells`` N > 1 cells per run and
-    M, each run's N = 1 rate taken as the truth) and the probability of none (:func:`chance_of_harm`)."""
-    expected, none = 0.0, 1.0
+def _noise_floor(rows: list[dict], cells: int) -> list[float]:
+    """For a rule that never hurts, over ``rows``' runs: the distribution of its harmed cells (entry k: exactly
+    k), ``cells`` N > 1 cells per run and M, each run's N = 1 rate taken as the truth (:func:`harm_counts`, one
+    per run and M, convolved: the runs and M's are evaluated apart)."""
+    total = [1.0]
     for r in rows:
         if r["num_samples"] == 1 and r["rule"] == "argmax":
-            more, zero = chance_of_harm(r["success_rate"], int(r["num_episodes"]), cells)
-            expected, none = expected + more, none * zero
-    return expected, none
+            part = harm_counts(r["success_rate"], int(r["num_episodes"]), cells)
+            total = [sum(total[i] * part[k - i] for i in range(len(total)) if 0 <= k - i < len(part))
+                     for k in range(len(total) + len(part) - 1)]
+    return total
 
 
 def _judge(rows: list[dict], rule: str) -> tuple[list[int], list[str], bool]:
@@ -476,21 +478,31 @@ def verifier(args: argparse.Namespace) -> None:
                   "is below 0.9, the rule's mean is above it.", "",
                   "| rule | harmed cells per held-out run | (b) cells: rule mean vs N = 1 mean | meets (a) and (b) |",
                   "|---|---|---|---|"]
+        verdict = None
         for rule in (r for r in rules if covers(r, held_runs)):
             harmed, weak, ok = _judge(held, rule)
+            verdict = (ok, sum(harmed)) if rule == best else verdict
             lines.append(f"| `{rule}`{' (picked)' if rule == best else ''} | {' / '.join(map(str, harmed))} | "
                          f"{'; '.join(weak) or 'none below 0.9'} | {'yes' if ok else 'no'} |")
-        expected, none = _noise_floor(held, len(samples))
+        if verdict is not None:
+            lines += ["", f"**Verdict:** the picked `{best}` {'meets' if verdict[0] else 'does not meet'} the bar "
+                      f"({verdict[1]} harmed cells over the held-out runs), so `BestOfNActor`'s default "
+                      + ("becomes it, with `argmax` kept by name." if verdict[0] else "stays `argmax`.")]
+        floor = _noise_floor(held, len(samples))
         lines += ["", f"The bar's noise floor: a rule that never hurts (its N > 1 cells drawn like the N = 1 cell, "
-                  f"at each run's measured N = 1 rate) would show {expected:.1f} harmed cells over these held-out "
-                  f"runs by chance, and none at all with probability {none:.2f} (`chance_of_harm`: exact binomial "
-                  "sums, 50 episodes per cell)."]
+                  f"at each run's measured N = 1 rate) would show {sum(k * p for k, p in enumerate(floor)):.1f} "
+                  f"harmed cells over these held-out runs by chance, and none at all with probability {floor[0]:.2f} "
+                  "(`harm_counts`: exact binomial sums, 50 episodes per cell)."]
+        if verdict is not None and verdict[1] > 0:
+            lines[-1] += (f" Not in the plan (added after this round's results were seen): such a rule would show "
+                          f"{verdict[1]} or more harmed cells with probability {sum(floor[verdict[1]:]):.3f}.")
     keys = ["rule", "code", "num_samples", "num_steps"]
     args.out.mkdir(parents=True, exist_ok=True)
     write_cells_csv(aggregate_seeds(rows, [*keys, "held_out"]), args.out / "verifier_all.csv", [*keys, "held_out"])
     cells = aggregate_seeds([r for r in held if r["rule"] in ("argmax", best)], keys)
-    notes = "\n".join([f"{DEFAULT_SETTING}; each rule evaluated on the same trained checkpoints (ours: `{args.runs}`; "
-                       f"the authors' through `scripts/transplant.py theirs-in-ours`), 50 episodes per cell.",
+    theirs_note = "; the authors' through `scripts/transplant.py theirs-in-ours`" if theirs else ""
+    notes = "\n".join([f"{DEFAULT_SETTING}; each rule evaluated on the same trained checkpoints (ours: `{args.runs}`"
+                       f"{theirs_note}), 50 episodes per cell.",
                        f"Regenerate: `python examples/sorl/study.py verifier --runs {args.runs} --authors "
                        f"{args.authors} --out {args.out} --rules {' '.join(args.rules)} --tune-seeds "
                        f"{' '.join(map(str, args.tune_seeds))}`. Every rule's cells, tuning and held-out runs: "

@@ -56,24 +56,36 @@ def wilson_interval(rate: float, n: int, z: float = 1.96) -> tuple[float, float]
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def harm_counts(rate: float, n: int, cells: int) -> list[float]:
+    """The distribution of how many of ``cells`` cells noise alone "harms" for a rule that does not hurt:
+    ``cells`` success rates, each over ``n`` episodes of a policy whose true success is ``rate`` (a rule that acts
+    like N = 1), compared with the 95% Wilson interval of one more such rate (the N = 1 cell they share). Entry k
+    is the probability that exactly k cells fall below that interval's low end; exact binomial sums, the N = 1
+    count summed over.
+
+    Examples:
+        >>> [round(x, 4) for x in harm_counts(0.5, 1, 2)]  # by hand: 1 - p + p^3, 2 p^2 (1 - p), p^3
+        [0.625, 0.25, 0.125]
+    """
+    pmf = [math.comb(n, k) * rate**k * (1 - rate) ** (n - k) for k in range(n + 1)]
+    counts = [0.0] * (cells + 1)
+    for a, p_a in enumerate(pmf):
+        low = wilson_interval(a / n, n)[0]
+        below = sum(p for b, p in enumerate(pmf) if b / n < low)
+        for k in range(cells + 1):
+            counts[k] += p_a * math.comb(cells, k) * below**k * (1 - below) ** (cells - k)
+    return counts
+
+
 def chance_of_harm(rate: float, n: int, cells: int) -> tuple[float, float]:
-    """How often noise alone "harms" a rule that does not hurt: ``cells`` success rates, each over ``n`` episodes
-    of a policy whose true success is ``rate`` (a rule that acts like N = 1), compared with the 95% Wilson
-    interval of one more such rate (the N = 1 cell they share). Returns the expected number of cells below that
-    interval's low end, and the probability that none is; exact binomial sums, the N = 1 count summed over.
+    """:func:`harm_counts`' expected number of harmed cells, and the probability that none is.
 
     Examples:
         >>> [round(x, 4) for x in chance_of_harm(0.5, 1, 2)]  # by hand: 2 p (1 - p) and 1 - p + p^3
         [0.5, 0.625]
     """
-    pmf = [math.comb(n, k) * rate**k * (1 - rate) ** (n - k) for k in range(n + 1)]
-    expected = none = 0.0
-    for a, p_a in enumerate(pmf):
-        low = wilson_interval(a / n, n)[0]
-        below = sum(p for b, p in enumerate(pmf) if b / n < low)
-        expected += p_a * cells * below
-        none += p_a * (1 - below) ** cells
-    return expected, none
+    counts = harm_counts(rate, n, cells)
+    return sum(k * p for k, p in enumerate(counts)), counts[0]
 
 
 def fisher_exact(a: int, b: int, c: int, d: int) -> tuple[float, float]:
