@@ -95,6 +95,7 @@ nav:
       - "Best-of-N collapse study: results so far": results/fidelity/collapse.md
       - "Best-of-N ranking rules: the plan": results/verifier/plan.md
       - "Best-of-N ranking rules: results": results/verifier/verifier.md
+      - "Best-of-N ranking rules: round 2": results/verifier/round2/verifier.md
       - "Why best-of-N collapses": results/verifier/why.md
       - "SORL, FQL and BC at the default's budget": results/baselines/baselines.md
       - Success vs M along a long run: results/long_run/long_run.md

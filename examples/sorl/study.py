@@ -466,10 +466,11 @@ def verifier(args: argparse.Namespace) -> None:
     best = min(tuned, key=tuned.get) if tuned else None
     held = [r for r in rows if r["held_out"]]
     held_runs = sorted({(r["code"], r["seed"]) for r in held})
+    plan = Path(os.path.relpath(ROOT / "docs" / "results" / "verifier" / "plan.md", args.out.resolve())).as_posix()
     lines = [f"Rules: {', '.join(rules)}; `argmax` is the authors' (the highest ensemble-mean Q). Tuning runs: "
              + (", ".join(f"{c} seed {s}" for c, s in tuning_runs) or "none") + "; held out: "
              + (", ".join(f"{c} seed {s}" for c, s in held_runs) or "none") + ". A harmed cell: an (M, N > 1) "
-             "success below the 95% Wilson interval of the same run's N = 1 success at that M ([plan](plan.md)).",
+             f"success below the 95% Wilson interval of the same run's N = 1 success at that M ([plan]({plan})).",
              "", "| rule | harmed cells (tuning runs) | mean success, N > 1 (tuning runs) |", "|---|---|---|",
              *(f"| `{r}` | {b} | {-m:.3f} |" for r, (b, m) in tuned.items()), "",
              f"Picked on the tuning runs: `{best}`.", ""]
