@@ -18,3 +18,15 @@ def pytest_configure(config: pytest.Config) -> None:
     threads = max(1, len(os.sched_getaffinity(0)) // int(workers))
     torch.set_num_threads(threads)
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))  # the subprocesses' torch reads it at start
+
+
+@pytest.fixture(autouse=True)
+def _compile_cache_stays_with_its_test(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``use_compile_cache`` (called by every updater built from a config) points torch.compile's caches at a
+    folder for the rest of the process; without this, one test's folder (``./compile_cache`` from ``output_dir=.``)
+    caught every later compile of the worker, in the checkout."""
+    for name in ("TORCHINDUCTOR_CACHE_DIR", "TRITON_CACHE_DIR"):
+        if name in os.environ:
+            monkeypatch.setenv(name, os.environ[name])
+        else:
+            monkeypatch.delenv(name, raising=False)

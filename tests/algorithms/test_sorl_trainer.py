@@ -268,8 +268,13 @@ def _evaluated(checkpoints: Path, out: Path, **sweep: list[int]) -> list[dict]:
 
 def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     """The ten-line script runs 4 updates and owns its run_dir (a second run there without resume= is refused);
-    resuming its checkpoints to 8 == 8 updates straight (bit-identical)."""
-    data, resumed, straight = tmp_path / "data", tmp_path / "resumed", tmp_path / "straight"
+    ``train_sorl.py resume=<run>/checkpoints``, from another folder, to 8 == 8 updates straight (bit-identical).
+
+    The resume applies the command line's own overrides only, in the resumed run's folder: the task's settings the
+    script puts before the command line (the default task's intervals) used to override the checkpoint's saved
+    config (TorchRL's resume_config applies the command line), so a resume logged and recorded them as the user's
+    changes, and its lock, log and .hydra went to the default task's run_dir."""
+    data, resumed, straight, elsewhere = tmp_path / "data", tmp_path / "resumed", tmp_path / "straight", tmp_path / "cwd"
     done = subprocess.run([sys.executable, str(SCRIPT), *_tiny(data, resumed, 4)],
                           capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -285,12 +290,14 @@ def test_script_trains_and_its_run_resumes_exactly(tmp_path):
     with pytest.raises(CheckpointMismatchError, match=shape):
         instantiate_trainer(other_net, overrides=["loss.actor_network.hidden_sizes=[8]"])
     instantiate_trainer(_compose(_tiny(data, straight, 8))).train()
-    cfg = _compose([*_tiny(data, resumed, 8), f"resume={resumed / 'checkpoints'}"])
-    trainer = instantiate_trainer(cfg, overrides=["trainer.gradient_steps=8"])
-    assert trainer.completed_steps == 4
-    trainer.train()
+    elsewhere.mkdir()
+    subprocess.run([sys.executable, str(SCRIPT), f"resume={resumed / 'checkpoints'}", "trainer.gradient_steps=8"],
+                   cwd=elsewhere, env=SCRIPT_ENV, check=True, capture_output=True, timeout=600)
     _assert_same_loss_params(straight / "checkpoints/checkpoint-000000000008",
                              resumed / "checkpoints/checkpoint-000000000008")
+    record = Checkpoint.read_component(resumed / "checkpoints/checkpoint-000000000008", "resumes")
+    assert record[-1]["changes"] == {"trainer.gradient_steps": [4, 8]}  # not the default task's log / validation
+    assert (resumed / ".hydra").is_dir() and not (elsewhere / "outputs").exists()
     rows = _evaluated(resumed / "checkpoints", tmp_path / "eval", num_steps=[1, 2], num_samples=[1, 2])
     assert sorted((r["num_steps"], r["num_samples"]) for r in rows) == [(1, 1), (1, 2), (2, 1), (2, 2)]
 
@@ -462,24 +469,6 @@ def test_both_doors_build_the_embedded_default_s_loss_with_the_same_code(tmp_pat
         ours.q_loss_coef, ours.max_k_backprop, ours.value_estimator.gamma)
     mine, other = ours.state_dict(), theirs.state_dict()
     assert mine.keys() == other.keys() and all(torch.equal(mine[k], other[k]) for k in mine)
-
-
-@pytest.mark.slow  # 18 s: two script processes; the suite's 10-minute budget
-def test_the_native_script_resumes_with_its_own_overrides_only_into_the_resumed_run(tmp_path):
-    """``train_sorl.py resume=<run>/checkpoints``: the task's settings the script puts before the command line did
-    override the checkpoint's saved config (TorchRL's resume_config applies the command line), so a resume logged
-    and recorded the default task's lr, intervals and compile as the user's changes; and the lock, log and
-    .hydra went to the default task's run_dir. Now only the command line's own overrides apply, in the run's dir."""
-    data, run, elsewhere = tmp_path / "data", tmp_path / "run", tmp_path / "cwd"
-    elsewhere.mkdir()
-    script = str(ROOT / "examples/torchrl_native/train_sorl.py")
-    first = [*_tiny(data, run, 4), "optimizer.lr=0.0003", "trainer.validation_interval=0", "trainer.compile=false"]
-    for line in (first, [f"resume={run / 'checkpoints'}", "trainer.gradient_steps=6"]):
-        subprocess.run([sys.executable, script, *line], cwd=elsewhere, env=SCRIPT_ENV, check=True,
-                       capture_output=True, timeout=300)
-    record = Checkpoint.read_component(run / "checkpoints/checkpoint-000000000006", "resumes")
-    assert record[-1]["changes"] == {"trainer.gradient_steps": [4, 6]}
-    assert (run / ".hydra").is_dir() and not (elsewhere / "outputs").exists()
 
 
 def test_the_native_script_names_a_missing_resume_folder_as_a_config_error(tmp_path):

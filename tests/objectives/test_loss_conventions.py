@@ -230,7 +230,9 @@ def test_wrong_data_shapes_raise_clear_errors(loss):
 
 
 def test_compiled_loss_evaluation_runs_and_backpropagates(loss):
-    compiled = torch.compile(lambda td: loss.actor_loss(td, num_steps=2)[0])
+    # dynamo traces the whole loss as one graph and AOT autograd derives its backward; inductor's code generation
+    # (36 s cold on a 2-core CPU) is exercised by the compiled update's tests (-m slow) and test_actors' compile
+    compiled = torch.compile(lambda td: loss.actor_loss(td, num_steps=2)[0], backend="aot_eager", fullgraph=True)
     value = compiled(make_batch())
     value.backward()
     assert torch.isfinite(value)
