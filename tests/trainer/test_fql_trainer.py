@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-from tests.trainer.configs import CONF, ROOT, SCRIPT_ENV, compose_cfg, tiny_overrides
+from tests.trainer.configs import CONF, compose_cfg, tiny_overrides
 from torchrl_sorl.checkpoint import CheckpointMismatchError, read_checkpoint
 from torchrl_sorl.trainer.config_schema import ConfigError, validate_train_config
+from torchrl_sorl.trainer.evaluate import evaluate_checkpoint
 from torchrl_sorl.trainer.loop import train
 
 PAPER_ALPHA = {"antmaze-large-navigate": 10.0, "antmaze-giant-navigate": 10.0, "humanoidmaze-medium-navigate": 30.0,
@@ -86,22 +85,14 @@ def test_resume_refuses_to_switch_the_loss(data_dir, tmp_path):
         train(compose_cfg(tiny_overrides(data_dir, tmp_path, steps=8, loss="fql") + quiet + ["resume=true"]))
 
 
-@pytest.mark.slow  # 30 s: script processes; the suite's 10-minute budget
-def test_fql_checkpoint_is_evaluated_by_the_script_and_m_other_than_1_is_refused(data_dir, tmp_path):
-    out = tmp_path / "run"
-    overrides = [*tiny_overrides(data_dir, out, steps=4, loss="fql"), f"hydra.run.dir={out}"]
-    run = subprocess.run([sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides],
-                         capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert "FQL on pointmaze-medium-navigate-singletask-task3-v0" in run.stdout
-    checkpoint = out / "checkpoints"  # its newest
-    evaluate = [sys.executable, str(ROOT / "examples/sorl/evaluate.py"), f"checkpoint={checkpoint}",
-                f"output_dir={tmp_path / 'eval'}", f"hydra.run.dir={tmp_path / 'eval'}", "num_envs=1",
+def test_fql_checkpoint_is_evaluated_and_m_other_than_1_is_refused(data_dir, tmp_path):
+    """``evaluate.py``'s ``evaluate_checkpoint`` on an FQL run (the script itself runs from the command line in
+    test_loop's evaluate-script test)."""
+    summary = train(compose_cfg(tiny_overrides(data_dir, tmp_path / "run", steps=4, loss="fql")))
+    assert "FQL on pointmaze-medium-navigate-singletask-task3-v0" in summary["report"]["markdown"].read_text()
+    evaluate = [f"checkpoint={tmp_path / 'run' / 'checkpoints'}", f"output_dir={tmp_path / 'eval'}", "num_envs=1",
                 "sweep.num_samples=[1,3]", "sweep.num_episodes=1"]
-    refused = subprocess.run(evaluate, capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV)
-    assert refused.returncode == 2 and "sweep.num_steps=[1, 2, 4, 8, 16]: loss=fql acts with its one-step" in (
-        refused.stderr), refused.stderr[-3000:]
-    run = subprocess.run([*evaluate, "sweep.num_steps=[1]"], capture_output=True, text=True, timeout=600,
-                         cwd=ROOT, env=SCRIPT_ENV)
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert (tmp_path / "eval" / "scaling.csv").is_file()
+    with pytest.raises(ConfigError, match=r"sweep.num_steps=\[1, 2, 4, 8, 16\]: loss=fql acts with its one-step"):
+        evaluate_checkpoint(compose_cfg(evaluate, config_name="evaluate"))
+    rows, _ = evaluate_checkpoint(compose_cfg([*evaluate, "sweep.num_steps=[1]"], config_name="evaluate"))
+    assert sorted((r["num_steps"], r["num_samples"]) for r in rows) == [(1, 1), (1, 3)]

@@ -17,6 +17,7 @@ from torchrl_sorl.checkpoint import (
     read_checkpoint,
     saved_steps,
 )
+from torchrl_sorl.scaling import read_scaling_rows
 from torchrl_sorl.trainer.loop import train
 
 ENVIRONMENTS = sorted(p.stem for p in (CONF / "ogbench").glob("*.yaml") if p.stem != "default")
@@ -154,27 +155,21 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(data_
     assert all(torch.isfinite(v).all() for v in params.values() if v.is_floating_point())
 
 
-@pytest.mark.slow  # 28 s: three script processes; the suite's 10-minute budget
-def test_hydra_scripts_run_from_the_command_line(data_dir, tmp_path):
-    out = tmp_path / "run"
-    overrides = ["task=default", *tiny_overrides(data_dir, out, steps=4), "eval.num_steps=[1]"]  # task= is expanded
-    train_run = subprocess.run(
-        [sys.executable, str(ROOT / "examples/sorl/train.py"), *overrides, f"hydra.run.dir={out}"],
-        capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,
-    )
-    assert train_run.returncode == 0, train_run.stderr[-3000:]
-    assert "success" in train_run.stdout
-    checkpoint = out / "checkpoints"  # its newest
+def test_the_evaluate_script_sweeps_a_checkpoint_from_the_command_line(data_dir, tmp_path):
+    """``examples/sorl/evaluate.py`` as a process (train.py's command line, ``task=`` included, is the demo's,
+    the config checks' and the installed wheel's tests'): the checkpoint is trained in-process."""
+    train(compose_cfg(tiny_overrides(data_dir, tmp_path / "run", steps=4) + ["eval.sweep.enabled=false"]))
     evaluate_run = subprocess.run(
         [
-            sys.executable, str(ROOT / "examples/sorl/evaluate.py"), f"checkpoint={checkpoint}",
+            sys.executable, str(ROOT / "examples/sorl/evaluate.py"), f"checkpoint={tmp_path / 'run' / 'checkpoints'}",
             f"output_dir={tmp_path / 'eval'}", f"hydra.run.dir={tmp_path / 'eval'}", "num_envs=1",
             "sweep.num_steps=[1,4]", "sweep.num_samples=[1,3]", "sweep.num_episodes=1",
         ],
         capture_output=True, text=True, timeout=600, cwd=ROOT, env=SCRIPT_ENV,
     )
     assert evaluate_run.returncode == 0, evaluate_run.stderr[-3000:]
-    assert (tmp_path / "eval" / "scaling.csv").is_file()
+    rows = read_scaling_rows(tmp_path / "eval" / "scaling.csv")
+    assert sorted((r["num_steps"], r["num_samples"]) for r in rows) == [(1, 1), (1, 3), (4, 1), (4, 3)]
 
 
 def test_extrapolation_report_combines_runs(tmp_path):
