@@ -55,6 +55,7 @@ def test_seed_report_files(tmp_path):
         read = list(csv.DictReader(file))
     assert len(read) == 6 and read[0]["values"] == "0.1 0.3"
     assert "| 1 | 0.20 [0.00, 1.00] | 0.20 [0.00, 1.00] |" in paths["markdown"].read_text()
+    assert paths["markdown"].read_text().endswith("\n![t](r.png)\n")  # the page shows its plot, beside it
     assert matplotlib.image.imread(paths["plot"]).shape[-1] in (3, 4)
 
 

@@ -210,7 +210,7 @@ def write_seed_report(
     notes: str = "",
 ) -> dict[str, Path]:
     """Write ``<prefix>.csv``, ``<prefix>.md`` (rows: ``x_key``; columns: one per series, "mean [low, high]":
-    :func:`cells_table`) and ``<prefix>.png`` (:func:`plot_cells`).
+    :func:`cells_table`; the plot shown below the table) and ``<prefix>.png`` (:func:`plot_cells`).
 
     Examples:
         >>> import tempfile
@@ -228,6 +228,7 @@ def write_seed_report(
     lines = [f"# {title}", ""] + ([notes, ""] if notes else [])
     lines += [f"Mean success [95% interval] by {x_key} (rows) and {', '.join(series_keys)} (columns).", ""]
     lines += cells_table(cells, series_keys=series_keys, x_key=x_key)
+    lines += ["", f"![{title}]({prefix}.png)"]
     paths["markdown"].write_text("\n".join(lines) + "\n")
     return paths
 
