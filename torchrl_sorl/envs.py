@@ -25,6 +25,7 @@ from torchrl.envs.gym_like import BaseInfoDictReader
 from torchrl.record import PixelRenderTransform
 
 from torchrl_sorl.data.ogbench import ogbench_env_id
+from torchrl_sorl.data.validation import in_unit_box
 
 __all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "acts_in_unit_box", "episode_limit", "make_gym_env", "make_minari_env",
            "make_ogbench_env"]
@@ -35,17 +36,16 @@ __all__ = ["OGBenchSuccessReader", "OGBenchVectorEnv", "acts_in_unit_box", "epis
 _BOX_CAST_WARNING = r".*precision lowered by casting to float32"
 
 
-
 def acts_in_unit_box(action_spec) -> bool:
     """Whether a bounded action spec lies within [-1, 1] (OGBench's range; data there is clipped to it, and FQL acts
-    only there).
+    only there): :func:`~torchrl_sorl.data.validation.in_unit_box` of its space.
 
     >>> from torchrl.data import Bounded
     >>> acts_in_unit_box(Bounded(-1, 1, shape=(2,))), acts_in_unit_box(Bounded(-2, 2, shape=(1,)))
     (True, False)
     """
-    space = action_spec.space
-    return bool((space.low >= -1).all()) and bool((space.high <= 1).all())
+    return in_unit_box(action_spec.space)
+
 
 def episode_limit(name: str) -> int:
     """The episode step limit OGBench registers for a task (dataset-style name or env id).

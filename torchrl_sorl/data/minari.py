@@ -22,6 +22,7 @@ from tqdm.auto import tqdm
 
 from torchrl_sorl.data.arrays import StorageKind, buffer_from_tensordict, transitions_to_tensordict
 from torchrl_sorl.data.cache import cache_dir_for, cache_key, cached
+from torchrl_sorl.data.validation import in_unit_box
 
 logger = logging.getLogger(__name__)
 
@@ -45,12 +46,6 @@ def open_minari(dataset_id_or_path: str | Path, *, download: bool = False):
             raise ValueError(f"{path}: not a Minari dataset (no metadata.json in it or in data/)")
         return minari.MinariDataset(data)
     return minari.load_dataset(str(dataset_id_or_path), download=download)
-
-
-def _unit_box(space: gym.Space) -> bool:
-    return isinstance(space, gym.spaces.Box) and bool(
-        (space.low >= -1.0).all() and (space.high <= 1.0).all()
-    )
 
 
 def minari_to_tensordict(dataset, *, clip: bool | None = None) -> TensorDict:
@@ -92,7 +87,7 @@ def minari_to_tensordict(dataset, *, clip: bool | None = None) -> TensorDict:
         parts["ep"].append(np.full(n, episode.id, dtype=np.int64))
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     if clip is None:
-        clip = _unit_box(dataset.action_space)
+        clip = in_unit_box(dataset.action_space)  # a Box: checked above
         if not clip:
             logger.warning(
                 "%s: action space %s is not within [-1, 1]; actions are left unclipped (an actor whose "

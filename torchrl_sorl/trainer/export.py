@@ -92,15 +92,16 @@ def export_checkpoint(cfg: Mapping[str, Any]) -> tuple[Path, dict[str, Any]]:
               "method": method.name, "checkpoint": str(path),
               "checkpoint_digest": Checkpoint.manifest(path).get("metadata", {}).get(DIGEST_KEY),
               "loss_settings": method.settings(loss)}
+    verifier = cfg.get("verifier", DEFAULT_VERIFIER)
     if cell is None:
         num_steps, num_samples = int(cfg["num_steps"]), int(cfg["num_samples"])
     else:
         num_steps, num_samples = cell.num_steps, cell.num_samples
-        ranked = {"verifier": cfg.get("verifier", DEFAULT_VERIFIER)} if num_samples > 1 else {}  # who picked the candidate
+        ranked = {"verifier": verifier} if num_samples > 1 else {}  # who picked the candidate
         _check_report_settings(cfg["report"], {"task": task["name"], **source["loss_settings"], **ranked})
         source["chosen_cell"] = {"budget_ms": cfg["budget_ms"], "report": str(cfg["report"]),
                                  "latency_key": cfg.get("budget_latency", CALL_LATENCY_KEY), **dataclasses.asdict(cell)}
-    with policy_maker(loss, cfg.get("verifier", DEFAULT_VERIFIER)) as make:
+    with policy_maker(loss, verifier) as make:
         policy = make(num_steps, num_samples)
         metadata = export_policy(policy, cfg["output"], num_steps=num_steps, num_samples=num_samples,
                                  format=cfg["format"], noise_input=bool(cfg["noise_input"]), threads=cfg["threads"],
