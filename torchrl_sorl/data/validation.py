@@ -19,7 +19,7 @@ ACTION_CLIP = 1.0 - 1e-5
 
 def in_unit_box(bounds) -> bool:
     """Whether a box's ``low`` / ``high`` (a gymnasium ``Box``, or a TorchRL spec's ``space``) lie within [-1, 1]:
-    OGBench's range, where data is clipped to :data:`ACTION_CLIP` and FQL acts.
+    OGBench's range, where data is clipped to ``ACTION_CLIP`` and FQL acts.
 
     >>> import gymnasium as gym
     >>> in_unit_box(gym.spaces.Box(-1, 1, (2,))), in_unit_box(gym.spaces.Box(-2, 2, (1,)))
